@@ -1,0 +1,55 @@
+"""Pure-jnp geometry: quaternions, SE(3), decalibrations, projection, input preparation.
+
+Nothing here touches files, Flax or configs; every function is jit- and
+vmap-safe and broadcasts over leading batch axes.
+"""
+
+from lccnet_jax.geometry.decalibration import (
+    decalibration_from_params,
+    init_from_params,
+    sample_decalibration,
+    sample_decalibration_params,
+)
+from lccnet_jax.geometry.preprocess import (
+    CANVAS_HW,
+    DEPTH_SCALE_M,
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    NETWORK_HW,
+    native_mask,
+    normalize_image,
+    pad_to_canvas,
+    prepare_depth,
+    prepare_rgb,
+    resize_bilinear,
+)
+from lccnet_jax.geometry.projection import depth_image, project_points
+from lccnet_jax.geometry.quaternion import (
+    matrix_to_quat,
+    quat_angle,
+    quat_conjugate,
+    quat_multiply,
+    quat_normalize,
+    quat_to_matrix,
+)
+from lccnet_jax.geometry.se3 import (
+    euler_xyz_to_matrix,
+    roll_pitch_yaw,
+    se3_compose,
+    se3_from_euler,
+    se3_from_rt,
+    se3_from_tq,
+    se3_inverse,
+    se3_to_tq,
+    transform_points,
+)
+
+__all__ = [
+    "CANVAS_HW", "DEPTH_SCALE_M", "IMAGENET_MEAN", "IMAGENET_STD", "NETWORK_HW",
+    "decalibration_from_params", "depth_image", "euler_xyz_to_matrix", "init_from_params",
+    "matrix_to_quat", "native_mask", "normalize_image", "pad_to_canvas", "prepare_depth",
+    "prepare_rgb", "project_points", "quat_angle", "quat_conjugate", "quat_multiply",
+    "quat_normalize", "quat_to_matrix", "resize_bilinear", "roll_pitch_yaw",
+    "sample_decalibration", "sample_decalibration_params", "se3_compose", "se3_from_euler",
+    "se3_from_rt", "se3_from_tq", "se3_inverse", "se3_to_tq", "transform_points",
+]

@@ -1,0 +1,128 @@
+"""Network input preparation: normalise, pad to the canvas, resize.
+
+LCCNet's protocol (REFERENCE.md, "Input processing"): the RGB image is
+ImageNet-normalised, the depth image divided by 80 m; both are zero-padded on
+the right and bottom to a fixed 384x1280 canvas (zeros *after*
+normalisation), then resized to 256x512 with bilinear interpolation, half-pixel
+centres and no antialiasing, which is what
+``torch.nn.functional.interpolate(mode="bilinear", align_corners=False)`` does.
+
+Images are NHWC. Images of different native sizes are batched on the canvas;
+``native_hw`` marks the valid top-left region of each, and everything outside
+it is zeroed, so a batch behaves as if each image had been padded alone.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+Array = jnp.ndarray
+
+CANVAS_HW = (384, 1280)
+NETWORK_HW = (256, 512)
+DEPTH_SCALE_M = 80.0
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def resize_bilinear(x: Array, out_hw: tuple[int, int]) -> Array:
+    """Bilinear resize of the two axes before the last, half-pixel centres, no antialias.
+
+    Args:
+      x: ``(..., H, W, C)`` float array.
+      out_hw: static ``(height, width)``.
+
+    Returns:
+      ``(..., out_h, out_w, C)``, equal to torch's
+      ``F.interpolate(mode="bilinear", align_corners=False)`` on the same data.
+    """
+    x = jnp.asarray(x)
+    if x.ndim < 3:
+        raise ValueError(f"resize_bilinear expects (..., H, W, C), got shape {x.shape}")
+    shape = x.shape[:-3] + (int(out_hw[0]), int(out_hw[1])) + x.shape[-1:]
+    return jax.image.resize(x, shape, method="linear", antialias=False)
+
+
+def pad_to_canvas(x: Array, canvas_hw: tuple[int, int] = CANVAS_HW) -> Array:
+    """Zero-pads ``(..., H, W, C)`` on the bottom and right to ``canvas_hw``."""
+    h, w = x.shape[-3], x.shape[-2]
+    if h > canvas_hw[0] or w > canvas_hw[1]:
+        raise ValueError(f"image of size {(h, w)} does not fit the canvas {tuple(canvas_hw)}")
+    pad = [(0, 0)] * (x.ndim - 3) + [(0, canvas_hw[0] - h), (0, canvas_hw[1] - w), (0, 0)]
+    return jnp.pad(x, pad)
+
+
+def native_mask(native_hw: Array | None, image_hw: tuple[int, int], batch_shape) -> Array:
+    """``batch_shape + (H, W, 1)`` bool mask of the valid top-left region of each image."""
+    H, W = image_hw
+    if native_hw is None:
+        return jnp.ones(tuple(batch_shape) + (H, W, 1), dtype=bool)
+    native_hw = jnp.asarray(native_hw)
+    rows = jnp.arange(H)[:, None] < native_hw[..., 0, None, None]
+    cols = jnp.arange(W)[None, :] < native_hw[..., 1, None, None]
+    mask = (rows & cols)[..., None]
+    return jnp.broadcast_to(mask, tuple(batch_shape) + (H, W, 1))
+
+
+def normalize_image(image: Array) -> Array:
+    """uint8 (or [0, 255] float) RGB ``(..., 3)`` -> ImageNet-normalised float32."""
+    x = jnp.asarray(image, jnp.float32) / 255.0
+    mean = jnp.asarray(IMAGENET_MEAN, jnp.float32)
+    std = jnp.asarray(IMAGENET_STD, jnp.float32)
+    return (x - mean) / std
+
+
+def prepare_rgb(
+    image: Array,
+    *,
+    native_hw: Array | None = None,
+    canvas_hw: tuple[int, int] = CANVAS_HW,
+    out_hw: tuple[int, int] = NETWORK_HW,
+) -> Array:
+    """RGB network input.
+
+    Args:
+      image: ``(B, H, W, 3)`` uint8 RGB (or float in [0, 255]); either at native
+        size or already on the canvas.
+      native_hw: optional ``(B, 2)`` int native ``(height, width)`` of each image
+        on the canvas; pixels outside are zeroed after normalisation.
+      canvas_hw: padding target, ``(384, 1280)`` for KITTI.
+      out_hw: network input size, ``(256, 512)``.
+
+    Returns:
+      ``(B, out_h, out_w, 3)`` float32, ImageNet-normalised.
+    """
+    if image.ndim != 4 or image.shape[-1] != 3:
+        raise ValueError(f"image must have shape (B, H, W, 3), got {image.shape}")
+    x = pad_to_canvas(normalize_image(image), canvas_hw)
+    x = jnp.where(native_mask(native_hw, canvas_hw, x.shape[:1]), x, 0.0)
+    return resize_bilinear(x, out_hw)
+
+
+def prepare_depth(
+    depth: Array,
+    *,
+    native_hw: Array | None = None,
+    canvas_hw: tuple[int, int] = CANVAS_HW,
+    out_hw: tuple[int, int] = NETWORK_HW,
+    depth_scale_m: float = DEPTH_SCALE_M,
+) -> Array:
+    """Depth network input.
+
+    Args:
+      depth: ``(B, H, W)`` depth image in metres (0 = no point), native size or
+        on the canvas.
+      native_hw: optional ``(B, 2)``; depth outside the native region is zeroed
+        (the original drops points that fall outside the native image).
+      canvas_hw, out_hw: as in :func:`prepare_rgb`.
+      depth_scale_m: divisor, 80 m.
+
+    Returns:
+      ``(B, out_h, out_w, 1)`` float32, depth / 80.
+    """
+    if depth.ndim != 3:
+        raise ValueError(f"depth must have shape (B, H, W), got {depth.shape}")
+    x = pad_to_canvas(jnp.asarray(depth, jnp.float32)[..., None] / depth_scale_m, canvas_hw)
+    x = jnp.where(native_mask(native_hw, canvas_hw, x.shape[:1]), x, 0.0)
+    return resize_bilinear(x, out_hw)

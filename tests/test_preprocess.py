@@ -1,0 +1,122 @@
+"""Input preparation against torch's F.interpolate (bilinear, align_corners=False).
+
+Tolerance 1e-5 absolute on ImageNet-normalised values (float32 arithmetic in a
+different order). Without torch, an independent numpy bilinear implementation
+is the reference.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lccnet_jax import geometry as g
+
+try:
+    import torch
+    import torch.nn.functional as F
+except ImportError:  # pragma: no cover - torch is in the test extra
+    torch = None
+
+
+def _numpy_bilinear(x, out_hw):
+    """Half-pixel-centre bilinear resize of (H, W, C), edge-clamped, no antialias."""
+    H, W = x.shape[:2]
+    oh, ow = out_hw
+
+    def coords(n_out, n_in):
+        c = (np.arange(n_out) + 0.5) * (n_in / n_out) - 0.5
+        c = np.clip(c, 0, n_in - 1)
+        lo = np.floor(c).astype(int)
+        hi = np.minimum(lo + 1, n_in - 1)
+        return lo, hi, c - lo
+
+    y0, y1, fy = coords(oh, H)
+    x0, x1, fx = coords(ow, W)
+    top = x[y0][:, x0] * (1 - fx)[None, :, None] + x[y0][:, x1] * fx[None, :, None]
+    bot = x[y1][:, x0] * (1 - fx)[None, :, None] + x[y1][:, x1] * fx[None, :, None]
+    return top * (1 - fy)[:, None, None] + bot * fy[:, None, None]
+
+
+def _reference_rgb(image_u8, native_hw):
+    """The original pipeline: normalise at native size, zero-pad to 384x1280, resize."""
+    h, w = native_hw
+    x = (image_u8[:h, :w].astype(np.float32) / 255.0 - np.array(g.IMAGENET_MEAN, np.float32)) / np.array(
+        g.IMAGENET_STD, np.float32
+    )
+    canvas = np.zeros(g.CANVAS_HW + (3,), np.float32)
+    canvas[:h, :w] = x
+    if torch is not None:
+        t = torch.from_numpy(canvas).permute(2, 0, 1)[None]
+        out = F.interpolate(t, size=list(g.NETWORK_HW), mode="bilinear", align_corners=False)
+        return out[0].permute(1, 2, 0).numpy()
+    return _numpy_bilinear(canvas, g.NETWORK_HW)
+
+
+def test_numpy_reference_agrees_with_torch():
+    if torch is None:
+        pytest.skip("torch not installed")
+    x = np.random.default_rng(0).normal(size=(37, 61, 2)).astype(np.float32)
+    t = F.interpolate(torch.from_numpy(x).permute(2, 0, 1)[None], size=[16, 24], mode="bilinear", align_corners=False)
+    np.testing.assert_allclose(_numpy_bilinear(x, (16, 24)), t[0].permute(1, 2, 0).numpy(), atol=1e-5)
+
+
+@pytest.mark.parametrize("in_hw,out_hw", [((384, 1280), (256, 512)), ((37, 61), (16, 24)), ((10, 12), (25, 31))])
+def test_resize_bilinear_matches_reference(in_hw, out_hw):
+    x = np.random.default_rng(1).normal(size=(2,) + in_hw + (3,)).astype(np.float32)
+    got = np.asarray(g.resize_bilinear(x, out_hw))
+    for b in range(2):
+        if torch is not None:
+            ref = F.interpolate(torch.from_numpy(x[b]).permute(2, 0, 1)[None], size=list(out_hw), mode="bilinear", align_corners=False)
+            ref = ref[0].permute(1, 2, 0).numpy()
+        else:
+            ref = _numpy_bilinear(x[b], out_hw)
+        np.testing.assert_allclose(got[b], ref, atol=1e-5)
+
+
+def test_prepare_rgb_equals_original_pipeline_with_mixed_native_sizes():
+    rng = np.random.default_rng(2)
+    sizes = [(375, 1242), (370, 1224)]
+    canvas = np.zeros((2,) + g.CANVAS_HW + (3,), np.uint8)
+    refs = []
+    for b, (h, w) in enumerate(sizes):
+        img = rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
+        canvas[b, :h, :w] = img
+        refs.append(_reference_rgb(img, (h, w)))
+    got = np.asarray(g.prepare_rgb(canvas, native_hw=np.asarray(sizes)))
+    assert got.shape == (2, 256, 512, 3) and got.dtype == np.float32
+    for b in range(2):
+        np.testing.assert_allclose(got[b], refs[b], atol=1e-5)
+
+
+def test_prepare_rgb_pads_native_size_input():
+    img = np.random.default_rng(3).integers(0, 256, size=(1, 375, 1242, 3), dtype=np.uint8)
+    got = np.asarray(g.prepare_rgb(img))
+    np.testing.assert_allclose(got[0], _reference_rgb(img[0], (375, 1242)), atol=1e-5)
+
+
+def test_prepare_depth_scales_pads_and_masks():
+    rng = np.random.default_rng(4)
+    depth = np.zeros((1,) + g.CANVAS_HW, np.float32)
+    mask = rng.random((375, 1242)) < 0.05
+    depth[0, :375, :1242][mask] = rng.uniform(1, 80, mask.sum())
+    depth[0, 376:, :] = 50.0  # outside the native region: must be zeroed
+    got = np.asarray(g.prepare_depth(depth, native_hw=np.array([[375, 1242]])))
+    clean = depth[0].copy()
+    clean[375:, :] = 0.0
+    clean[:, 1242:] = 0.0
+    if torch is not None:
+        ref = F.interpolate(torch.from_numpy(clean / 80.0)[None, None], size=[256, 512], mode="bilinear", align_corners=False)[0, 0].numpy()
+    else:
+        ref = _numpy_bilinear(clean[..., None] / 80.0, (256, 512))[..., 0]
+    assert got.shape == (1, 256, 512, 1)
+    np.testing.assert_allclose(got[0, ..., 0], ref, atol=1e-6)
+
+
+def test_prepare_rejects_bad_shapes():
+    with pytest.raises(ValueError, match="image must have shape"):
+        g.prepare_rgb(np.zeros((10, 10, 3), np.uint8))
+    with pytest.raises(ValueError, match="does not fit the canvas"):
+        g.prepare_rgb(np.zeros((1, 400, 1300, 3), np.uint8))
+    with pytest.raises(ValueError, match="depth must have shape"):
+        g.prepare_depth(np.zeros((1, 10, 10, 1), np.float32))
