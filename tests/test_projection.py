@@ -116,7 +116,7 @@ def test_depth_image_batched_and_broadcast_intrinsics():
 
 
 def test_depth_image_gradient_reaches_winning_depth():
-    pts = jnp.asarray([[0.0, 0.0, 4.0], [0.0, 0.0, 8.0], [0.53, 0.27, 5.0]], jnp.float32)
+    pts = jnp.asarray([[0.13, 0.13, 4.0], [0.13, 0.13, 8.0], [0.53, 0.27, 5.0]], jnp.float32)
     K1 = jnp.asarray([[10.0, 0, 5.0], [0, 10.0, 5.0], [0, 0, 1.0]], jnp.float32)
     weights = jnp.arange(100, dtype=jnp.float32).reshape(10, 10)
     f = lambda z: jnp.sum(weights * g.depth_image(pts.at[:, 2].set(z), K1, image_hw=(10, 10)))  # noqa: E731
@@ -125,7 +125,11 @@ def test_depth_image_gradient_reaches_winning_depth():
     # d/dz = weight of the pixel the point wins, 0 for the occluded point.
     u2 = int(np.floor(10 * 0.53 / 5.0 + 5)), int(np.floor(10 * 0.27 / 5.0 + 5))
     np.testing.assert_allclose(grad, [weights[5, 5], 0.0, weights[u2[1], u2[0]]])
-    check_grads(f, (pts[:, 2] + 0.01,), order=1, modes=["rev"], eps=1e-3, atol=1e-2, rtol=1e-3)
+    with jax.enable_x64(True):  # finite differences need float64 here
+        pts64, K64 = jnp.asarray(pts, jnp.float64), jnp.asarray(K1, jnp.float64)
+        w64 = jnp.asarray(weights, jnp.float64)
+        f64 = lambda z: jnp.sum(w64 * g.depth_image(pts64.at[:, 2].set(z), K64, image_hw=(10, 10)))  # noqa: E731
+        check_grads(f64, (pts64[:, 2] + 0.01,), order=1, modes=["rev"], eps=1e-4, atol=1e-3, rtol=1e-3)
     # A pose that moves z gets a finite, non-zero gradient.
     def pose_loss(tz):
         T = jnp.eye(4).at[2, 3].set(tz)

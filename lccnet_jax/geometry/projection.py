@@ -48,8 +48,9 @@ def _depth_image_single(points_cam, K, valid, image_hw):
     v = uv[:, 1].astype(jnp.int32)
     keep = valid & (z > _MIN_Z) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
     flat = jnp.where(keep, v * W + u, H * W)  # H*W is a dump slot.
-    z_keep = jnp.where(keep, z, jnp.inf).astype(jnp.float32)
-    buf = jnp.full((H * W + 1,), jnp.inf, dtype=jnp.float32)
+    dtype = jnp.promote_types(points_cam.dtype, jnp.float32)
+    z_keep = jnp.where(keep, z, jnp.inf).astype(dtype)
+    buf = jnp.full((H * W + 1,), jnp.inf, dtype=dtype)
     buf = buf.at[flat].min(z_keep, mode="drop")
     depth = buf[: H * W].reshape(H, W)
     return jnp.where(jnp.isinf(depth), 0.0, depth)
@@ -73,11 +74,13 @@ def depth_image(
         which are ignored.
 
     Returns:
-      ``(..., H, W)`` float32 depth in metres; 0 where no point lands. Points
+      ``(..., H, W)`` depth in metres (float32; float64 for float64 points); 0 where no point lands. Points
       with ``z <= 0`` or whose pixel ``(floor(u), floor(v))`` falls outside
       the image are dropped.
     """
     points_cam = jnp.asarray(points_cam)
+    if not jnp.issubdtype(points_cam.dtype, jnp.floating):
+        points_cam = points_cam.astype(jnp.float32)
     K = jnp.asarray(K, dtype=points_cam.dtype)
     if points_cam.ndim < 2 or points_cam.shape[-1] != 3:
         raise ValueError(f"points_cam must have shape (..., N, 3), got {points_cam.shape}")
