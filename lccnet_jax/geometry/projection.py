@@ -33,10 +33,15 @@ def project_points(points_cam: Array, K: Array) -> tuple[Array, Array]:
       meaningless where ``z <= 0``.
       ``z``: ``(..., N)`` depth along the optical axis, metres.
     """
-    proj = jnp.matmul(points_cam, jnp.swapaxes(K, -1, -2))
-    z = proj[..., 2]
-    safe_z = jnp.where(z > _MIN_Z, z, 1.0)
-    return proj[..., :2] / safe_z[..., None], points_cam[..., 2]
+    # Written out per coefficient: XLA's CPU dot for (N, 3) x (3, 3) is several
+    # times slower than these fused elementwise ops (benchmarks/bench_depth.py).
+    x, y, z = points_cam[..., 0], points_cam[..., 1], points_cam[..., 2]
+    k = lambda i, j: K[..., i, j, None]  # noqa: E731
+    pz = k(2, 0) * x + k(2, 1) * y + k(2, 2) * z
+    inv_z = 1.0 / jnp.where(pz > _MIN_Z, pz, 1.0)
+    u = (k(0, 0) * x + k(0, 1) * y + k(0, 2) * z) * inv_z
+    v = (k(1, 0) * x + k(1, 1) * y + k(1, 2) * z) * inv_z
+    return jnp.stack([u, v], axis=-1), z
 
 
 def _depth_image_single(points_cam, K, valid, image_hw):
@@ -44,15 +49,14 @@ def _depth_image_single(points_cam, K, valid, image_hw):
     uv, z = project_points(points_cam, K)
     # Clamp before the integer cast so that far-off points cannot overflow.
     uv = jnp.clip(jnp.floor(uv), -1.0, float(max(H, W)) + 1.0)
-    u = uv[:, 0].astype(jnp.int32)
-    v = uv[:, 1].astype(jnp.int32)
+    u = uv[..., 0].astype(jnp.int32)
+    v = uv[..., 1].astype(jnp.int32)
     keep = valid & (z > _MIN_Z) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    flat = jnp.where(keep, v * W + u, H * W)  # H*W is a dump slot.
+    flat = jnp.where(keep, v * W + u, H * W)  # out of range: dropped by the scatter
     dtype = jnp.promote_types(points_cam.dtype, jnp.float32)
     z_keep = jnp.where(keep, z, jnp.inf).astype(dtype)
-    buf = jnp.full((H * W + 1,), jnp.inf, dtype=dtype)
-    buf = buf.at[flat].min(z_keep, mode="drop")
-    depth = buf[: H * W].reshape(H, W)
+    buf = jnp.full((H * W,), jnp.inf, dtype=dtype)
+    depth = buf.at[flat].min(z_keep, mode="drop").reshape(H, W)
     return jnp.where(jnp.isinf(depth), 0.0, depth)
 
 
