@@ -1,0 +1,388 @@
+"""Readers for the three KITTI folder layouts, each yielding :class:`Frame`.
+
+Layouts (``root`` is what the user passes):
+
+- odometry: ``<root>/sequences/XX/{velodyne/NNNNNN.bin, image_2/NNNNNN.png, calib.txt}``
+  -> :class:`KittiOdometry` ``(root, sequence)``.
+- raw: ``<root>/<date>/{calib_cam_to_cam.txt, calib_velo_to_cam.txt}`` and
+  ``<root>/<date>/<drive>/{velodyne_points,image_02}/data/NNNNNNNNNN.*``
+  -> :class:`KittiRaw` ``(root, date, drive)``.
+- object: ``<root>/<split>/{velodyne,image_2,calib}/NNNNNN.*``
+  -> :class:`KittiObject` ``(root, split="training")``.
+
+Contract of every frame (see :mod:`lccnet_jax.data.record`): RGB uint8 image
+at native size; LiDAR points (float32, metres) with non-finite points removed
+and the ego box ``|x| <= 3 and |y| <= 3`` (LiDAR frame) dropped; the same
+points in cam2; ``K`` and ``T_cam_lidar`` (= KITTI ``T_cam2_velo``) float64,
+built as described in :mod:`lccnet_jax.data.kitti_calib`.
+
+Bad input raises with the offending file named: ``FileNotFoundError`` for a
+missing scan, image, calib file or folder (folders list what does exist);
+``ValueError`` for a scan whose size is not a multiple of 16 bytes, an empty
+scan, an undecodable image, a calib file with a missing key or a wrong number
+of values.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import warnings
+from collections.abc import Iterator
+
+import cv2
+import numpy as np
+
+from lccnet_jax.data import kitti_calib
+from lccnet_jax.data.record import Frame
+
+PathLike = str | os.PathLike
+
+EGO_HALF_EXTENT_M = 3.0
+_POINT_BYTES = 16  # float32 x, y, z, reflectance
+
+
+def read_velodyne_bin(path: PathLike) -> np.ndarray:
+    """Reads a velodyne scan (float32 ``x, y, z, reflectance`` records).
+
+    Non-finite policy: points whose x, y, z or reflectance is NaN or inf are
+    dropped, with one ``warnings.warn`` giving their count and the file. A scan
+    left with no point raises.
+
+    Args:
+      path: the ``.bin`` file.
+
+    Returns:
+      ``(N, 4)`` float32: x, y, z in metres (LiDAR frame) and reflectance.
+
+    Raises:
+      FileNotFoundError: ``path`` does not exist.
+      ValueError: the size is not a multiple of 16 bytes, the file is empty, or
+        no finite point remains.
+    """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"velodyne scan not found: {path}")
+    size = path.stat().st_size
+    if size % _POINT_BYTES:
+        raise ValueError(
+            f"velodyne scan {path}: size {size} bytes is not a multiple of {_POINT_BYTES} "
+            "(float32 x, y, z, reflectance); the file is truncated or not a KITTI scan"
+        )
+    if size == 0:
+        raise ValueError(f"velodyne scan {path}: file is empty")
+    scan = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    finite = np.all(np.isfinite(scan), axis=1)
+    if not finite.all():
+        n_bad = int(scan.shape[0] - finite.sum())
+        if n_bad == scan.shape[0]:
+            raise ValueError(f"velodyne scan {path}: all {n_bad} points are NaN or inf")
+        warnings.warn(
+            f"velodyne scan {path}: dropped {n_bad} of {scan.shape[0]} points with NaN or inf values",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        scan = scan[finite]
+    return np.ascontiguousarray(scan, dtype=np.float32)
+
+
+def read_image_rgb(path: PathLike) -> np.ndarray:
+    """Reads an image file as RGB uint8 at native size.
+
+    Greyscale images are expanded to three channels; 16-bit images are reduced
+    to 8 bits by OpenCV.
+
+    Args:
+      path: a ``.png`` (or any format OpenCV decodes).
+
+    Returns:
+      ``(H, W, 3)`` uint8, RGB channel order.
+
+    Raises:
+      FileNotFoundError: ``path`` does not exist.
+      ValueError: the file is empty or cannot be decoded.
+    """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"image not found: {path}")
+    data = np.fromfile(path, dtype=np.uint8)
+    if data.size == 0:
+        raise ValueError(f"image {path}: file is empty")
+    image_bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    if image_bgr is None:
+        raise ValueError(f"image {path}: cannot be decoded (corrupt, truncated or not an image)")
+    return np.ascontiguousarray(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2RGB))
+
+
+def outside_ego_box(points_lidar: np.ndarray, *, half_extent_m: float = EGO_HALF_EXTENT_M) -> np.ndarray:
+    """Mask of the points to keep: those outside ``|x| <= h and |y| <= h``.
+
+    Args:
+      points_lidar: ``(N, >=2)`` points in the LiDAR frame, metres.
+      half_extent_m: half side of the square ego box, metres.
+
+    Returns:
+      ``(N,)`` bool, True where the point is kept.
+    """
+    x = points_lidar[:, 0]
+    y = points_lidar[:, 1]
+    return ~((np.abs(x) <= half_extent_m) & (np.abs(y) <= half_extent_m))
+
+
+def make_frame(
+    image: np.ndarray,
+    scan: np.ndarray,
+    K: np.ndarray,
+    T_cam_lidar: np.ndarray,
+    *,
+    sequence: str,
+    frame_id: str,
+    source: PathLike = "",
+) -> Frame:
+    """Assembles a :class:`Frame`: ego filter, then the cloud moved into the camera.
+
+    Args:
+      image: ``(H, W, 3)`` uint8 RGB.
+      scan: ``(N, 4)`` float32 (x, y, z, reflectance), LiDAR frame, finite.
+      K: ``(3, 3)`` intrinsics.
+      T_cam_lidar: ``(4, 4)`` LiDAR -> camera transform, metres.
+      sequence: sequence / drive name stored on the frame.
+      frame_id: frame name stored on the frame.
+      source: the scan's file, named in errors.
+
+    Returns:
+      The frame; ``points_cam`` is computed in float64 and stored as float32.
+
+    Raises:
+      ValueError: no point is left outside the ego box.
+    """
+    keep = outside_ego_box(scan)
+    if not keep.any():
+        raise ValueError(
+            f"velodyne scan {source or '(array)'}: all {scan.shape[0]} points lie inside the "
+            f"ego box |x|<={EGO_HALF_EXTENT_M} m, |y|<={EGO_HALF_EXTENT_M} m; nothing left"
+        )
+    points_lidar = np.ascontiguousarray(scan[keep, :3], dtype=np.float32)
+    reflectance = np.ascontiguousarray(scan[keep, 3], dtype=np.float32)
+    T_cam_lidar = np.asarray(T_cam_lidar, dtype=np.float64)
+    # Column-wise sum: numpy's matmul is several times slower for a (N, 3) @ (3, 3).
+    xyz = points_lidar.astype(np.float64)
+    R, t = T_cam_lidar[:3, :3], T_cam_lidar[:3, 3]
+    points_cam = xyz[:, 0:1] * R[:, 0] + xyz[:, 1:2] * R[:, 1] + xyz[:, 2:3] * R[:, 2] + t
+    return Frame(
+        image=image,
+        points_lidar=points_lidar,
+        reflectance=reflectance,
+        points_cam=points_cam.astype(np.float32),
+        K=np.asarray(K, dtype=np.float64),
+        T_cam_lidar=T_cam_lidar,
+        sequence=sequence,
+        frame_id=frame_id,
+    )
+
+
+def _listing(folder: pathlib.Path) -> str:
+    """Comma-separated names in ``folder`` (or why there are none), for errors."""
+    if not folder.is_dir():
+        return f"{folder} does not exist"
+    names = sorted(p.name for p in folder.iterdir())
+    if not names:
+        return "nothing"
+    shown = ", ".join(names[:40])
+    return shown if len(names) <= 40 else f"{shown}, ... ({len(names)} entries)"
+
+
+def _require_dir(folder: pathlib.Path, what: str) -> pathlib.Path:
+    if not folder.is_dir():
+        raise FileNotFoundError(
+            f"{what} not found: {folder} (found in {folder.parent}: {_listing(folder.parent)})"
+        )
+    return folder
+
+
+class _KittiFrames:
+    """Shared indexing over frames whose scan and image sit in two folders.
+
+    A random-access source: ``len``, ``frame_ids``, ``[i]`` and ``load(frame_id)``.
+    """
+
+    _id_width: int = 6
+
+    def __init__(self, scan_dir: pathlib.Path, image_dir: pathlib.Path, sequence: str):
+        self._scan_dir = _require_dir(scan_dir, "velodyne folder")
+        self._image_dir = _require_dir(image_dir, "image folder")
+        self.sequence = sequence
+        ids = {p.stem for p in scan_dir.glob("*.bin")} | {p.stem for p in image_dir.glob("*.png")}
+        if not ids:
+            raise ValueError(f"no frames (*.bin in {scan_dir} or *.png in {image_dir})")
+        self._frame_ids = sorted(ids)
+
+    @property
+    def frame_ids(self) -> list[str]:
+        """Sorted frame names: the union of scan and image file stems."""
+        return list(self._frame_ids)
+
+    def __len__(self) -> int:
+        return len(self._frame_ids)
+
+    def __getitem__(self, index: int) -> Frame:
+        if not isinstance(index, (int, np.integer)):
+            raise TypeError(f"frame index must be an int, got {type(index).__name__}")
+        n = len(self._frame_ids)
+        if not -n <= index < n:
+            raise IndexError(f"frame index {index} out of range for {n} frames of {self.sequence}")
+        return self.load(self._frame_ids[index])
+
+    def __iter__(self) -> Iterator[Frame]:
+        for frame_id in self._frame_ids:
+            yield self.load(frame_id)
+
+    def _normalise_id(self, frame_id: str | int) -> str:
+        if isinstance(frame_id, (int, np.integer)):
+            return f"{int(frame_id):0{self._id_width}d}"
+        return str(frame_id)
+
+    def scan_path(self, frame_id: str | int) -> pathlib.Path:
+        """Where the frame's velodyne scan should be."""
+        return self._scan_dir / f"{self._normalise_id(frame_id)}.bin"
+
+    def image_path(self, frame_id: str | int) -> pathlib.Path:
+        """Where the frame's cam2 image should be."""
+        return self._image_dir / f"{self._normalise_id(frame_id)}.png"
+
+    def calibration(self, frame_id: str) -> tuple[np.ndarray, np.ndarray]:
+        """``K`` ``(3, 3)`` and ``T_cam2_velo`` ``(4, 4)`` for one frame."""
+        raise NotImplementedError
+
+    def load(self, frame_id: str | int) -> Frame:
+        """Reads one frame by name (``"000042"``) or number (``42``).
+
+        Raises:
+          FileNotFoundError: its scan, image or calib file is missing.
+          ValueError: one of them is malformed (see the module docstring).
+        """
+        frame_id = self._normalise_id(frame_id)
+        scan_path = self.scan_path(frame_id)
+        image_path = self.image_path(frame_id)
+        if not scan_path.is_file():
+            raise FileNotFoundError(
+                f"frame {frame_id} of {self.sequence}: velodyne scan not found: {scan_path}"
+            )
+        if not image_path.is_file():
+            raise FileNotFoundError(f"frame {frame_id} of {self.sequence}: image not found: {image_path}")
+        K, T_cam_lidar = self.calibration(frame_id)
+        return make_frame(
+            read_image_rgb(image_path),
+            read_velodyne_bin(scan_path),
+            K,
+            T_cam_lidar,
+            sequence=self.sequence,
+            frame_id=frame_id,
+            source=scan_path,
+        )
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.sequence!r}, {len(self)} frames)"
+
+
+class KittiOdometry(_KittiFrames):
+    """One sequence of the KITTI odometry layout.
+
+    Args:
+      root: the folder holding ``sequences/``.
+      sequence: ``"00"`` .. ``"21"`` (an int is zero-padded to two digits).
+
+    Frames carry ``sequence`` = the sequence name and ``frame_id`` = ``"NNNNNN"``.
+    """
+
+    def __init__(self, root: PathLike, sequence: str | int):
+        root = pathlib.Path(root)
+        name = f"{sequence:02d}" if isinstance(sequence, (int, np.integer)) else str(sequence)
+        seq_dir = root / "sequences" / name
+        if not seq_dir.is_dir():
+            raise FileNotFoundError(
+                f"odometry sequence {name!r} not found: {seq_dir} "
+                f"(sequences present in {root / 'sequences'}: {_listing(root / 'sequences')})"
+            )
+        super().__init__(seq_dir / "velodyne", seq_dir / "image_2", name)
+        self.root = root
+        self.calib_path = seq_dir / "calib.txt"
+        self._K, self._T = kitti_calib.odometry_calibration(self.calib_path)
+
+    def calibration(self, frame_id: str) -> tuple[np.ndarray, np.ndarray]:
+        """``K`` and ``T_cam2_velo`` (one per sequence)."""
+        return self._K.copy(), self._T.copy()
+
+
+class KittiRaw(_KittiFrames):
+    """One drive of the KITTI raw (synced + rectified) layout.
+
+    Args:
+      root: the folder holding the date folders (``2011_09_26/``...).
+      date: ``"2011_09_26"``.
+      drive: the drive folder name (``"2011_09_26_drive_0001_sync"``) or its
+        number (``1`` or ``"0001"``, expanded to ``<date>_drive_NNNN_sync``).
+
+    Frames carry ``sequence`` = the drive folder name and ``frame_id`` =
+    ``"NNNNNNNNNN"`` (ten digits).
+    """
+
+    _id_width = 10
+
+    def __init__(self, root: PathLike, date: str, drive: str | int):
+        root = pathlib.Path(root)
+        date_dir = root / str(date)
+        if not date_dir.is_dir():
+            raise FileNotFoundError(
+                f"raw date folder {str(date)!r} not found: {date_dir} (found in {root}: {_listing(root)})"
+            )
+        if isinstance(drive, (int, np.integer)) or str(drive).isdigit():
+            drive = f"{date}_drive_{int(drive):04d}_sync"
+        drive_dir = date_dir / str(drive)
+        if not drive_dir.is_dir():
+            raise FileNotFoundError(
+                f"raw drive {str(drive)!r} not found: {drive_dir} (found in {date_dir}: {_listing(date_dir)})"
+            )
+        super().__init__(
+            drive_dir / "velodyne_points" / "data", drive_dir / "image_02" / "data", str(drive)
+        )
+        self.root = root
+        self.date = str(date)
+        self._K, self._T = kitti_calib.raw_calibration(
+            date_dir / "calib_cam_to_cam.txt", date_dir / "calib_velo_to_cam.txt"
+        )
+
+    def calibration(self, frame_id: str) -> tuple[np.ndarray, np.ndarray]:
+        """``K`` and ``T_cam2_velo`` (one per date)."""
+        return self._K.copy(), self._T.copy()
+
+
+class KittiObject(_KittiFrames):
+    """One split of the KITTI 3D-object layout (a calib file per frame).
+
+    Args:
+      root: the folder holding ``training/`` and ``testing/``.
+      split: ``"training"`` or ``"testing"``.
+
+    Frames carry ``sequence`` = ``"object/<split>"`` and ``frame_id`` = ``"NNNNNN"``.
+    """
+
+    def __init__(self, root: PathLike, split: str = "training"):
+        root = pathlib.Path(root)
+        split_dir = root / split
+        if not split_dir.is_dir():
+            raise FileNotFoundError(
+                f"object split {split!r} not found: {split_dir} (found in {root}: {_listing(root)})"
+            )
+        self.root = root
+        self.split = split
+        self._calib_dir = _require_dir(split_dir / "calib", "calib folder")
+        super().__init__(split_dir / "velodyne", split_dir / "image_2", f"object/{split}")
+
+    def calib_path(self, frame_id: str | int) -> pathlib.Path:
+        """Where the frame's calib file should be."""
+        return self._calib_dir / f"{self._normalise_id(frame_id)}.txt"
+
+    def calibration(self, frame_id: str) -> tuple[np.ndarray, np.ndarray]:
+        """``K`` and ``T_cam2_velo`` from the frame's own calib file."""
+        return kitti_calib.object_calibration(self.calib_path(frame_id))

@@ -1,0 +1,180 @@
+"""Drawing LiDAR points and depth images for inspection (numpy + OpenCV).
+
+Contract: images are ``(H, W, 3)`` uint8 in RGB order; depths are metres;
+points are in the camera frame (x right, y down, z forward) and land on pixel
+``(floor(u), floor(v))`` with ``(u, v, 1) ~ K p``, the same rule as
+:func:`lccnet_jax.geometry.depth_image`. Colours come from OpenCV's turbo
+colormap: near points are red, far points blue, depths at or beyond
+``max_depth_m`` take the farthest colour. Only :func:`save_png` touches files.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import cv2
+import numpy as np
+
+_COLORMAP = cv2.COLORMAP_TURBO
+
+
+def _check_max_depth(max_depth_m: float) -> float:
+    max_depth_m = float(max_depth_m)
+    if not (np.isfinite(max_depth_m) and max_depth_m > 0):
+        raise ValueError(f"max_depth_m must be a positive finite number of metres, got {max_depth_m}")
+    return max_depth_m
+
+
+def depth_colors(depth_m: np.ndarray, *, max_depth_m: float = 80.0) -> np.ndarray:
+    """Colours for depths: turbo colormap, near = red, far = blue.
+
+    Args:
+      depth_m: ``(...)`` depths in metres (> 0).
+      max_depth_m: depth that gets the farthest colour; larger depths are
+        clipped to it.
+
+    Returns:
+      ``(..., 3)`` uint8 RGB.
+    """
+    max_depth_m = _check_max_depth(max_depth_m)
+    depth_m = np.asarray(depth_m, dtype=np.float64)
+    if depth_m.size == 0:
+        return np.zeros(depth_m.shape + (3,), dtype=np.uint8)
+    level = np.rint(255.0 * (1.0 - np.clip(depth_m / max_depth_m, 0.0, 1.0))).astype(np.uint8)
+    bgr = cv2.applyColorMap(level.reshape(-1, 1), _COLORMAP).reshape(-1, 3)
+    return bgr[:, ::-1].reshape(depth_m.shape + (3,))
+
+
+def depth_to_color(depth: np.ndarray, *, max_depth_m: float = 80.0) -> np.ndarray:
+    """Colours a sparse or dense depth image; empty pixels (0) stay black.
+
+    Args:
+      depth: ``(H, W)`` depth in metres, 0 where there is no measurement.
+      max_depth_m: depth that gets the farthest colour.
+
+    Returns:
+      ``(H, W, 3)`` uint8 RGB.
+    """
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must have shape (H, W), got {depth.shape}")
+    depth = depth.astype(np.float64)
+    filled = np.isfinite(depth) & (depth > 0)
+    out = np.zeros(depth.shape + (3,), dtype=np.uint8)
+    out[filled] = depth_colors(depth[filled], max_depth_m=max_depth_m)
+    return out
+
+
+def _disk_offsets(radius: int) -> np.ndarray:
+    """``(M, 2)`` integer (dv, du) offsets with ``dv**2 + du**2 <= radius**2``."""
+    r = np.arange(-radius, radius + 1)
+    dv, du = np.meshgrid(r, r, indexing="ij")
+    inside = dv**2 + du**2 <= radius**2
+    return np.stack([dv[inside], du[inside]], axis=1)
+
+
+def splat_depth(
+    points_cam: np.ndarray, K: np.ndarray, *, image_hw: tuple[int, int], radius: int = 0
+) -> np.ndarray:
+    """Depth image where each point covers a disk of pixels (nearest wins).
+
+    Args:
+      points_cam: ``(N, 3)`` camera-frame points, metres; non-finite points and
+        points with ``z <= 0`` are ignored.
+      K: ``(3, 3)`` intrinsics, pixels.
+      image_hw: ``(H, W)`` output size.
+      radius: disk radius in pixels (0 = one pixel per point).
+
+    Returns:
+      ``(H, W)`` float64 depth in metres, 0 where no point lands.
+    """
+    points_cam = np.asarray(points_cam, dtype=np.float64)
+    K = np.asarray(K, dtype=np.float64)
+    if points_cam.ndim != 2 or points_cam.shape[1] != 3:
+        raise ValueError(f"points_cam must have shape (N, 3), got {points_cam.shape}")
+    if K.shape != (3, 3):
+        raise ValueError(f"K must have shape (3, 3), got {K.shape}")
+    if int(radius) != radius or radius < 0:
+        raise ValueError(f"radius must be a non-negative integer number of pixels, got {radius}")
+    H, W = int(image_hw[0]), int(image_hw[1])
+    front = np.isfinite(points_cam).all(axis=1) & (points_cam[:, 2] > 0)
+    points_front = points_cam[front]
+    proj = points_front @ K.T
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        u = np.floor(proj[:, 0] / proj[:, 2])
+        v = np.floor(proj[:, 1] / proj[:, 2])
+    near = (
+        np.isfinite(u) & np.isfinite(v)
+        & (u >= -radius) & (u < W + radius) & (v >= -radius) & (v < H + radius)
+    )
+    u, v = u[near].astype(np.int64), v[near].astype(np.int64)
+    z = points_front[near, 2]
+    buf = np.full(H * W, np.inf)
+    for dv, du in _disk_offsets(int(radius)):
+        uu, vv = u + du, v + dv
+        inside = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+        np.minimum.at(buf, vv[inside] * W + uu[inside], z[inside])
+    buf[np.isinf(buf)] = 0.0
+    return buf.reshape(H, W)
+
+
+def overlay_points(
+    image_rgb: np.ndarray,
+    points_cam: np.ndarray,
+    K: np.ndarray,
+    *,
+    max_depth_m: float = 80.0,
+    radius: int = 1,
+) -> np.ndarray:
+    """Draws camera-frame points on an image, coloured by depth.
+
+    Each point with ``z > 0`` paints a disk of ``radius`` pixels around its
+    pixel ``(floor(u), floor(v))``; where disks overlap the nearest point wins.
+
+    Args:
+      image_rgb: ``(H, W, 3)`` uint8 RGB.
+      points_cam: ``(N, 3)`` points in the camera frame, metres.
+      K: ``(3, 3)`` intrinsics, pixels.
+      max_depth_m: depth that gets the farthest colour (farther points are
+        still drawn, in that colour).
+      radius: disk radius in pixels (0 = single pixels).
+
+    Returns:
+      ``(H, W, 3)`` uint8 RGB, a new array (the input is not modified).
+    """
+    image_rgb = np.asarray(image_rgb)
+    if image_rgb.dtype != np.uint8 or image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+        raise ValueError(f"image_rgb must be (H, W, 3) uint8, got {image_rgb.shape} {image_rgb.dtype}")
+    depth = splat_depth(points_cam, K, image_hw=image_rgb.shape[:2], radius=radius)
+    out = image_rgb.copy()
+    filled = depth > 0
+    out[filled] = depth_colors(depth[filled], max_depth_m=max_depth_m)
+    return out
+
+
+def save_png(path: str | os.PathLike, image_rgb: np.ndarray) -> pathlib.Path:
+    """Writes an RGB (or greyscale) uint8 image as PNG; parent folders are created.
+
+    Args:
+      path: destination, must end in ``.png``.
+      image_rgb: ``(H, W, 3)`` uint8 RGB or ``(H, W)`` uint8.
+
+    Returns:
+      The path written.
+    """
+    path = pathlib.Path(path)
+    if path.suffix.lower() != ".png":
+        raise ValueError(f"save_png: {path} does not end in .png")
+    image_rgb = np.asarray(image_rgb)
+    if image_rgb.dtype != np.uint8 or not (
+        image_rgb.ndim == 2 or (image_rgb.ndim == 3 and image_rgb.shape[2] == 3)
+    ):
+        raise ValueError(
+            f"save_png: image must be (H, W, 3) or (H, W) uint8, got {image_rgb.shape} {image_rgb.dtype}"
+        )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    image_bgr = image_rgb if image_rgb.ndim == 2 else cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR)
+    if not cv2.imwrite(str(path), image_bgr):
+        raise OSError(f"save_png: OpenCV could not write {path}")
+    return path
