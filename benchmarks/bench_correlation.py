@@ -19,7 +19,6 @@ import json
 import pathlib
 import platform
 import statistics
-import sys
 import time
 
 import jax
