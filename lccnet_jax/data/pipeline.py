@@ -1,0 +1,452 @@
+"""Input pipeline: a TFDS data source -> grain -> fixed-shape numpy batches.
+
+What each step receives (``make_dataset``; ``B`` = batch size, ``P`` =
+``num_points``, canvas ``(Hc, Wc)`` = ``canvas_hw``, default 384x1280)::
+
+    {"image":       (B, Hc, Wc, 3) uint8   RGB, native image at the top-left, zeros right/bottom
+     "native_hw":   (B, 2) int32           native (height, width) of each image
+     "points_cam":  (B, P, 3) float32      calibrated cloud in the camera frame, metres
+     "valid":       (B, P) bool            False on padding rows (whose points are 0)
+     "K":           (B, 3, 3) float32      intrinsics, pixels (unchanged by the canvas)
+     "T_cam_lidar": (B, 4, 4) float32      ground-truth extrinsic (KITTI T_cam2_velo)
+     "index":       (B,) int64             record index in the split (the CSV ``id``)}
+
+Decisions:
+
+- Decalibration is sampled ON DEVICE inside the train step
+  (:func:`lccnet_jax.geometry.sample_decalibration`); the pipeline only
+  supplies calibrated clouds. Evaluation looks up its fixed decalibration by
+  ``index`` in the CSV of :mod:`lccnet_jax.data.decal_csv`.
+- Points: a cloud with ``N <= P`` points keeps them all in order, followed by
+  ``P - N`` zero rows with ``valid = False``. A cloud with ``N > P`` keeps a
+  random subset of ``P`` points without replacement (in scan order), drawn from
+  the example's RNG. KITTI HDL-64 scans keep at most about 125k points after
+  the ego filter, so ``P = 131072`` never crops them.
+- RNG: training shuffles globally with ``seed`` (grain ``IndexSampler``) and
+  draws colour jitter and crops from grain's per-example generator,
+  ``Philox(seed + i)`` with ``i`` the position in the sampled stream (so a
+  record gets new jitter each epoch, and a resumed iterator repeats exactly).
+  Evaluation does not shuffle, has no jitter, and draws crops from
+  ``default_rng([seed, record index])``: the same frame always gets the same
+  subset, whatever the batching or sharding.
+- Colour jitter (train only) follows torchvision's ``ColorJitter(brightness=0.1,
+  contrast=0.1, saturation=0.1)``: factors ``U(0.9, 1.1)``, applied in a random
+  order, each clipped to [0, 255]; computed in float32 and rounded once at the
+  end (:func:`color_jitter`).
+- Decoding: the PNG is decoded by the TFDS data source (OpenCV) inside
+  ``source[i]``, i.e. in grain's reader threads of each worker process.
+- Sharding: ``shard_index`` / ``shard_count`` (multi-host: ``jax.process_index()``,
+  ``jax.process_count()``) split the sampled stream: shard ``s`` takes positions
+  ``s, s + n, s + 2n, ...``. Over one evaluation pass the shards are disjoint and
+  together cover every record.
+- Training drops incomplete batches (fixed shapes, one compilation);
+  evaluation keeps the last, smaller batch.
+- ``make_dataset`` returns grain's ``DataLoaderIterator``: ``next(it)`` gives a
+  batch; ``it.get_state()`` returns JSON ``bytes`` (store them in the training
+  checkpoint) and ``it.set_state(state)`` resumes on a fresh iterator built
+  with the same arguments (the same ``worker_count`` included).
+
+Bad records (missing keys, wrong shapes or dtypes, non-finite values, an empty
+cloud, an image larger than the canvas, a record that cannot be read or
+decoded) raise ``ValueError`` naming the dataset, the split and the record
+index; no sample is silently replaced.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+from collections.abc import Mapping
+
+import cv2
+import grain.python as grain
+import numpy as np
+from grain import DataLoaderIterator
+
+from lccnet_jax.geometry import CANVAS_HW
+
+PathLike = str | os.PathLike
+
+
+BUILDERS = {
+    "kitti_odometry": ("lccnet_jax.data.tfds_kitti", "KittiOdometryBuilder"),
+    "lccnet_synthetic": ("lccnet_jax.data.tfds_synthetic", "LccnetSyntheticBuilder"),
+}
+
+
+# --------------------------------------------------------------------------
+# Opening a TFDS source.
+
+
+def get_builder(name: str, *, data_dir: PathLike, config=None):
+    """The TFDS builder ``name`` (``kitti_odometry`` / ``lccnet_synthetic``) on ``data_dir``.
+
+    Args:
+      name: builder name.
+      data_dir: TFDS data folder (records go to ``data_dir/name/config/version``).
+      config: a config name, a ``BuilderConfig`` instance, or None (default config).
+
+    Returns:
+      The builder, set to the ``array_record`` file format.
+    """
+    if name not in BUILDERS:
+        raise ValueError(f"unknown dataset {name!r}; known: {', '.join(sorted(BUILDERS))}")
+    module_name, class_name = BUILDERS[name]
+    builder_cls = getattr(importlib.import_module(module_name), class_name)
+    return builder_cls(data_dir=os.fspath(data_dir), config=config, file_format="array_record")
+
+
+def check_built_config(builder) -> None:
+    """Raises when the records on disk were built from other options than ``builder``'s config.
+
+    TFDS identifies a build by config name only; both builders store their
+    config's content in ``info.metadata["config"]`` so that a reused name with
+    other sequences / sizes is caught instead of silently read.
+    """
+    config = builder.builder_config
+    stored = builder.info.metadata.get("config") if builder.info.metadata is not None else None
+    if stored is None or not hasattr(config, "content"):
+        return
+    expected = json.loads(json.dumps(config.content()))
+    if stored != expected:
+        raise ValueError(
+            f"dataset {builder.name} at {builder.data_path} was built with config {config.name!r} = {stored}, "
+            f"but the requested config {config.name!r} is {expected}; use another config name or delete that folder"
+        )
+
+
+def open_source(name: str, *, data_dir: PathLike, config=None, split: str, manual_dir: PathLike | None = None):
+    """Builds the dataset if needed and returns the data source of one split.
+
+    Args:
+      name: ``"kitti_odometry"`` or ``"lccnet_synthetic"``.
+      data_dir: TFDS data folder.
+      config: config name or ``BuilderConfig`` instance (None: the default).
+      split: ``"train"``, ``"validation"`` or ``"test"`` (or a TFDS split
+        expression such as ``"train[:100]"``).
+      manual_dir: for ``kitti_odometry``, the KITTI odometry folder holding
+        ``sequences/``; unused when the dataset is already built.
+
+    Returns:
+      A TFDS ``ArrayRecordDataSource``: ``len(source)`` and ``source[i]`` -> a dict
+      of numpy arrays (see :func:`lccnet_jax.data.tfds_kitti.frame_features`).
+
+    Raises:
+      ValueError: unknown dataset or split.
+      FileNotFoundError: the KITTI manual dir is missing or incomplete, or the
+        built record files are gone.
+    """
+    import tensorflow_datasets as tfds
+
+    builder = get_builder(name, data_dir=data_dir, config=config)
+    download_config = tfds.download.DownloadConfig(manual_dir=os.fspath(manual_dir)) if manual_dir is not None else None
+    builder.download_and_prepare(download_config=download_config)
+    check_built_config(builder)
+    splits = sorted(builder.info.splits.keys())
+    if split.split("[")[0] not in splits:
+        raise ValueError(
+            f"dataset {name} ({builder.builder_config.name}) has no split {split!r}; splits: {', '.join(splits)}"
+        )
+    missing = [
+        f for info in builder.info.splits.values() for f in info.filenames if not (builder.data_path / f).exists()
+    ]
+    if missing:
+        raise FileNotFoundError(
+            f"dataset {name} at {builder.data_path}: record files missing: {', '.join(missing)}; "
+            "delete the folder to rebuild"
+        )
+    return builder.as_data_source(split)
+
+
+# --------------------------------------------------------------------------
+# Per-example host transforms (pure numpy).
+
+
+def jitter_factors(rng: np.random.Generator, *, brightness: float, contrast: float, saturation: float):
+    """Draws ColorJitter parameters: an order of the three ops and their factors.
+
+    Returns:
+      ``order`` a permutation of ``("brightness", "contrast", "saturation")``
+      and ``factors`` ``{name: f}`` with ``f ~ U(max(0, 1 - s), 1 + s)``.
+    """
+    strengths = {"brightness": brightness, "contrast": contrast, "saturation": saturation}
+    factors = {name: float(rng.uniform(max(0.0, 1.0 - s), 1.0 + s)) for name, s in strengths.items()}
+    names = list(strengths)
+    order = tuple(names[i] for i in rng.permutation(3))
+    return order, factors
+
+
+def apply_color_jitter(image: np.ndarray, order, factors: Mapping[str, float]) -> np.ndarray:
+    """Applies brightness / contrast / saturation factors in ``order``.
+
+    Brightness scales the image; contrast blends it with the mean of its grey
+    image; saturation blends each pixel with its grey value (grey =
+    0.299 R + 0.587 G + 0.114 B, as torchvision); each step clips to [0, 255]
+    (torchvision's float semantics). One rounding to nearest at the end.
+
+    Args:
+      image: ``(H, W, 3)`` uint8 RGB.
+      order: names of the ops in application order.
+      factors: ``{name: factor}``; 1 is the identity.
+
+    Returns:
+      ``(H, W, 3)`` uint8.
+    """
+    x = image.astype(np.float32)
+    for name in order:
+        f = np.float32(factors[name])
+        if name == "brightness":
+            x *= f
+        elif name == "contrast":
+            mean = np.float32(cv2.cvtColor(x, cv2.COLOR_RGB2GRAY).mean())
+            x *= f
+            x += (1.0 - f) * mean
+        elif name == "saturation":
+            grey = cv2.cvtColor(x, cv2.COLOR_RGB2GRAY)
+            grey *= 1.0 - f
+            x *= f
+            x += grey[..., None]
+        else:
+            raise ValueError(f"unknown colour jitter op {name!r}")
+        np.clip(x, 0.0, 255.0, out=x)
+    return cv2.convertScaleAbs(x)  # round to nearest (x >= 0 here), uint8
+
+
+def color_jitter(
+    image: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    brightness: float = 0.1,
+    contrast: float = 0.1,
+    saturation: float = 0.1,
+) -> np.ndarray:
+    """torchvision-style ColorJitter of an ``(H, W, 3)`` uint8 image with ``rng``."""
+    order, factors = jitter_factors(rng, brightness=brightness, contrast=contrast, saturation=saturation)
+    return apply_color_jitter(image, order, factors)
+
+
+def fit_points(
+    points: np.ndarray, rng: np.random.Generator | None, *, num_points: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pads or randomly crops a cloud to exactly ``num_points`` rows.
+
+    Args:
+      points: ``(N, 3)`` float32.
+      rng: draws the kept subset when ``N > num_points`` (unused otherwise).
+      num_points: P.
+
+    Returns:
+      ``points`` ``(P, 3)`` float32 and ``valid`` ``(P,)`` bool. ``N <= P``: the
+      N points in order, then zero rows marked invalid. ``N > P``: P distinct
+      points in their original order, all valid.
+    """
+    n = points.shape[0]
+    out = np.zeros((num_points, 3), dtype=np.float32)
+    valid = np.zeros((num_points,), dtype=bool)
+    if n <= num_points:
+        out[:n] = points
+        valid[:n] = True
+    else:
+        keep = np.sort(rng.choice(n, size=num_points, replace=False))
+        out[:] = points[keep]
+        valid[:] = True
+    return out, valid
+
+
+def place_on_canvas(image: np.ndarray, *, canvas_hw: tuple[int, int]) -> np.ndarray:
+    """``(H, W, 3)`` uint8 at the top-left of a zero ``(Hc, Wc, 3)`` canvas."""
+    h, w = image.shape[:2]
+    if h > canvas_hw[0] or w > canvas_hw[1]:
+        raise ValueError(f"image of {h}x{w} does not fit the {canvas_hw[0]}x{canvas_hw[1]} canvas")
+    canvas = np.zeros((canvas_hw[0], canvas_hw[1], 3), dtype=np.uint8)
+    canvas[:h, :w] = image
+    return canvas
+
+
+# --------------------------------------------------------------------------
+# grain pieces.
+
+
+class FrameRecords(grain.RandomAccessDataSource):
+    """A TFDS data source checked record by record, with the record index added.
+
+    ``repr`` names only the dataset, split and length, so that an iterator
+    state saved on one machine restores on another (grain compares reprs).
+    """
+
+    def __init__(self, source, *, name: str):
+        self._source = source
+        self._name = name
+        self._len = len(source)
+
+    def __len__(self) -> int:
+        return self._len
+
+    def __repr__(self) -> str:
+        return f"FrameRecords({self._name}, {self._len} records)"
+
+    def __getitem__(self, index: int) -> dict:
+        index = int(index)
+        where = f"{self._name}: record {index}"
+        if not 0 <= index < self._len:
+            raise IndexError(f"{where} out of range for {self._len} records")
+        try:
+            record = self._source[index]
+        except Exception as err:  # array_record / decoder errors carry no record context
+            raise ValueError(f"{where} cannot be read or decoded ({type(err).__name__}: {err})") from err
+        return check_record(record, where=where, index=index)
+
+
+def check_record(record: Mapping, *, where: str, index: int) -> dict:
+    """Validates one decoded record; returns the fields the pipeline uses plus ``index``."""
+    missing = [k for k in ("image", "points_cam", "K", "T_cam_lidar") if k not in record]
+    if missing:
+        raise ValueError(f"{where}: missing fields {missing} (has {sorted(record)})")
+    image = record["image"]
+    if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3):
+        raise ValueError(f"{where}: image must be (H, W, 3) uint8, got {getattr(image, 'shape', type(image))}")
+    points = np.asarray(record["points_cam"])
+    if points.ndim != 2 or points.shape[1] != 3 or points.dtype != np.float32:
+        raise ValueError(f"{where}: points_cam must be (N, 3) float32, got {points.shape} {points.dtype}")
+    if points.shape[0] == 0:
+        raise ValueError(f"{where}: empty point cloud")
+    if not np.isfinite(points).all():
+        raise ValueError(f"{where}: points_cam has NaN or infinite values")
+    K = np.asarray(record["K"], dtype=np.float64)
+    T = np.asarray(record["T_cam_lidar"], dtype=np.float64)
+    if K.shape != (3, 3) or T.shape != (4, 4) or not (np.isfinite(K).all() and np.isfinite(T).all()):
+        raise ValueError(f"{where}: K must be finite (3, 3) and T_cam_lidar finite (4, 4), got {K.shape}, {T.shape}")
+    return {"image": image, "points_cam": points, "K": K, "T_cam_lidar": T, "index": index}
+
+
+class PrepareExample(grain.RandomMapTransform):
+    """Record -> one example of the batch contract (see the module docstring)."""
+
+    def __init__(
+        self, *, train: bool, num_points: int, canvas_hw: tuple[int, int], seed: int, jitter: float, name: str
+    ):
+        self.train = train
+        self.num_points = num_points
+        self.canvas_hw = tuple(canvas_hw)
+        self.seed = seed
+        self.jitter = jitter
+        self.name = name
+
+    def random_map(self, element: dict, rng: np.random.Generator) -> dict:
+        index = element["index"]
+        if not self.train:
+            rng = np.random.default_rng([self.seed, index])
+        image = element["image"]
+        if self.train and self.jitter > 0:
+            image = color_jitter(image, rng, brightness=self.jitter, contrast=self.jitter, saturation=self.jitter)
+        try:
+            canvas = place_on_canvas(image, canvas_hw=self.canvas_hw)
+        except ValueError as err:
+            raise ValueError(f"{self.name}: record {index}: {err}") from None
+        points, valid = fit_points(element["points_cam"], rng, num_points=self.num_points)
+        return {
+            "image": canvas,
+            "native_hw": np.array(image.shape[:2], dtype=np.int32),
+            "points_cam": points,
+            "valid": valid,
+            "K": element["K"].astype(np.float32),
+            "T_cam_lidar": element["T_cam_lidar"].astype(np.float32),
+            "index": np.int64(index),
+        }
+
+
+def make_dataset(
+    source,
+    *,
+    split: str,
+    batch_size: int,
+    num_points: int,
+    seed: int,
+    train: bool,
+    canvas_hw: tuple[int, int] = CANVAS_HW,
+    worker_count: int = 0,
+    shard_index: int = 0,
+    shard_count: int = 1,
+    num_epochs: int | None = None,
+    jitter: float = 0.1,
+    read_threads: int = 4,
+    read_buffer_size: int = 16,
+    worker_buffer_size: int = 2,
+) -> DataLoaderIterator:
+    """The batch iterator of one split (see the module docstring for the contract).
+
+    Args:
+      source: a data source (``len``, ``source[i]`` -> record dict, e.g. from
+        :func:`open_source`) or a mapping ``{split: source}`` (as
+        ``builder.as_data_source()`` returns).
+      split: the split's name: picks from a mapping and names the source in
+        errors and in the iterator state.
+      batch_size: examples per batch (per shard).
+      num_points: P, points per example after padding / cropping.
+      seed: shuffle and augmentation seed, a non-negative 32-bit int.
+      train: shuffle, colour jitter and drop incomplete batches; False: record
+        order, no jitter, keep the last batch.
+      canvas_hw: the fixed image canvas ``(height, width)``.
+      worker_count: grain worker processes (0: everything in this process).
+      shard_index: this process's shard.
+      shard_count: number of shards (processes).
+      num_epochs: passes over the data; None: forever when training, one pass
+        when evaluating.
+      jitter: brightness / contrast / saturation strength (train only).
+      read_threads: reader threads per process (reading and PNG decoding).
+      read_buffer_size: records read ahead per process.
+      worker_buffer_size: batches buffered per worker process.
+
+    Returns:
+      grain's ``DataLoaderIterator``: ``next`` -> batch dict, ``get_state()`` ->
+      bytes, ``set_state(bytes)``.
+    """
+    if isinstance(source, Mapping):
+        if split not in source:
+            raise ValueError(f"split {split!r} not in the source mapping (has {', '.join(map(str, source))})")
+        source = source[split]
+    name = f"{getattr(getattr(source, 'dataset_info', None), 'name', 'source')}/{split}"
+    for arg, value, low in (
+        ("batch_size", batch_size, 1),
+        ("num_points", num_points, 1),
+        ("shard_count", shard_count, 1),
+    ):
+        if not (isinstance(value, (int, np.integer)) and value >= low):
+            raise ValueError(f"{arg} must be an int >= {low}, got {value!r}")
+    if not 0 <= shard_index < shard_count:
+        raise ValueError(f"shard_index must be in [0, {shard_count}), got {shard_index}")
+    if not (isinstance(seed, (int, np.integer)) and 0 <= seed < 2**32):
+        raise ValueError(f"seed must be a non-negative 32-bit int, got {seed!r}")
+    if len(canvas_hw) != 2 or min(canvas_hw) < 1:
+        raise ValueError(f"canvas_hw must be (height, width), got {canvas_hw!r}")
+    records = FrameRecords(source, name=name)
+    if len(records) == 0:
+        raise ValueError(f"{name}: the split has no record")
+    if num_epochs is None and not train:
+        num_epochs = 1
+    sampler = grain.IndexSampler(
+        num_records=len(records), shuffle=train, seed=int(seed), num_epochs=num_epochs, shard_options=grain.NoSharding()
+    )
+    prepare = PrepareExample(
+        train=train, num_points=int(num_points), canvas_hw=tuple(canvas_hw), seed=int(seed), jitter=jitter, name=name
+    )
+    loader = grain.DataLoader(
+        data_source=records,
+        sampler=sampler,
+        operations=[prepare, grain.Batch(batch_size=int(batch_size), drop_remainder=train)],
+        worker_count=worker_count,
+        worker_buffer_size=worker_buffer_size,
+        shard_options=grain.ShardOptions(
+            shard_index=int(shard_index), shard_count=int(shard_count), drop_remainder=train
+        ),
+        read_options=grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=read_buffer_size),
+    )
+    return iter(loader)
+
+
+def jax_process_shard() -> tuple[int, int]:
+    """``(shard_index, shard_count)`` of this JAX process for multi-host training."""
+    import jax
+
+    return jax.process_index(), jax.process_count()

@@ -1,0 +1,373 @@
+"""TFDS builder ``kitti_odometry`` over a user's KITTI odometry folder, and the
+record features shared with ``lccnet_synthetic``.
+
+KITTI cannot be downloaded automatically: the user points the builder at the
+folder holding ``sequences/XX/{calib.txt, velodyne/, image_2/}`` (the
+``manual_dir``). No TensorFlow is needed: build with
+``file_format="array_record"`` and read with ``builder.as_data_source(split)``
+(``tfds.list_builders()`` would import TensorFlow; use the builder classes)::
+
+    builder = KittiOdometryBuilder(data_dir=..., config="default", file_format="array_record")
+    builder.download_and_prepare(
+        download_config=tfds.download.DownloadConfig(manual_dir="/data/kitti/odometry"))
+    source = builder.as_data_source("test")
+
+Splits of the ``default`` config: train = sequences 01-21 except 06,
+validation = 06, test = 00. The original code validated on its test sequence
+00 (REFERENCE.md "Training"); this project keeps them apart. 06 is a 1101-frame
+residential drive with its own (2011_09_30) calibration, about 3 % of the
+training frames. Other sequence lists: ``KittiOdometryConfig(name=...,
+train_sequences=(...), validation_sequences=(...), test_sequences=(...))``;
+a split with no sequence is not generated.
+
+Each record (one per frame; see :func:`frame_features`):
+
+- ``image``: PNG, RGB uint8 at native size. An 8-bit RGB PNG is stored as its
+  file bytes (no re-encoding); anything else is decoded and re-encoded.
+- ``points_cam``: ``(N, 3)`` float32, the cloud in cam2 after the ego-box filter
+  (exactly :class:`~lccnet_jax.data.kitti.KittiOdometry`'s ``points_cam``).
+- ``reflectance``: ``(N,)`` float32.
+- ``K`` ``(3, 3)`` and ``T_cam_lidar`` ``(4, 4)`` float64 (``T_cam2_velo``).
+- ``sequence``, ``frame_id``: text.
+
+Records keep their generation order (``disable_shuffling``): sequences in the
+order given, frames sorted, so the test split of ``default`` has record index
+== KITTI frame number of sequence 00 (the ``id`` of the evaluation CSV files)
+unless frames were skipped.
+
+Bad input:
+
+- Missing manual dir, sequence folder, ``calib.txt``, ``velodyne/`` or
+  ``image_2/``, an empty folder, or scans and images that do not pair up:
+  ``FileNotFoundError`` / ``ValueError`` naming the path, raised before any
+  record is written.
+- A corrupt scan or image: the reader's error, naming the file; the build
+  stops.
+- A frame with no point left after the ego-box filter: skipped (nothing to
+  calibrate against), logged, and listed with its reason in
+  ``builder.info.metadata["skipped_frames"]`` (``{split: [{"sequence",
+  "frame_id", "reason"}]}``); the number of records is in ``info.splits``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import pathlib
+from collections.abc import Iterator, Sequence
+
+import cv2
+import numpy as np
+import tensorflow_datasets as tfds
+from etils import epath
+
+from lccnet_jax.data import kitti, kitti_calib
+from lccnet_jax.data.record import Frame
+
+PathLike = str | os.PathLike
+
+_log = logging.getLogger(__name__)
+
+DEFAULT_TRAIN_SEQUENCES = tuple(f"{i:02d}" for i in range(1, 22) if i != 6)
+DEFAULT_VALIDATION_SEQUENCES = ("06",)
+DEFAULT_TEST_SEQUENCES = ("00",)
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+# --------------------------------------------------------------------------
+# Record features shared by both builders.
+
+
+def frame_features() -> tfds.features.FeaturesDict:
+    """The features of one frame record (``kitti_odometry`` and ``lccnet_synthetic``).
+
+    Arrays are stored as raw bytes: TFDS's default float list is float32 (it
+    would round ``K`` and ``T_cam_lidar``) and takes tens of milliseconds per
+    100k-point cloud to serialise.
+    """
+    raw = tfds.features.Encoding.BYTES
+    return tfds.features.FeaturesDict(
+        {
+            "image": tfds.features.Image(shape=(None, None, 3), dtype=np.uint8, encoding_format="png"),
+            "points_cam": tfds.features.Tensor(shape=(None, 3), dtype=np.float32, encoding=raw),
+            "reflectance": tfds.features.Tensor(shape=(None,), dtype=np.float32, encoding=raw),
+            "K": tfds.features.Tensor(shape=(3, 3), dtype=np.float64, encoding=raw),
+            "T_cam_lidar": tfds.features.Tensor(shape=(4, 4), dtype=np.float64, encoding=raw),
+            "sequence": tfds.features.Text(),
+            "frame_id": tfds.features.Text(),
+        }
+    )
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    """PNG bytes of an ``(H, W, 3)`` uint8 RGB image (OpenCV, lossless)."""
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError(f"OpenCV could not PNG-encode an image of shape {image.shape}")
+    return buf.tobytes()
+
+
+def is_rgb8_png(data: bytes) -> bool:
+    """True when ``data`` is a PNG that every decoder reads as plain 8-bit RGB.
+
+    That is: IHDR says bit depth 8, colour type 2 (truecolour, no alpha), and no
+    ``tRNS`` chunk (which would add an alpha channel) precedes the image data.
+    """
+    # IHDR is the first chunk: bit depth at byte 24, colour type at byte 25.
+    if not (len(data) > 33 and data[:8] == _PNG_SIGNATURE and data[12:16] == b"IHDR"):
+        return False
+    if data[24] != 8 or data[25] != 2:
+        return False
+    pos = 8
+    while pos + 8 <= len(data):
+        length = int.from_bytes(data[pos : pos + 4], "big")
+        kind = data[pos + 4 : pos + 8]
+        if kind == b"tRNS":
+            return False
+        if kind in (b"IDAT", b"IEND"):
+            return True
+        pos += 12 + length  # length, type, data, CRC
+    return False
+
+
+def frame_to_example(frame: Frame, *, image_png: bytes | None = None) -> dict:
+    """The record of one frame.
+
+    Args:
+      frame: the frame.
+      image_png: PNG bytes that decode to ``frame.image`` (e.g. the source file),
+        stored instead of re-encoding; None encodes ``frame.image``.
+
+    Returns:
+      A dict matching :func:`frame_features`.
+    """
+    if frame.points_cam.shape[0] == 0:
+        raise ValueError(f"frame {frame.sequence}/{frame.frame_id}: empty point cloud; not stored")
+    return {
+        "image": image_png if image_png is not None else encode_png(frame.image),
+        "points_cam": np.ascontiguousarray(frame.points_cam, dtype=np.float32),
+        "reflectance": np.ascontiguousarray(frame.reflectance, dtype=np.float32),
+        "K": np.asarray(frame.K, dtype=np.float64),
+        "T_cam_lidar": np.asarray(frame.T_cam_lidar, dtype=np.float64),
+        "sequence": frame.sequence,
+        "frame_id": frame.frame_id,
+    }
+
+
+def _text(value) -> str:
+    return value.decode("utf-8") if isinstance(value, bytes) else str(value)
+
+
+def example_to_frame(example: dict) -> Frame:
+    """Rebuilds a :class:`Frame` from a decoded record (``source[i]``).
+
+    ``points_lidar`` is not stored: it is recomputed as ``inv(T_cam_lidar) @
+    points_cam`` in float64 (equal to the reader's to float32 rounding, about
+    1e-5 m at 80 m).
+    """
+    T = np.asarray(example["T_cam_lidar"], dtype=np.float64)
+    points_cam = np.asarray(example["points_cam"], dtype=np.float32)
+    R, t = T[:3, :3], T[:3, 3]
+    points_lidar = (points_cam.astype(np.float64) - t) @ R  # R^T (p - t), rows
+    return Frame(
+        image=np.asarray(example["image"]),
+        points_lidar=points_lidar.astype(np.float32),
+        reflectance=np.asarray(example["reflectance"], dtype=np.float32),
+        points_cam=points_cam,
+        K=np.asarray(example["K"], dtype=np.float64),
+        T_cam_lidar=T,
+        sequence=_text(example["sequence"]),
+        frame_id=_text(example["frame_id"]),
+    )
+
+
+# --------------------------------------------------------------------------
+# Checking the manual folder.
+
+
+def _sequence_name(sequence: str | int) -> str:
+    return f"{sequence:02d}" if isinstance(sequence, (int, np.integer)) else str(sequence)
+
+
+def check_odometry_root(root: PathLike, sequences: Sequence[str | int]) -> None:
+    """Checks that every sequence under ``root`` is complete enough to build.
+
+    Each ``root/sequences/XX`` needs ``calib.txt`` (with ``P2`` and ``Tr``), a
+    non-empty ``velodyne/`` of ``*.bin`` and an ``image_2/`` with a ``*.png`` of
+    the same name for every scan (and no image without a scan).
+
+    Raises:
+      FileNotFoundError: ``root``, a sequence folder, its ``calib.txt``, its
+        ``velodyne/`` or ``image_2/`` is missing (the message names the path and
+        what to do).
+      ValueError: a folder is empty, the scans and images do not pair up, or
+        ``calib.txt`` is malformed.
+    """
+    root = pathlib.Path(root)
+    hint = (
+        "point the builder's manual_dir at the KITTI odometry folder holding "
+        "sequences/XX/{calib.txt, velodyne/, image_2/} (see MANUAL_DOWNLOAD_INSTRUCTIONS)"
+    )
+    if not root.is_dir():
+        raise FileNotFoundError(f"KITTI odometry manual dir not found: {root}; {hint}")
+    if not (root / "sequences").is_dir():
+        raise FileNotFoundError(f"KITTI odometry manual dir {root} has no sequences/ folder; {hint}")
+    for sequence in sequences:
+        seq_dir = root / "sequences" / _sequence_name(sequence)
+        if not seq_dir.is_dir():
+            present = sorted(p.name for p in (root / "sequences").iterdir())
+            raise FileNotFoundError(
+                f"KITTI odometry sequence folder not found: {seq_dir} (present: {', '.join(present) or 'none'}); {hint}"
+            )
+        calib = seq_dir / "calib.txt"
+        if not calib.is_file():
+            raise FileNotFoundError(
+                f"KITTI odometry calibration not found: {calib} (from the 'calibration files' "
+                "download of the odometry benchmark)"
+            )
+        kitti_calib.odometry_calibration(calib)  # raises naming the file when malformed
+        velo_dir, image_dir = seq_dir / "velodyne", seq_dir / "image_2"
+        if not velo_dir.is_dir():
+            raise FileNotFoundError(f"KITTI odometry scans not found: {velo_dir} (the 'velodyne laser data' download)")
+        if not image_dir.is_dir():
+            raise FileNotFoundError(f"KITTI odometry images not found: {image_dir} (the 'color' download, image_2)")
+        scans = {p.stem for p in velo_dir.glob("*.bin")}
+        images = {p.stem for p in image_dir.glob("*.png")}
+        if not scans:
+            raise ValueError(f"KITTI odometry sequence {seq_dir}: no *.bin scan in {velo_dir}")
+        if not images:
+            raise ValueError(f"KITTI odometry sequence {seq_dir}: no *.png image in {image_dir}")
+        for missing, have, folder, ext in (
+            (scans - images, "scans", image_dir, "png"),
+            (images - scans, "images", velo_dir, "bin"),
+        ):
+            if missing:
+                names = sorted(missing)
+                shown = ", ".join(f"{n}.{ext}" for n in names[:5]) + (", ..." if len(names) > 5 else "")
+                raise ValueError(
+                    f"KITTI odometry sequence {seq_dir}: {len(names)} {have} without a partner in {folder} "
+                    f"(missing: {shown})"
+                )
+
+
+# --------------------------------------------------------------------------
+# The builder.
+
+
+@dataclasses.dataclass(eq=False)
+class KittiOdometryConfig(tfds.core.BuilderConfig):
+    """Which sequences go into which split.
+
+    Attributes:
+      train_sequences: sequence names (``"01"``) of the train split.
+      validation_sequences: sequence names of the validation split.
+      test_sequences: sequence names of the test split.
+    """
+
+    train_sequences: tuple[str, ...] = DEFAULT_TRAIN_SEQUENCES
+    validation_sequences: tuple[str, ...] = DEFAULT_VALIDATION_SEQUENCES
+    test_sequences: tuple[str, ...] = DEFAULT_TEST_SEQUENCES
+
+    def __post_init__(self):
+        for field in ("train_sequences", "validation_sequences", "test_sequences"):
+            value = getattr(self, field)
+            if isinstance(value, (str, int)):
+                raise TypeError(f"KittiOdometryConfig.{field} must be a sequence of names, got {value!r}")
+            setattr(self, field, tuple(_sequence_name(s) for s in value))
+        if not (self.train_sequences or self.validation_sequences or self.test_sequences):
+            raise ValueError(f"KittiOdometryConfig {self.name!r}: every split is empty")
+
+    @property
+    def splits(self) -> dict[str, tuple[str, ...]]:
+        """``{split: sequences}`` for the non-empty splits."""
+        splits = {"train": self.train_sequences, "validation": self.validation_sequences, "test": self.test_sequences}
+        return {name: seqs for name, seqs in splits.items() if seqs}
+
+    def content(self) -> dict:
+        """The fields that determine the records (stored in the dataset's metadata)."""
+        return {"splits": {name: list(seqs) for name, seqs in self.splits.items()}}
+
+
+class KittiOdometryBuilder(tfds.core.GeneratorBasedBuilder):
+    """KITTI odometry frames (cam2 image, LiDAR cloud in cam2, calibration)."""
+
+    name = "kitti_odometry"
+    VERSION = tfds.core.Version("1.0.0")
+    RELEASE_NOTES = {"1.0.0": "First release: PNG image, points_cam after the ego-box filter, K, T_cam2_velo."}
+    BUILDER_CONFIGS = [
+        KittiOdometryConfig(
+            name="default",
+            description="train 01-21 except 06, validation 06, test 00",
+        ),
+    ]
+    DEFAULT_CONFIG_NAME = "default"
+    MANUAL_DOWNLOAD_INSTRUCTIONS = """\
+    Download the KITTI odometry benchmark (https://www.cvlibs.net/datasets/kitti/eval_odometry.php):
+    'color' (image_2), 'velodyne laser data' and 'calibration files'. Unpack them so that one folder
+    holds sequences/00 .. sequences/21, each with calib.txt, velodyne/NNNNNN.bin and image_2/NNNNNN.png,
+    and pass that folder as manual_dir
+    (tfds.download.DownloadConfig(manual_dir=...), or lccnet_jax.data.pipeline.open_source(..., manual_dir=...)).
+    """
+
+    @tfds.core.utils.classproperty
+    @classmethod
+    def code_path(cls) -> epath.Path:
+        """This file (TFDS's own lookup needs the ``importlib_resources`` backport)."""
+        return epath.Path(__file__)
+
+    def _info(self) -> tfds.core.DatasetInfo:
+        return self.dataset_info_from_configs(
+            description="KITTI odometry frames for LiDAR-camera calibration: cam2 image, cloud in cam2, K, T_cam2_velo",
+            features=frame_features(),
+            homepage="https://www.cvlibs.net/datasets/kitti/eval_odometry.php",
+            citation=(
+                "@inproceedings{Geiger2012CVPR, author={Andreas Geiger and Philip Lenz and Raquel Urtasun}, "
+                "title={Are we ready for Autonomous Driving? The KITTI Vision Benchmark Suite}, "
+                "booktitle={CVPR}, year={2012}}"
+            ),
+            disable_shuffling=True,
+            metadata=tfds.core.MetadataDict(),
+        )
+
+    def _split_generators(self, dl_manager: tfds.download.DownloadManager):
+        try:
+            root = pathlib.Path(os.fspath(dl_manager.manual_dir))
+        except AssertionError as err:  # tfds raises AssertionError when the folder is absent
+            raise FileNotFoundError(f"kitti_odometry: {err}") from None
+        config: KittiOdometryConfig = self.builder_config
+        all_sequences = [s for seqs in config.splits.values() for s in seqs]
+        check_odometry_root(root, all_sequences)
+        self.info.metadata["config"] = config.content()
+        self.info.metadata["skipped_frames"] = {split: [] for split in config.splits}
+        return {split: self._generate_examples(root, seqs, split) for split, seqs in config.splits.items()}
+
+    def _generate_examples(
+        self, root: pathlib.Path, sequences: Sequence[str], split: str
+    ) -> Iterator[tuple[str, dict]]:
+        skipped = self.info.metadata["skipped_frames"][split]
+        for sequence in sequences:
+            reader = kitti.KittiOdometry(root, sequence)
+            for frame_id in reader.frame_ids:
+                K, T_cam_lidar = reader.calibration(frame_id)
+                scan_path, image_path = reader.scan_path(frame_id), reader.image_path(frame_id)
+                scan = kitti.read_velodyne_bin(scan_path)
+                if not kitti.outside_ego_box(scan).any():
+                    reason = f"no point outside the ego box ({scan.shape[0]} points in {scan_path})"
+                    _log.warning("kitti_odometry %s: skipping frame %s/%s: %s", split, sequence, frame_id, reason)
+                    skipped.append({"sequence": sequence, "frame_id": frame_id, "reason": reason})
+                    continue
+                image = kitti.read_image_rgb(image_path)  # decodes: a corrupt image fails here, named
+                frame = kitti.make_frame(
+                    image, scan, K, T_cam_lidar, sequence=sequence, frame_id=frame_id, source=scan_path
+                )
+                png = image_path.read_bytes()
+                yield f"{sequence}_{frame_id}", frame_to_example(frame, image_png=png if is_rgb8_png(png) else None)
+        if skipped:
+            _log.warning(
+                "kitti_odometry %s: skipped %d frames (see info.metadata['skipped_frames'])", split, len(skipped)
+            )

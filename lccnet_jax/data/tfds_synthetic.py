@@ -1,0 +1,166 @@
+"""TFDS builder ``lccnet_synthetic``: the procedural street scenes as records.
+
+Each record is the :class:`~lccnet_jax.data.record.Frame` of
+:func:`lccnet_jax.data.synthetic.synthetic_frame` for one seed, stored with the
+features of ``kitti_odometry`` (:func:`lccnet_jax.data.tfds_kitti.frame_features`),
+so the pipeline reads both the same way. ``sequence`` is ``"synthetic"`` and
+``frame_id`` the seed. No TensorFlow needed (``file_format="array_record"``,
+``builder.as_data_source(split)``); nothing is downloaded.
+
+Seeds are fixed per split and the ranges are disjoint: record ``i`` of a split
+is scene ``SPLIT_SEED_OFFSETS[split] + i`` (train from 0, validation from
+1,000,000, test from 2,000,000; at most 1,000,000 scenes per split). Records
+keep seed order (``disable_shuffling``).
+
+Configs (:class:`SyntheticBuilderConfig`):
+
+- ``default``: KITTI size 1242x375, full 64-beam LiDAR, 2000 / 200 / 200 scenes.
+- ``cpu``: the same sensors, 400 / 50 / 50 scenes (a CPU-sized run).
+- ``tiny``: 64x208 image, 16 beams at 0.64 deg, 8 / 4 / 4 scenes (tests).
+
+A scene whose cloud is empty after the ego-box filter is skipped, logged and
+listed in ``builder.info.metadata["skipped_frames"]``; the number of records
+per split is in ``info.splits``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Iterator
+
+import tensorflow_datasets as tfds
+from etils import epath
+
+from lccnet_jax.data.synthetic import KITTI_IMAGE_HW, SyntheticConfig, synthetic_frame
+from lccnet_jax.data.tfds_kitti import frame_features, frame_to_example
+
+_log = logging.getLogger(__name__)
+
+SPLIT_SEED_OFFSETS = {"train": 0, "validation": 1_000_000, "test": 2_000_000}
+MAX_SCENES_PER_SPLIT = 1_000_000
+
+
+@dataclasses.dataclass(eq=False)
+class SyntheticBuilderConfig(tfds.core.BuilderConfig):
+    """Sensor options and scene counts of one ``lccnet_synthetic`` config.
+
+    Attributes:
+      image_hw: image ``(height, width)`` in pixels.
+      num_beams: LiDAR beams.
+      azimuth_step_deg: LiDAR horizontal step, degrees.
+      num_train: scenes in the train split.
+      num_validation: scenes in the validation split.
+      num_test: scenes in the test split.
+    """
+
+    image_hw: tuple[int, int] = KITTI_IMAGE_HW
+    num_beams: int = 64
+    azimuth_step_deg: float = 0.16
+    num_train: int = 2000
+    num_validation: int = 200
+    num_test: int = 200
+
+    def __post_init__(self):
+        self.image_hw = tuple(int(v) for v in self.image_hw)
+        for field in ("num_train", "num_validation", "num_test"):
+            n = getattr(self, field)
+            if not (isinstance(n, int) and 0 <= n <= MAX_SCENES_PER_SPLIT):
+                raise ValueError(
+                    f"SyntheticBuilderConfig.{field} must be an int in [0, {MAX_SCENES_PER_SPLIT}], got {n!r}"
+                )
+        if not self.splits:
+            raise ValueError(f"SyntheticBuilderConfig {self.name!r}: every split is empty")
+        self.synthetic_config()  # validates the sensor options
+
+    def synthetic_config(self) -> SyntheticConfig:
+        """The generator options of this config."""
+        return SyntheticConfig(image_hw=self.image_hw, num_beams=self.num_beams, azimuth_step_deg=self.azimuth_step_deg)
+
+    @property
+    def splits(self) -> dict[str, int]:
+        """``{split: number of scenes}`` for the non-empty splits."""
+        counts = {"train": self.num_train, "validation": self.num_validation, "test": self.num_test}
+        return {split: n for split, n in counts.items() if n}
+
+    def content(self) -> dict:
+        """The fields that determine the records (stored in the dataset's metadata)."""
+        return {
+            "image_hw": list(self.image_hw),
+            "num_beams": self.num_beams,
+            "azimuth_step_deg": self.azimuth_step_deg,
+            "splits": self.splits,
+            "seed_offsets": {split: SPLIT_SEED_OFFSETS[split] for split in self.splits},
+        }
+
+
+def split_seeds(split: str, n: int) -> range:
+    """The scene seeds of the first ``n`` records of ``split``."""
+    if split not in SPLIT_SEED_OFFSETS:
+        raise ValueError(f"unknown split {split!r}; splits: {', '.join(SPLIT_SEED_OFFSETS)}")
+    offset = SPLIT_SEED_OFFSETS[split]
+    return range(offset, offset + n)
+
+
+class LccnetSyntheticBuilder(tfds.core.GeneratorBasedBuilder):
+    """Procedural street scenes seen by a KITTI-like camera and LiDAR."""
+
+    name = "lccnet_synthetic"
+    VERSION = tfds.core.Version("1.0.0")
+    RELEASE_NOTES = {"1.0.0": "First release."}
+    BUILDER_CONFIGS = [
+        SyntheticBuilderConfig(name="default", description="KITTI-size scenes, 2000 / 200 / 200"),
+        SyntheticBuilderConfig(
+            name="cpu", description="KITTI-size scenes, 400 / 50 / 50", num_train=400, num_validation=50, num_test=50
+        ),
+        SyntheticBuilderConfig(
+            name="tiny",
+            description="64x208 image, 16-beam LiDAR, 8 / 4 / 4 scenes (tests)",
+            image_hw=(64, 208),
+            num_beams=16,
+            azimuth_step_deg=0.64,
+            num_train=8,
+            num_validation=4,
+            num_test=4,
+        ),
+    ]
+    DEFAULT_CONFIG_NAME = "default"
+
+    @tfds.core.utils.classproperty
+    @classmethod
+    def code_path(cls) -> epath.Path:
+        """This file (TFDS's own lookup needs the ``importlib_resources`` backport)."""
+        return epath.Path(__file__)
+
+    def _info(self) -> tfds.core.DatasetInfo:
+        return self.dataset_info_from_configs(
+            description="Procedural street scenes (camera image, LiDAR cloud in the camera frame, K, T_cam_lidar).",
+            features=frame_features(),
+            disable_shuffling=True,
+            metadata=tfds.core.MetadataDict(),
+        )
+
+    def _split_generators(self, dl_manager: tfds.download.DownloadManager):
+        del dl_manager  # nothing to download
+        config: SyntheticBuilderConfig = self.builder_config
+        self.info.metadata["config"] = config.content()
+        self.info.metadata["skipped_frames"] = {split: [] for split in config.splits}
+        return {split: self._generate_examples(split, n) for split, n in config.splits.items()}
+
+    def _generate_examples(self, split: str, n: int) -> Iterator[tuple[str, dict]]:
+        generator_config = self.builder_config.synthetic_config()
+        skipped = self.info.metadata["skipped_frames"][split]
+        for seed in split_seeds(split, n):
+            try:
+                frame = synthetic_frame(seed, config=generator_config)
+            except ValueError as err:
+                if "ego box" not in str(err):
+                    raise
+                _log.warning("lccnet_synthetic %s: skipping scene %d: %s", split, seed, err)
+                skipped.append({"sequence": "synthetic", "frame_id": str(seed), "reason": str(err)})
+                continue
+            yield f"{seed:010d}", frame_to_example(frame)
+        if skipped:
+            _log.warning(
+                "lccnet_synthetic %s: skipped %d scenes (see info.metadata['skipped_frames'])", split, len(skipped)
+            )

@@ -1,0 +1,262 @@
+"""TFDS builders: what is read back equals the direct readers' frames.
+
+References: :class:`lccnet_jax.data.kitti.KittiOdometry` on the KITTI sample
+(sequence 90) and :func:`lccnet_jax.data.synthetic.synthetic_frame`, compared
+exactly (images, clouds, calibration, ids); ``points_lidar`` is recomputed
+from ``points_cam`` and compared to 1e-4 m. Bad manual folders must fail with
+the offending path in the message.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+import sys
+
+import numpy as np
+import pytest
+import tensorflow_datasets as tfds
+
+from lccnet_jax.data import pipeline, tfds_kitti
+from lccnet_jax.data.kitti import KittiOdometry
+from lccnet_jax.data.tfds_kitti import KittiOdometryBuilder, KittiOdometryConfig, check_odometry_root, example_to_frame
+
+SAMPLE_CONFIG = KittiOdometryConfig(
+    name="test_seq90", train_sequences=(), validation_sequences=(), test_sequences=("90",)
+)
+
+
+def _build(data_dir, config, manual_dir):
+    builder = KittiOdometryBuilder(data_dir=str(data_dir), config=config, file_format="array_record")
+    builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=str(manual_dir)))
+    return builder
+
+
+@pytest.fixture(scope="module")
+def odometry_root(kitti_dir):
+    return kitti_dir / "odometry"
+
+
+@pytest.fixture(scope="module")
+def kitti_builder(odometry_root, tmp_path_factory):
+    return _build(tmp_path_factory.mktemp("tfds_kitti"), SAMPLE_CONFIG, odometry_root)
+
+
+def _assert_frames_equal(got, want):
+    np.testing.assert_array_equal(got.image, want.image)
+    assert got.image.dtype == np.uint8
+    np.testing.assert_array_equal(got.points_cam, want.points_cam)
+    np.testing.assert_array_equal(got.reflectance, want.reflectance)
+    np.testing.assert_array_equal(got.K, want.K)
+    np.testing.assert_array_equal(got.T_cam_lidar, want.T_cam_lidar)
+    np.testing.assert_allclose(got.points_lidar, want.points_lidar, rtol=0, atol=1e-4)
+    assert (got.sequence, got.frame_id) == (want.sequence, want.frame_id)
+
+
+def test_tensorflow_is_not_installed():
+    assert importlib.util.find_spec("tensorflow") is None
+
+
+def test_kitti_records_equal_the_reader(kitti_builder, odometry_root):
+    source = kitti_builder.as_data_source("test")
+    reader = KittiOdometry(odometry_root, "90")
+    assert len(source) == len(reader) == 11
+    assert list(kitti_builder.info.splits.keys()) == ["test"]
+    for i in range(len(source)):  # record order == frame order
+        _assert_frames_equal(example_to_frame(source[i]), reader[i])
+    assert kitti_builder.info.metadata["skipped_frames"] == {"test": []}
+    assert "tensorflow" not in sys.modules
+
+
+def test_default_config_keeps_validation_apart_from_test():
+    default = KittiOdometryBuilder.builder_configs["default"]
+    assert default.test_sequences == ("00",)
+    assert default.validation_sequences == ("06",)
+    assert default.train_sequences == tuple(f"{i:02d}" for i in range(1, 22) if i != 6)
+    assert not set(default.train_sequences) & (set(default.validation_sequences) | set(default.test_sequences))
+
+
+def test_config_rejects_a_bare_string():
+    with pytest.raises(TypeError, match="sequence of names"):
+        KittiOdometryConfig(name="x", test_sequences="90")
+
+
+def test_open_source_reuses_and_detects_a_changed_config(kitti_builder, odometry_root):
+    data_dir = kitti_builder.data_dir.split("/kitti_odometry/")[0]
+    source = pipeline.open_source("kitti_odometry", data_dir=data_dir, config=SAMPLE_CONFIG, split="test")
+    assert len(source) == 11
+    with pytest.raises(ValueError, match="has no split 'train'"):
+        pipeline.open_source("kitti_odometry", data_dir=data_dir, config=SAMPLE_CONFIG, split="train")
+    changed = KittiOdometryConfig(
+        name="test_seq90", train_sequences=(), validation_sequences=(), test_sequences=("91",)
+    )
+    with pytest.raises(ValueError, match="was built with config"):
+        pipeline.open_source("kitti_odometry", data_dir=data_dir, config=changed, split="test")
+
+
+def _fake_sequence(root, sample_seq, *, calib=True, velodyne=True, images=True, frames=("000000", "000001")):
+    seq = root / "sequences" / "90"
+    seq.mkdir(parents=True)
+    if calib:
+        shutil.copy(sample_seq / "calib.txt", seq / "calib.txt")
+    if velodyne:
+        (seq / "velodyne").mkdir()
+        for f in frames:
+            (seq / "velodyne" / f"{f}.bin").symlink_to(sample_seq / "velodyne" / f"{f}.bin")
+    if images:
+        (seq / "image_2").mkdir()
+        for f in frames:
+            (seq / "image_2" / f"{f}.png").symlink_to(sample_seq / "image_2" / f"{f}.png")
+    return seq
+
+
+def test_missing_manual_dir_is_reported(tmp_path):
+    config = KittiOdometryConfig(name="m", train_sequences=(), validation_sequences=(), test_sequences=("90",))
+    with pytest.raises(FileNotFoundError, match="manual"):
+        _build(tmp_path / "data", config, tmp_path / "no_such_dir")
+    with pytest.raises(FileNotFoundError, match=str(tmp_path / "empty")):
+        (tmp_path / "empty").mkdir()
+        check_odometry_root(tmp_path / "empty", ["90"])
+
+
+@pytest.mark.parametrize(
+    "missing, error, path_part",
+    [
+        ("calib", FileNotFoundError, "sequences/90/calib.txt"),
+        ("images", FileNotFoundError, "sequences/90/image_2"),
+        ("velodyne", FileNotFoundError, "sequences/90/velodyne"),
+    ],
+)
+def test_incomplete_sequence_names_the_path(tmp_path, odometry_root, missing, error, path_part):
+    _fake_sequence(tmp_path, odometry_root / "sequences" / "90", **{missing: False})
+    with pytest.raises(error, match=path_part):
+        check_odometry_root(tmp_path, ["90"])
+
+
+def test_unknown_sequence_and_empty_or_unpaired_folders(tmp_path, odometry_root):
+    seq = _fake_sequence(tmp_path, odometry_root / "sequences" / "90")
+    with pytest.raises(FileNotFoundError, match="sequences/07.*present: 90"):
+        check_odometry_root(tmp_path, ["07"])
+    (seq / "image_2" / "000001.png").unlink()
+    with pytest.raises(ValueError, match=r"1 scans without a partner .*missing: 000001\.png"):
+        check_odometry_root(tmp_path, ["90"])
+    (seq / "image_2" / "000000.png").unlink()
+    with pytest.raises(ValueError, match="no \\*.png image in .*image_2"):
+        check_odometry_root(tmp_path, ["90"])
+
+
+def test_builder_fails_before_writing_on_a_sequence_without_images(tmp_path, odometry_root):
+    _fake_sequence(tmp_path / "kitti", odometry_root / "sequences" / "90", images=False)
+    config = KittiOdometryConfig(name="noimg", train_sequences=(), validation_sequences=(), test_sequences=("90",))
+    with pytest.raises(FileNotFoundError, match="sequences/90/image_2"):
+        _build(tmp_path / "data", config, tmp_path / "kitti")
+    assert not list((tmp_path / "data").rglob("*.array_record*"))
+
+
+def test_empty_cloud_is_skipped_and_reported_corrupt_image_fails(tmp_path, odometry_root):
+    sample = odometry_root / "sequences" / "90"
+    seq = _fake_sequence(tmp_path / "kitti", sample, frames=("000000",))
+    # Frame 000001: every point inside the ego box.
+    np.array([[1.0, -2.0, 0.5, 0.3]] * 20, dtype="<f4").tofile(seq / "velodyne" / "000001.bin")
+    shutil.copy(sample / "image_2" / "000001.png", seq / "image_2" / "000001.png")
+    config = KittiOdometryConfig(name="skip", train_sequences=(), validation_sequences=(), test_sequences=("90",))
+    builder = _build(tmp_path / "data", config, tmp_path / "kitti")
+    source = builder.as_data_source("test")
+    assert len(source) == 1 and source[0]["frame_id"] == b"000000"
+    skipped = builder.info.metadata["skipped_frames"]["test"]
+    assert [(s["sequence"], s["frame_id"]) for s in skipped] == [("90", "000001")]
+    assert "ego box" in skipped[0]["reason"]
+    # reopened from disk, the report is still there
+    reopened = KittiOdometryBuilder(data_dir=str(tmp_path / "data"), config=config, file_format="array_record")
+    assert reopened.info.metadata["skipped_frames"]["test"] == skipped
+
+    (seq / "image_2" / "000001.png").write_bytes(b"\x89PNG\r\n\x1a\n not really a png")
+    np.fromfile(sample / "velodyne" / "000001.bin", dtype="<f4").tofile(seq / "velodyne" / "000001.bin")
+    config = KittiOdometryConfig(name="corrupt", train_sequences=(), validation_sequences=(), test_sequences=("90",))
+    with pytest.raises(ValueError, match="image_2/000001.png.*cannot be decoded"):
+        _build(tmp_path / "data", config, tmp_path / "kitti")
+
+
+def test_non_rgb_png_is_re_encoded_as_the_reader_sees_it(tmp_path, odometry_root):
+    import cv2
+
+    seq = _fake_sequence(tmp_path / "kitti", odometry_root / "sequences" / "90", frames=("000000",))
+    grey = cv2.imread(str(seq / "image_2" / "000000.png"), cv2.IMREAD_GRAYSCALE)
+    (seq / "image_2" / "000000.png").unlink()
+    cv2.imwrite(str(seq / "image_2" / "000000.png"), grey)
+    config = KittiOdometryConfig(name="grey", train_sequences=(), validation_sequences=(), test_sequences=("90",))
+    source = _build(tmp_path / "data", config, tmp_path / "kitti").as_data_source("test")
+    want = KittiOdometry(tmp_path / "kitti", "90")[0]
+    assert want.image.shape == (375, 1242, 3)
+    _assert_frames_equal(example_to_frame(source[0]), want)
+
+
+def test_png_header_check(odometry_root):
+    import cv2
+
+    image = np.zeros((4, 5, 3), np.uint8)
+    assert tfds_kitti.is_rgb8_png(tfds_kitti.encode_png(image))
+    assert tfds_kitti.is_rgb8_png((odometry_root / "sequences/90/image_2/000000.png").read_bytes())
+    assert not tfds_kitti.is_rgb8_png(b"GIF89a" + tfds_kitti.encode_png(image)[6:])
+    assert not tfds_kitti.is_rgb8_png(cv2.imencode(".png", np.zeros((4, 5, 4), np.uint8))[1].tobytes())  # RGBA
+    assert not tfds_kitti.is_rgb8_png(cv2.imencode(".png", np.zeros((4, 5), np.uint8))[1].tobytes())  # grey
+    assert not tfds_kitti.is_rgb8_png(cv2.imencode(".png", np.zeros((4, 5, 3), np.uint16))[1].tobytes())  # 16 bit
+
+
+# --------------------------------------------------------------------------
+# lccnet_synthetic (tiny config).
+
+
+@pytest.fixture(scope="module")
+def synthetic_builder(tmp_path_factory):
+    from lccnet_jax.data.tfds_synthetic import LccnetSyntheticBuilder
+
+    builder = LccnetSyntheticBuilder(
+        data_dir=str(tmp_path_factory.mktemp("tfds_synth")), config="tiny", file_format="array_record"
+    )
+    builder.download_and_prepare()
+    return builder
+
+
+def test_synthetic_records_equal_the_generator(synthetic_builder):
+    from lccnet_jax.data.synthetic import synthetic_frame
+    from lccnet_jax.data.tfds_synthetic import SPLIT_SEED_OFFSETS
+
+    config = synthetic_builder.builder_config
+    generator_config = config.synthetic_config()
+    assert generator_config.image_hw == (64, 208)
+    seeds_by_split = {}
+    for split, n in {"train": 8, "validation": 4, "test": 4}.items():
+        source = synthetic_builder.as_data_source(split)
+        assert len(source) == n
+        seeds_by_split[split] = [int(source[i]["frame_id"]) for i in range(n)]
+        assert seeds_by_split[split] == list(range(SPLIT_SEED_OFFSETS[split], SPLIT_SEED_OFFSETS[split] + n))
+        for i in (0, n - 1):
+            got = example_to_frame(source[i])
+            _assert_frames_equal(got, synthetic_frame(seeds_by_split[split][i], config=generator_config))
+    all_seeds = [s for seeds in seeds_by_split.values() for s in seeds]
+    assert len(set(all_seeds)) == len(all_seeds)  # disjoint splits
+
+
+def test_synthetic_configs():
+    from lccnet_jax.data.tfds_synthetic import LccnetSyntheticBuilder, SyntheticBuilderConfig
+
+    configs = LccnetSyntheticBuilder.builder_configs
+    assert configs["default"].image_hw == (375, 1242)
+    assert configs["default"].splits == {"train": 2000, "validation": 200, "test": 200}
+    assert sum(configs["cpu"].splits.values()) < sum(configs["default"].splits.values())
+    with pytest.raises(ValueError, match="num_train"):
+        SyntheticBuilderConfig(name="bad", num_train=2_000_000)
+
+
+def test_synthetic_source_feeds_the_pipeline(synthetic_builder):
+    source = synthetic_builder.as_data_source()  # {split: source}
+    batch = next(pipeline.make_dataset(source, split="test", batch_size=4, num_points=8192, seed=0, train=False))
+    assert batch["image"].shape == (4, 384, 1280, 3)
+    np.testing.assert_array_equal(batch["native_hw"], [[64, 208]] * 4)
+    np.testing.assert_array_equal(batch["index"], np.arange(4))
+    for b in range(4):
+        record = source["test"][b]
+        np.testing.assert_array_equal(batch["image"][b, :64, :208], record["image"])
+        n = min(record["points_cam"].shape[0], 8192)
+        assert batch["valid"][b].sum() == n
