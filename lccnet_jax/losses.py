@@ -1,0 +1,142 @@
+"""LCCNet's training loss: translation, rotation and point-cloud terms.
+
+Contract: the network predicts the decalibration ``G`` that was applied to the
+calibrated camera-frame cloud (``points_seen = G @ points_cam``) as a
+translation ``t_pred (B, 3)`` in metres and a unit quaternion
+``q_pred (B, 4)`` (w, x, y, z). The ground truth is ``G_gt (B, 4, 4)``. Clouds
+are padded to a fixed size ``P``; ``valid (B, P)`` marks the real points. All
+functions are pure ``jnp``, jit-safe and differentiable with finite gradients
+at zero error.
+
+Terms (REFERENCE.md, "Loss"):
+
+- ``L_t = mean_b sum_xyz SmoothL1(t_pred - t_gt)`` with beta 1 (metres),
+- ``L_R = mean_b angle(q_pred, q_gt)`` (radians, sign-invariant),
+- ``L_P = mean_b mean_{i valid} || inv(G_pred) @ G_gt @ P_i - P_i ||`` (metres),
+- ``L = (1 - w_P) * (s_t * L_t + s_R * L_R) + w_P * L_P`` with
+  ``s_t = 2``, ``s_R = 1``, ``w_P = 0.5``.
+
+References:
+  X. Lv, B. Wang, Z. Dou, D. Ye, S. Wang, "LCCNet: LiDAR and Camera
+  Self-Calibration using Cost Volume Network", CVPR Workshops 2021, Eqs. 5-8.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from lccnet_jax.geometry import quat_angle, se3_from_tq, se3_inverse, se3_to_tq, transform_points
+
+Array = jnp.ndarray
+
+TRANSLATION_SCALE = 2.0
+ROTATION_SCALE = 1.0
+POINT_CLOUD_WEIGHT = 0.5
+
+
+def _safe_norm(x: Array, axis: int = -1) -> Array:
+    """Euclidean norm with a zero (not NaN) gradient at the zero vector."""
+    sq = jnp.sum(x * x, axis=axis)
+    nonzero = sq > 0.0
+    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
+
+
+def smooth_l1(x: Array, *, beta: float = 1.0) -> Array:
+    """Elementwise Huber-like SmoothL1 (``torch.nn.SmoothL1Loss`` without reduction).
+
+    ``0.5 * x**2 / beta`` where ``|x| < beta``, else ``|x| - 0.5 * beta``.
+    """
+    ax = jnp.abs(x)
+    return jnp.where(ax < beta, 0.5 * x * x / beta, ax - 0.5 * beta)
+
+
+def translation_loss(t_pred: Array, t_gt: Array, *, beta: float = 1.0) -> Array:
+    """``mean_b sum_xyz SmoothL1(t_pred - t_gt)``.
+
+    Args:
+      t_pred: ``(B, 3)`` predicted translation, metres.
+      t_gt: ``(B, 3)`` true translation, metres.
+      beta: SmoothL1 transition point, metres.
+
+    Returns:
+      Scalar, metres.
+    """
+    return jnp.mean(jnp.sum(smooth_l1(t_pred - t_gt, beta=beta), axis=-1))
+
+
+def rotation_loss(q_pred: Array, q_gt: Array) -> Array:
+    """Mean quaternion angular distance ``2 atan2(|vec(q_p q_g*)|, |w(q_p q_g*)|)``.
+
+    Args:
+      q_pred: ``(B, 4)`` unit quaternions (w, x, y, z).
+      q_gt: ``(B, 4)`` unit quaternions.
+
+    Returns:
+      Scalar, radians.
+    """
+    return jnp.mean(quat_angle(q_pred, q_gt))
+
+
+def point_cloud_loss(t_pred: Array, q_pred: Array, G_gt: Array, points_cam: Array, valid: Array | None = None) -> Array:
+    """Mean distance a point moves under the residual ``inv(G_pred) @ G_gt``.
+
+    Args:
+      t_pred: ``(B, 3)`` predicted translation of ``G``, metres.
+      q_pred: ``(B, 4)`` predicted rotation of ``G``, unit quaternion.
+      G_gt: ``(B, 4, 4)`` true decalibration.
+      points_cam: ``(B, P, 3)`` calibrated camera-frame cloud, metres.
+      valid: ``(B, P)`` bool, False on padding rows (None: all valid). Every
+        cloud needs at least one valid point.
+
+    Returns:
+      Scalar ``mean_b mean_{i valid} ||inv(G_pred) G_gt P_i - P_i||``, metres.
+    """
+    if valid is None:
+        valid = jnp.ones(points_cam.shape[:-1], dtype=bool)
+    valid = jnp.asarray(valid, dtype=bool)
+    G_pred = se3_from_tq(t_pred, q_pred)
+    residual = jnp.matmul(se3_inverse(G_pred), G_gt.astype(G_pred.dtype))
+    # Padding rows may hold anything; zero them so that they cannot poison gradients.
+    points = jnp.where(valid[..., None], points_cam, 0.0).astype(G_pred.dtype)
+    dist = _safe_norm(transform_points(residual, points) - points)
+    count = jnp.sum(valid, axis=-1)
+    per_cloud = jnp.sum(jnp.where(valid, dist, 0.0), axis=-1) / jnp.maximum(count, 1)
+    return jnp.mean(per_cloud)
+
+
+def lccnet_loss(
+    t_pred: Array,
+    q_pred: Array,
+    G_gt: Array,
+    points_cam: Array,
+    valid: Array | None = None,
+    *,
+    translation_scale: float = TRANSLATION_SCALE,
+    rotation_scale: float = ROTATION_SCALE,
+    point_cloud_weight: float = POINT_CLOUD_WEIGHT,
+) -> tuple[Array, dict[str, Array]]:
+    """LCCNet's total loss and its terms.
+
+    ``L = (1 - point_cloud_weight) * (translation_scale * L_t + rotation_scale * L_R)
+    + point_cloud_weight * L_P``; the defaults give ``0.5 * (2 L_t + L_R) + 0.5 L_P``.
+
+    Args:
+      t_pred: ``(B, 3)`` predicted translation of ``G``, metres.
+      q_pred: ``(B, 4)`` predicted unit quaternion of ``G``.
+      G_gt: ``(B, 4, 4)`` true decalibration applied to the cloud.
+      points_cam: ``(B, P, 3)`` calibrated camera-frame cloud, metres.
+      valid: ``(B, P)`` bool mask of real points (None: all).
+      translation_scale: weight of ``L_t`` inside the pose term.
+      rotation_scale: weight of ``L_R`` inside the pose term.
+      point_cloud_weight: share of ``L_P``; the pose term gets the rest.
+
+    Returns:
+      ``(total, {"loss", "loss_translation", "loss_rotation", "loss_point_cloud"})``,
+      scalars.
+    """
+    t_gt, q_gt = se3_to_tq(G_gt)
+    l_t = translation_loss(t_pred, t_gt.astype(t_pred.dtype))
+    l_r = rotation_loss(q_pred, q_gt.astype(q_pred.dtype))
+    l_p = point_cloud_loss(t_pred, q_pred, G_gt, points_cam, valid)
+    total = (1.0 - point_cloud_weight) * (translation_scale * l_t + rotation_scale * l_r) + point_cloud_weight * l_p
+    return total, {"loss": total, "loss_translation": l_t, "loss_rotation": l_r, "loss_point_cloud": l_p}

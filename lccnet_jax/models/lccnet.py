@@ -1,0 +1,193 @@
+"""LCCNet: two ResNet-18 towers, a correlation cost volume and a regression head.
+
+Data flow (NHWC, shapes for the default 256x512 input)::
+
+    rgb   (B,256,512,3) -> RGB tower   -> (B,8,16,512) --+
+                                                        +-> correlation (d=4) -> LeakyReLU
+    depth (B,256,512,1) -> depth tower -> (B,8,16,512) --+      (B,8,16,81)
+    dense block: 5 x [x = concat(LeakyReLU(conv3x3(x)), x)]      (B,8,16,529)
+    flatten (NHWC order) -> fc1 512 -> LeakyReLU
+        -> fc1_trasl 256 -> LeakyReLU -> fc2_trasl 3   translation (metres)
+        -> fc1_rot   256 -> LeakyReLU -> fc2_rot   4   quaternion (w,x,y,z), L2-normalised
+
+The prediction is the decalibration ``G`` applied to the calibrated cloud (see
+REFERENCE.md). The flatten is NHWC, so fc1's kernel rows are in (H, W, C)
+order; the checkpoint converter permutes the original's (C, H, W) rows.
+
+Init as the original: every conv Kaiming-normal (fan-in, gain sqrt 2) with zero
+bias, every Dense PyTorch's default ``U(-1/sqrt(fan_in), 1/sqrt(fan_in))`` for
+kernel and bias. ``init_lccnet`` optionally loads an ImageNet ResNet-18 for the
+RGB tower.
+
+References:
+    X. Lv, B. Wang, Z. Dou, D. Ye, S. Wang, "LCCNet: LiDAR and Camera
+    Self-Calibration using Cost Volume Network", CVPR Workshops 2021.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+from lccnet_jax.models.resnet import ResNet18, conv_kernel_init, leaky_relu
+from lccnet_jax.ops import correlation
+
+DEFAULT_INPUT_HW = (256, 512)
+DENSE_FEATURES = (128, 128, 96, 64, 32)
+
+
+def _torch_default_uniform(fan_in: int):
+    """PyTorch's default Linear init, U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
+    bound = 1.0 / math.sqrt(fan_in)
+
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
+
+
+def _dense(features: int, fan_in: int, name: str, dtype: Any) -> nn.Dense:
+    init = _torch_default_uniform(fan_in)
+    return nn.Dense(features, kernel_init=init, bias_init=init, dtype=dtype, name=name)
+
+
+def _stride32(n: int) -> int:
+    for _ in range(5):  # 7x7/2 pad 3, max-pool 3/2 pad 1, three 3x3/2 pad 1: each ceil(n / 2)
+        n = -(-n // 2)
+    return n
+
+
+class LCCNet(nn.Module):
+    """The LCCNet regression network.
+
+    Attributes:
+        input_hw: network input size ``(H, W)``; fc1's size follows from it.
+        max_displacement: correlation search radius in feature pixels.
+        width: tower channel multiplier (1.0 = the original ResNet-18).
+        dense_features: output channels of the five dense-block convs.
+        fc_features: fc1 output size.
+        head_features: hidden size of each head.
+        fused_bn: BatchNorm folded into the convs (inference only; variables
+            from ``fold_batchnorm``).
+        bn_axis_name: mapped axis for BatchNorm statistics under
+            shard_map/pmap (not needed under jit with sharded arrays).
+        dtype: computation dtype (parameters stay float32; outputs float32).
+    """
+
+    input_hw: tuple[int, int] = DEFAULT_INPUT_HW
+    max_displacement: int = 4
+    width: float = 1.0
+    dense_features: Sequence[int] = DENSE_FEATURES
+    fc_features: int = 512
+    head_features: int = 256
+    fused_bn: bool = False
+    bn_axis_name: str | None = None
+    dtype: Any = jnp.float32
+
+    @property
+    def feature_hw(self) -> tuple[int, int]:
+        """Spatial size of the tower outputs (stride 32, rounded up)."""
+        return _stride32(self.input_hw[0]), _stride32(self.input_hw[1])
+
+    @property
+    def fc1_in_features(self) -> int:
+        """Length of the flattened dense-block output."""
+        channels = (2 * self.max_displacement + 1) ** 2 + sum(self.dense_features)
+        return channels * self.feature_hw[0] * self.feature_hw[1]
+
+    @nn.compact
+    def __call__(self, rgb: jax.Array, depth: jax.Array, *, train: bool = False) -> tuple[jax.Array, jax.Array]:
+        """Predict the decalibration.
+
+        Args:
+            rgb: ``(B, H, W, 3)`` ImageNet-normalised image, ``(H, W) = input_hw``.
+            depth: ``(B, H, W, 1)`` depth image in metres / 80 (0 = empty).
+            train: BatchNorm batch statistics; pass ``mutable=["batch_stats"]``.
+
+        Returns:
+            ``(translation (B, 3) metres, quaternion (B, 4) unit (w, x, y, z))``,
+            float32.
+        """
+        h, w = self.input_hw
+        if rgb.ndim != 4 or rgb.shape[1:] != (h, w, 3):
+            raise ValueError(f"rgb must be (B, {h}, {w}, 3), got {rgb.shape}")
+        if depth.shape != rgb.shape[:3] + (1,):
+            raise ValueError(f"depth must be (B, {h}, {w}, 1) matching rgb {rgb.shape}, got {depth.shape}")
+        tower = functools.partial(
+            ResNet18, width=self.width, fused_bn=self.fused_bn, bn_axis_name=self.bn_axis_name, dtype=self.dtype
+        )
+        f_rgb = tower(stem="rgb", name="rgb_encoder")(rgb, train=train)
+        f_depth = tower(stem="depth", name="depth_encoder")(depth, train=train)
+
+        x = correlation(f_rgb, f_depth, max_displacement=self.max_displacement)
+        x = leaky_relu(x.astype(self.dtype))
+        for i, features in enumerate(self.dense_features):
+            y = nn.Conv(
+                features, (3, 3), padding=((1, 1), (1, 1)), kernel_init=conv_kernel_init,
+                bias_init=nn.initializers.zeros, dtype=self.dtype, name=f"conv6_{i}",
+            )(x)
+            x = jnp.concatenate([leaky_relu(y), x], axis=-1)  # new features in front
+
+        x = x.reshape(x.shape[0], -1)  # NHWC flatten; the converter permutes fc1's rows
+        x = leaky_relu(_dense(self.fc_features, x.shape[-1], "fc1", self.dtype)(x))
+        t = leaky_relu(_dense(self.head_features, self.fc_features, "fc1_trasl", self.dtype)(x))
+        t = _dense(3, self.head_features, "fc2_trasl", self.dtype)(t)
+        q = leaky_relu(_dense(self.head_features, self.fc_features, "fc1_rot", self.dtype)(x))
+        q = _dense(4, self.head_features, "fc2_rot", self.dtype)(q).astype(jnp.float32)
+        q = q / jnp.maximum(jnp.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
+        return t.astype(jnp.float32), q
+
+
+# A small variant for tests: 64x128 input (2x4 feature map), quarter-width towers.
+LCCNetTiny = functools.partial(LCCNet, input_hw=(64, 128), width=0.25)
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_init(model: LCCNet):
+    """One jitted init per model config (modules hash by value); compiling the
+    random init is slow on CPU, so it is done once, not op by op."""
+    h, w = model.input_hw
+    return jax.jit(lambda key: model.init(key, jnp.zeros((1, h, w, 3)), jnp.zeros((1, h, w, 1)), train=False))
+
+
+def init_lccnet(
+    key: jax.Array,
+    model: LCCNet,
+    *,
+    resnet18_pth: str | os.PathLike | None = None,
+    keep_pretrained_convs: bool = False,
+) -> dict[str, Any]:
+    """Initialise LCCNet as the original does.
+
+    The original builds its RGB tower from an ImageNet-pretrained torchvision
+    ResNet-18 and then re-initialises every conv (Kaiming), so only the RGB
+    tower's BatchNorm (scale, bias, running statistics) stays pretrained. That
+    is what ``resnet18_pth`` does by default; ``keep_pretrained_convs=True``
+    keeps the pretrained conv kernels too (not what the original does).
+
+    Args:
+        key: PRNG key.
+        model: an ``LCCNet`` with ``fused_bn=False`` and full width (when
+            loading ImageNet weights).
+        resnet18_pth: optional local torchvision ``resnet18-*.pth`` (never
+            downloaded). Reading it needs torch.
+        keep_pretrained_convs: also keep the ImageNet conv kernels.
+
+    Returns:
+        ``{"params", "batch_stats"}``.
+    """
+    if model.fused_bn:
+        raise ValueError("init_lccnet builds trainable variables; use fused_bn=False and fold_batchnorm afterwards")
+    variables = dict(_compiled_init(model)(key))
+    if resnet18_pth is None:
+        return variables
+    from lccnet_jax.models.convert import load_torchvision_resnet18, merge_rgb_tower
+
+    tower = load_torchvision_resnet18(resnet18_pth, width=model.width)
+    return merge_rgb_tower(variables, tower, keep_convs=keep_pretrained_convs)
