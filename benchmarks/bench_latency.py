@@ -1,0 +1,250 @@
+"""Per-iteration latency of one LCCNet refinement stage, as a user runs it.
+
+Usage:
+  python benchmarks/bench_latency.py [--batch 1 8] [--runs 30] [--warmup 3]
+      [--variants forward fused stage] [--checkpoint DIR_OR_TAR] [--torch]
+      [--xla-flags "..."] [--json PATH]
+
+Variants (each one jitted function, timed with ``block_until_ready``):
+
+- ``forward``: ``LCCNet.apply`` in eval mode on prepared inputs
+  ``(B,256,512,3)`` / ``(B,256,512,1)``.
+- ``fused``: the same forward with BatchNorm folded into the convs
+  (``fold_batchnorm`` + ``LCCNet(fused_bn=True)``).
+- ``stage``: the full on-device stage: ``geometry.depth_image`` of a 120k-point
+  cloud on the 384x1280 canvas, ``prepare_rgb`` / ``prepare_depth`` and the
+  fused forward.
+- ``stage_unfused``: the same with the plain forward.
+- ``--torch``: the plain-PyTorch reference (``tests/torch_reference.py``,
+  2 threads, eval, ``no_grad``) at 256x512, same machine and moment, as the
+  baseline the ratios are taken against.
+
+Compile time (lower + compile) is reported separately; then ``--warmup`` calls,
+then ``--runs`` timed rounds in which every variant runs once (round-robin, so
+a change of machine load hits all alike): median, p90 and min in ms. The cloud is a real
+KITTI scan from ``../shared/kitti`` when present (``LCCNET_KITTI_DIR``), else a
+random one. Weights are random (timing does not depend on their values) unless
+``--checkpoint`` names a converted directory or an original ``.tar``.
+
+The machine's load average is printed with the results: on a shared machine,
+compare variants from the same run only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import sys
+import time
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+NUM_POINTS = 120_000
+
+
+def _parse() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--batch", type=int, nargs="+", default=[1, 8])
+    p.add_argument("--runs", type=int, default=30)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--variants", nargs="+", default=["forward", "fused", "stage"],
+                   choices=["forward", "fused", "stage", "stage_unfused"])
+    p.add_argument("--checkpoint", default=None, help="converted orbax dir or original .tar")
+    p.add_argument("--torch", action="store_true", help="also time the plain-PyTorch reference")
+    p.add_argument("--torch-threads", type=int, default=2)
+    p.add_argument("--xla-flags", default=None, help="XLA_FLAGS to set before importing jax")
+    p.add_argument("--json", default=None, metavar="PATH", help="write the results as JSON")
+    return p.parse_args()
+
+
+ARGS = _parse() if __name__ == "__main__" else None
+if ARGS is not None and ARGS.xla_flags is not None:
+    os.environ["XLA_FLAGS"] = ARGS.xla_flags
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(REPO))
+from lccnet_jax import geometry  # noqa: E402
+from lccnet_jax.models import LCCNet, fold_batchnorm  # noqa: E402
+
+
+def cpu_name() -> str:
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def random_variables(model: LCCNet, seed: int = 0) -> dict:
+    """Random weights of the right shapes without compiling the (slow) random init."""
+    h, w = model.input_hw
+    shapes = jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros((1, h, w, 3)), jnp.zeros((1, h, w, 1))))
+    rng = np.random.default_rng(seed)
+
+    def fill(path, s):
+        name = jax.tree_util.keystr(path)
+        if name.endswith("['var']") or name.endswith("['scale']"):
+            return np.ones(s.shape, np.float32)
+        if name.endswith("['kernel']"):
+            fan_in = int(np.prod(s.shape[:-1]))
+            return (rng.standard_normal(s.shape) * np.sqrt(2.0 / fan_in)).astype(np.float32)
+        return np.zeros(s.shape, np.float32)
+
+    return jax.tree_util.tree_map_with_path(fill, shapes)
+
+
+def load_variables(path: str) -> dict:
+    from lccnet_jax.models import load_converted, load_lccnet_checkpoint
+
+    return load_lccnet_checkpoint(path) if pathlib.Path(path).is_file() else load_converted(path)
+
+
+def stage_inputs(batch: int, seed: int = 0) -> tuple[dict, str]:
+    """Canvas image, 120k-point cloud in the camera frame, K, native size."""
+    rng = np.random.default_rng(seed)
+    root = pathlib.Path(os.environ.get("LCCNET_KITTI_DIR", REPO.parent / "shared" / "kitti"))
+    seq = root / "odometry" / "sequences" / "90"
+    source = "random cloud"
+    if seq.is_dir():
+        from lccnet_jax.data.kitti import KittiOdometry
+
+        frame = KittiOdometry(root / "odometry", "90")[0]
+        pts = frame.points_cam.astype(np.float32)
+        image, K = frame.image, frame.K.astype(np.float32)
+        source = f"KITTI {seq}/{frame.frame_id} ({len(pts)} points)"
+    else:
+        n = NUM_POINTS
+        pts = np.stack([rng.uniform(-20, 20, n), rng.uniform(-2, 2, n), rng.uniform(1, 70, n)], -1).astype(np.float32)
+        image = rng.integers(0, 255, (375, 1242, 3), dtype=np.uint8)
+        K = np.array([[721.5, 0, 609.6], [0, 721.5, 172.9], [0, 0, 1]], np.float32)
+    valid = np.zeros(NUM_POINTS, bool)
+    valid[: min(len(pts), NUM_POINTS)] = True
+    cloud = np.zeros((NUM_POINTS, 3), np.float32)
+    cloud[: min(len(pts), NUM_POINTS)] = pts[:NUM_POINTS]
+    canvas = np.zeros(geometry.CANVAS_HW + (3,), np.uint8)
+    canvas[: image.shape[0], : image.shape[1]] = image
+    rep = lambda a: np.repeat(a[None], batch, 0)  # noqa: E731
+    return {"image": rep(canvas), "points_cam": rep(cloud), "valid": rep(valid), "K": rep(K),
+            "native_hw": rep(np.array(image.shape[:2], np.int32))}, source
+
+
+def make_stage(model: LCCNet):
+    def stage(variables, image, points_cam, valid, K, native_hw):
+        depth = geometry.depth_image(points_cam, K, image_hw=geometry.CANVAS_HW, valid=valid)
+        rgb_in = geometry.prepare_rgb(image, native_hw=native_hw)
+        depth_in = geometry.prepare_depth(depth, native_hw=native_hw)
+        return model.apply(variables, rgb_in, depth_in, train=False)
+
+    return jax.jit(stage)
+
+
+def time_round_robin(jobs: dict, *, runs: int, warmup: int) -> dict:
+    """Compile each job, warm up, then time ``runs`` rounds of one call per job."""
+    compiled, rows = {}, {}
+    for name, (fn, args) in jobs.items():
+        t0 = time.perf_counter()
+        compiled[name] = fn.lower(*args).compile()
+        rows[name] = {"compile_s": round(time.perf_counter() - t0, 2), "times": []}
+        for _ in range(warmup):
+            jax.block_until_ready(compiled[name](*args))
+        rows[name]["cpu"] = []
+    for _ in range(runs):
+        for name, (_, args) in jobs.items():
+            c0, t0 = time.process_time(), time.perf_counter()
+            jax.block_until_ready(compiled[name](*args))
+            rows[name]["times"].append((time.perf_counter() - t0) * 1e3)
+            rows[name]["cpu"].append((time.process_time() - c0) * 1e3)
+    out = {}
+    for name, row in rows.items():
+        times, cpu = row.pop("times"), row.pop("cpu")
+        out[name] = {**row, "median_ms": float(np.median(times)), "p90_ms": float(np.percentile(times, 90)),
+                     "min_ms": float(np.min(times)), "cpu_ms": float(np.median(cpu)), "runs": runs}
+    return out
+
+
+def time_torch(batch: int, *, runs: int, warmup: int, threads: int) -> dict:
+    import torch
+
+    sys.path.insert(0, str(REPO / "tests"))
+    import torch_reference
+
+    torch.set_num_threads(threads)
+    net = torch_reference.LCCNetTorch((256, 512)).eval()
+    rgb, depth = torch.randn(batch, 3, 256, 512), torch.rand(batch, 1, 256, 512)
+    times = []
+    with torch.no_grad():
+        for _ in range(warmup):
+            net(rgb, depth)
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            net(rgb, depth)
+            times.append((time.perf_counter() - t0) * 1e3)
+    return {"median_ms": float(np.median(times)), "p90_ms": float(np.percentile(times, 90)),
+            "min_ms": float(np.min(times)), "runs": runs, "threads": threads}
+
+
+def main(args: argparse.Namespace) -> dict:
+    model = LCCNet()
+    variables = load_variables(args.checkpoint) if args.checkpoint else random_variables(model)
+    variables = jax.device_put(variables)
+    fused = model.clone(fused_bn=True)
+    fused_vars = jax.device_put(fold_batchnorm(variables))
+    forward = {m: jax.jit(lambda v, a, b, m=m: m.apply(v, a, b, train=False)) for m in (model, fused)}
+    result = {"device": str(jax.devices()[0].device_kind), "platform": jax.devices()[0].platform,
+              "cpu": cpu_name(), "cpu_count": os.cpu_count(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+              "jax": jax.__version__, "load_avg_start": os.getloadavg(),
+              "rows": []}
+    for batch in args.batch:
+        inputs, source = stage_inputs(batch)
+        result["cloud"] = source
+        rgb = jax.random.normal(jax.random.key(0), (batch, 256, 512, 3))
+        depth = jax.random.uniform(jax.random.key(1), (batch, 256, 512, 1))
+        stage_args = [jnp.asarray(inputs[k]) for k in ("image", "points_cam", "valid", "K", "native_hw")]
+        jobs = {"forward": (forward[model], (variables, rgb, depth)),
+                "fused": (forward[fused], (fused_vars, rgb, depth)),
+                "stage": (make_stage(fused), (fused_vars, *stage_args)),
+                "stage_unfused": (make_stage(model), (variables, *stage_args))}
+        timed = time_round_robin({name: jobs[name] for name in args.variants}, runs=args.runs, warmup=args.warmup)
+        for name, stats in timed.items():
+            row = {"variant": name, "batch": batch, **stats}
+            result["rows"].append(row)
+            print(f"  {name:14s} B={batch}: median {row['median_ms']:8.1f} ms  p90 {row['p90_ms']:8.1f}  "
+                  f"min {row['min_ms']:8.1f}  cpu {row['cpu_ms']:8.1f}  compile {row['compile_s']:.1f} s", flush=True)
+        if args.torch:
+            row = {"variant": "torch_reference", "batch": batch,
+                   **time_torch(batch, runs=max(5, args.runs // 3), warmup=2, threads=args.torch_threads)}
+            result["rows"].append(row)
+            print(f"  {'torch (ref)':14s} B={batch}: median {row['median_ms']:8.1f} ms  p90 {row['p90_ms']:8.1f}  "
+                  f"min {row['min_ms']:8.1f}", flush=True)
+    result["load_avg_end"] = os.getloadavg()
+    return result
+
+
+def print_table(result: dict) -> None:
+    print(f"\ndevice {result['device']} ({result['cpu']}, {result['cpu_count']} cores), jax {result['jax']}, "
+          f"XLA_FLAGS={result['xla_flags']!r}")
+    print(f"cloud: {result['cloud']}; load average {result['load_avg_start'][0]:.1f} -> {result['load_avg_end'][0]:.1f}")
+    base = {r["batch"]: r["median_ms"] for r in result["rows"] if r["variant"] == "torch_reference"}
+    print(f"{'variant':16s}{'batch':>6s}{'median ms':>11s}{'p90 ms':>9s}{'min ms':>9s}{'ms/frame':>10s}"
+          f"{'cpu ms':>9s}{'compile s':>11s}{'torch/this':>12s}")
+    for r in result["rows"]:
+        ratio = base[r["batch"]] / r["median_ms"] if r["batch"] in base else float("nan")
+        print(f"{r['variant']:16s}{r['batch']:6d}{r['median_ms']:11.1f}{r['p90_ms']:9.1f}{r['min_ms']:9.1f}"
+              f"{r['median_ms'] / r['batch']:10.1f}{r.get('cpu_ms', float('nan')):9.1f}"
+              f"{r.get('compile_s', float('nan')):11.1f}{ratio:12.2f}")
+    print("cpu ms: process CPU time per call, all threads (less sensitive to a shared machine than wall time)")
+
+
+if __name__ == "__main__":
+    res = main(ARGS)
+    print_table(res)
+    if ARGS.json:
+        pathlib.Path(ARGS.json).write_text(json.dumps(res, indent=2))
+        print(f"wrote {ARGS.json}")

@@ -1,0 +1,142 @@
+"""The common default: every field, a short CPU-sized run of the largest range.
+
+Synthetic scenes, range 1 (+-1.5 m, +-20 deg), a reduced network input so
+that a 2-core CPU shows learning within minutes. The other configs override
+only what differs; any field can be overridden on the command line, an
+unknown one is an error::
+
+    python train.py                                    # this config
+    python train.py --config configs/common.py --config.train.steps=200
+    python train.py --config configs/common.py --config.workdir=runs/try --config.train.batch_size=8
+
+Ranges (REFERENCE.md): 1 = (1.5 m, 20 deg), 2 = (1.0, 10), 3 = (0.5, 5),
+4 = (0.2, 2), 5 = (0.1, 1). Range k > 1 starts from range k-1's checkpoint
+(``init_from``), as the paper does.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from lccnet_jax.train.config import RANGES  # (max_translation_m, max_rotation_deg) of ranges 1..5
+
+
+def get_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.name = "synthetic_range_1"
+    c.workdir = "runs/synthetic_range_1"  # checkpoints/, best/, config.json, TensorBoard events, metrics.jsonl
+    c.seed = 0  # model init, decalibrations (fold_in(seed key, step)), data shuffling
+    c.init_from = ""  # workdir or checkpoint folder of the previous range ("" = fresh init)
+    c.resume = True  # continue from workdir/checkpoints when it holds a checkpoint
+    c.compilation_cache_dir = "~/.cache/lccnet_jax/xla"  # persistent XLA cache ("" = off): no recompiling on resume
+
+    c.range = ml_collections.ConfigDict()
+    c.range.index = 1  # 1..5 (RANGES; max_* below must match) or 0 for a custom range
+    c.range.max_translation_m = 1.5
+    c.range.max_rotation_deg = 20.0
+
+    c.data = ml_collections.ConfigDict()
+    c.data.dataset = "lccnet_synthetic"  # or "kitti_odometry", or "random" (noise frames, smoke tests)
+    c.data.builder_config = ""  # TFDS builder config name ("" = the builder's default)
+    c.data.data_dir = "~/tensorflow_datasets"  # TFDS data folder (built records)
+    c.data.manual_dir = ""  # kitti_odometry: folder holding sequences/ (needed to build)
+    c.data.train_split = "train"
+    c.data.val_split = "validation"
+    c.data.canvas_hw = (384, 1280)  # images are placed top-left on this canvas
+    c.data.num_points = 131072  # points per cloud after padding / cropping
+    c.data.jitter = 0.1  # colour jitter strength (train only)
+    c.data.worker_count = 0  # grain worker processes (0 = in-process)
+    c.data.read_threads = 4
+
+    c.model = ml_collections.ConfigDict()
+    c.model.input_hw = (256, 512)  # network input; the canvas is resized to it
+    c.model.width = 1.0  # tower channel multiplier (1.0 = ResNet-18)
+    c.model.max_displacement = 4
+    c.model.resnet18_pth = ""  # optional local torchvision resnet18-*.pth for the RGB tower's BN
+
+    c.loss = ml_collections.ConfigDict()
+    c.loss.translation_scale = 2.0
+    c.loss.rotation_scale = 1.0
+    c.loss.point_cloud_weight = 0.5
+
+    c.optim = ml_collections.ConfigDict()
+    c.optim.learning_rate = 3e-4
+    c.optim.weight_decay = 5e-6  # coupled L2 (added to the gradient before Adam), as torch Adam
+    c.optim.b1 = 0.9
+    c.optim.b2 = 0.999
+    c.optim.eps = 1e-8
+    c.optim.schedule = "constant"  # constant | multistep | cosine
+    c.optim.boundaries = ()  # multistep: steps where lr is multiplied by decay_factor
+    c.optim.decay_factor = 0.5
+    c.optim.warmup_steps = 0  # linear warm-up from 0 (any schedule)
+
+    c.train = ml_collections.ConfigDict()
+    c.train.batch_size = 4  # global (all processes and devices)
+    c.train.steps = 1500
+    c.train.compute_dtype = "float32"  # or "bfloat16" (params stay float32; for accelerators)
+    c.train.log_every = 10
+    c.train.checkpoint_every = 250
+    c.train.keep_checkpoints = 3
+    c.train.progress_bar = True
+
+    c.val = ml_collections.ConfigDict()
+    c.val.every = 250  # steps; 0 = only at the end
+    c.val.num_examples = 64  # first N records of the split (0 = all)
+    c.val.batch_size = 8
+    c.val.seed = 1234  # fixed decalibration per record (written to workdir/val_decalibrations.csv)
+    c.val.decalibration_csv = ""  # an existing CSV (id,tx,ty,tz,rx,ry,rz) instead
+    c.val.num_overlays = 2  # images written to TensorBoard per validation
+
+    c.distributed = ml_collections.ConfigDict()
+    c.distributed.coordinator_address = ""  # "host:port"; "" = $JAX_COORDINATOR_ADDRESS or single process
+    c.distributed.num_processes = 0  # 0 = $JAX_NUM_PROCESSES
+    c.distributed.process_id = -1  # -1 = $JAX_PROCESS_ID
+    return c
+
+
+def set_range(c: ml_collections.ConfigDict, index: int) -> ml_collections.ConfigDict:
+    """Sets ``c.range`` to range model ``index`` (1..5)."""
+    if index not in RANGES:
+        raise ValueError(f"range index must be one of {sorted(RANGES)}, got {index!r}")
+    c.range.index = index
+    c.range.max_translation_m, c.range.max_rotation_deg = RANGES[index]
+    return c
+
+
+def use_kitti(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """KITTI odometry at the paper's scale (full network input, batch 120, constant lr)."""
+    c.data.dataset = "kitti_odometry"
+    c.data.builder_config = "default"  # train 01-21 except 06, validation 06, test 00
+    c.data.manual_dir = "~/data/kitti/odometry"
+    c.data.worker_count = 8
+    c.model.input_hw = (256, 512)
+    c.train.batch_size = 120
+    c.train.steps = 39000  # about 120 epochs of 39k frames at batch 120
+    c.train.checkpoint_every = 1000
+    c.train.log_every = 50
+    c.val.every = 1000
+    c.val.num_examples = 0
+    c.val.batch_size = 32
+    return c
+
+
+def range_config(index: int, source: str) -> ml_collections.ConfigDict:
+    """Range model ``index`` on ``source`` ("kitti" or "synthetic").
+
+    Range 1 starts from scratch; range k > 1 from ``runs/<source>_range_<k-1>``
+    (the previous range's workdir) and, on KITTI, trains about 50 epochs
+    instead of 120, as the paper does.
+    """
+    if source not in ("kitti", "synthetic"):
+        raise ValueError(f"config source must be 'kitti' or 'synthetic', got {source!r}")
+    c = get_config()
+    if source == "kitti":
+        use_kitti(c)
+    set_range(c, index)
+    c.name = f"{source}_range_{index}"
+    c.workdir = f"runs/{c.name}"
+    if index > 1:
+        c.init_from = f"runs/{source}_range_{index - 1}"
+        if source == "kitti":
+            c.train.steps = 16250  # about 50 epochs of 39k frames at batch 120
+    return c

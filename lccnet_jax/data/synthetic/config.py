@@ -1,0 +1,154 @@
+"""Sensor constants and the static configuration of the synthetic generator.
+
+The camera and the LiDAR copy KITTI: the intrinsics and the LiDAR -> cam2
+extrinsic are the real 2011_09_26 calibration, embedded as numbers so that the
+generator needs no file. Source of the numbers:
+``/work/shared/kitti/odometry/sequences/90/calib.txt`` (rows ``P2`` and ``Tr``),
+which equal the official KITTI odometry calibration of sequence 03 and the
+object-benchmark calibration of the 2011_09_26 drives. As in the KITTI readers,
+``T_cam2_velo = T2 @ Tr`` with ``T2`` a pure x-translation of
+``P2[0, 3] / P2[0, 0]`` metres, and ``K = P2[:3, :3]``.
+
+Pixel convention (shared with :func:`lccnet_jax.geometry.depth_image`): pixel
+``(row i, column j)`` covers ``u in [j, j + 1)``, ``v in [i, i + 1)`` where
+``(u, v, 1) ~ K p``; camera rays go through the cell centres ``(j + 0.5, i + 0.5)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+# P2 row of calib.txt (3x4, pixels), 2011_09_26 calibration.
+KITTI_P2 = np.array(
+    [
+        [7.215377000000e02, 0.000000000000e00, 6.095593000000e02, 4.485728000000e01],
+        [0.000000000000e00, 7.215377000000e02, 1.728540000000e02, 2.163791000000e-01],
+        [0.000000000000e00, 0.000000000000e00, 1.000000000000e00, 2.745884000000e-03],
+    ],
+    dtype=np.float64,
+)
+# Tr row of calib.txt (3x4): velodyne -> rectified cam0, metres.
+KITTI_TR = np.array(
+    [
+        [2.347736981471e-04, -9.999441545438e-01, -1.056347781105e-02, -2.796816941295e-03],
+        [1.044940741659e-02, 1.056535364138e-02, -9.998895741176e-01, -7.510879138296e-02],
+        [9.999453885620e-01, 1.243653783865e-04, 1.045130299567e-02, -2.721327964059e-01],
+    ],
+    dtype=np.float64,
+)
+KITTI_IMAGE_HW = (375, 1242)
+KITTI_K = KITTI_P2[:, :3].copy()
+
+
+def _kitti_t_cam2_velo() -> np.ndarray:
+    T2 = np.eye(4)
+    T2[0, 3] = KITTI_P2[0, 3] / KITTI_P2[0, 0]
+    Tr = np.eye(4)
+    Tr[:3, :] = KITTI_TR
+    return T2 @ Tr
+
+
+KITTI_T_CAM2_VELO = _kitti_t_cam2_velo()
+KITTI_T_CAM2_VELO.setflags(write=False)
+KITTI_K.setflags(write=False)
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticConfig:
+    """Static (hashable) options of the generator; one compilation per config.
+
+    Attributes:
+      image_hw: image ``(height, width)`` in pixels. ``K`` is KITTI's, scaled by
+        ``width / 1242`` in x and ``height / 375`` in y.
+      num_beams: LiDAR beams, evenly spaced from ``elevation_max_deg`` (beam 0)
+        down to ``elevation_min_deg``.
+      elevation_max_deg: elevation of the top beam, degrees.
+      elevation_min_deg: elevation of the bottom beam, degrees.
+      azimuth_step_deg: horizontal step, degrees; ``360 / step`` columns per
+        beam (rounded), azimuth rising from -180 deg (behind) through 0 deg
+        (forward, LiDAR +x) counter-clockwise seen from above.
+      max_range_m: farther hits give no return, metres.
+      min_range_m: nearer hits give no return, metres.
+      range_noise_m: standard deviation of the Gaussian range noise, metres.
+      lidar_height_m: LiDAR origin above the road before the ego tilt, metres.
+      image_noise: standard deviation of the per-pixel sensor noise, in 8-bit
+        grey levels.
+    """
+
+    image_hw: tuple[int, int] = KITTI_IMAGE_HW
+    num_beams: int = 64
+    elevation_max_deg: float = 2.0
+    elevation_min_deg: float = -24.9
+    azimuth_step_deg: float = 0.16
+    max_range_m: float = 120.0
+    min_range_m: float = 0.9
+    range_noise_m: float = 0.02
+    lidar_height_m: float = 1.73
+    image_noise: float = 2.0
+
+    def __post_init__(self):
+        hw = tuple(self.image_hw)
+        if len(hw) != 2 or not all(isinstance(v, (int, np.integer)) and v >= 8 for v in hw):
+            raise ValueError(f"SyntheticConfig.image_hw must be two ints >= 8 (height, width), got {self.image_hw!r}")
+        object.__setattr__(self, "image_hw", (int(hw[0]), int(hw[1])))
+        if not (isinstance(self.num_beams, (int, np.integer)) and self.num_beams >= 2):
+            raise ValueError(f"SyntheticConfig.num_beams must be an int >= 2, got {self.num_beams!r}")
+        if not (-90.0 < self.elevation_min_deg < self.elevation_max_deg < 90.0):
+            raise ValueError(
+                "SyntheticConfig needs -90 < elevation_min_deg < elevation_max_deg < 90, got "
+                f"{self.elevation_min_deg} and {self.elevation_max_deg}"
+            )
+        if not (0.01 <= self.azimuth_step_deg <= 10.0):
+            raise ValueError(f"SyntheticConfig.azimuth_step_deg must be in [0.01, 10] degrees, got {self.azimuth_step_deg}")
+        if not (0.0 <= self.min_range_m < self.max_range_m):
+            raise ValueError(
+                f"SyntheticConfig needs 0 <= min_range_m < max_range_m, got {self.min_range_m}, {self.max_range_m}"
+            )
+        if not (0.0 <= self.range_noise_m <= 1.0):
+            raise ValueError(f"SyntheticConfig.range_noise_m must be in [0, 1] metres, got {self.range_noise_m}")
+        if not (0.5 <= self.lidar_height_m <= 5.0):
+            raise ValueError(f"SyntheticConfig.lidar_height_m must be in [0.5, 5] metres, got {self.lidar_height_m}")
+        if not (0.0 <= self.image_noise <= 50.0):
+            raise ValueError(f"SyntheticConfig.image_noise must be in [0, 50] grey levels, got {self.image_noise}")
+
+    @property
+    def num_azimuths(self) -> int:
+        """LiDAR columns per beam (2250 at the default 0.16 deg)."""
+        return int(round(360.0 / self.azimuth_step_deg))
+
+    @property
+    def num_rays(self) -> int:
+        """LiDAR rays per scan, ``num_beams * num_azimuths``."""
+        return self.num_beams * self.num_azimuths
+
+    @property
+    def K(self) -> np.ndarray:
+        """``(3, 3)`` float64 intrinsics for ``image_hw`` (KITTI's, scaled)."""
+        sx = self.image_hw[1] / KITTI_IMAGE_HW[1]
+        sy = self.image_hw[0] / KITTI_IMAGE_HW[0]
+        return np.diag([sx, sy, 1.0]) @ KITTI_K
+
+    @property
+    def T_cam_lidar(self) -> np.ndarray:
+        """``(4, 4)`` float64 ground-truth extrinsic, KITTI ``T_cam2_velo``."""
+        return KITTI_T_CAM2_VELO.copy()
+
+    def beam_elevations_rad(self) -> np.ndarray:
+        """``(num_beams,)`` float64 beam elevations, top beam first, radians."""
+        return np.deg2rad(np.linspace(self.elevation_max_deg, self.elevation_min_deg, self.num_beams))
+
+    def azimuths_rad(self) -> np.ndarray:
+        """``(num_azimuths,)`` float64 column azimuths, from -pi upwards, radians."""
+        n = self.num_azimuths
+        return -np.pi + (np.arange(n) + 0.5) * (2.0 * np.pi / n)
+
+
+def small_config(**overrides) -> SyntheticConfig:
+    """A cheap configuration for tests: a 1/3-size image, the full LiDAR.
+
+    Args:
+      **overrides: any :class:`SyntheticConfig` field.
+    """
+    return SyntheticConfig(**{"image_hw": (125, 414), **overrides})

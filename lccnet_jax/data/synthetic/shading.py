@@ -1,0 +1,273 @@
+"""Procedural materials, Lambertian shading, sky and LiDAR intensity (pure jnp).
+
+Textures are functions of the world-frame hit point, so the camera and the
+LiDAR see the same material at the same place (a lane marking is bright in
+the image and in the reflectance). Random texture values come from an
+integer hash of lattice cells (bit-exact, no RNG state). Features thinner
+than a pixel fade out with the pixel footprint (``t / fx`` metres) instead of
+aliasing.
+
+Colours are albedos in [0, 1] in display space; the radiance is
+``albedo * (ambient * (0.75 + 0.25 n_z) + sun * max(n . s, 0))`` with a light
+distance haze, then scaled by the scene exposure.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from lccnet_jax.data.synthetic import scene as S
+from lccnet_jax.data.synthetic.raycast import gather_rows
+
+_GOLDEN = 0x9E3779B9
+
+
+def _mix32(x: jax.Array) -> jax.Array:
+    """The 'lowbias32' integer hash (uint32 -> uint32)."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def hash_cells(seed: jax.Array, *cells: jax.Array) -> jax.Array:
+    """Uniform [0, 1) float32 value per integer lattice cell (any shape, broadcast)."""
+    h = jnp.asarray(seed, jnp.uint32)
+    for c in cells:
+        h = _mix32(h ^ (c.astype(jnp.int32).astype(jnp.uint32) + jnp.uint32(_GOLDEN)))
+    return (h >> 8).astype(jnp.float32) * (1.0 / 16777216.0)
+
+
+def value_noise2(seed, x, y):
+    """Smooth 2-D value noise in [0, 1) with unit cells."""
+    ix, iy = jnp.floor(x), jnp.floor(y)
+    fx, fy = x - ix, y - iy
+    ux, uy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
+    h = lambda a, b: hash_cells(seed, ix + a, iy + b)
+    top = h(0, 0) + ux * (h(1, 0) - h(0, 0))
+    bot = h(0, 1) + ux * (h(1, 1) - h(0, 1))
+    return top + uy * (bot - top)
+
+
+def value_noise3(seed, x, y, z):
+    """Smooth 3-D value noise in [0, 1) with unit cells."""
+    ix, iy, iz = jnp.floor(x), jnp.floor(y), jnp.floor(z)
+    f = [x - ix, y - iy, z - iz]
+    u = [v * v * (3 - 2 * v) for v in f]
+    h = lambda a, b, c: hash_cells(seed, ix + a, iy + b, iz + c)
+    lerp = lambda a, b, w: a + w * (b - a)
+    plane = [lerp(lerp(h(0, 0, c), h(1, 0, c), u[0]), lerp(h(0, 1, c), h(1, 1, c), u[0]), u[1]) for c in (0, 1)]
+    return lerp(plane[0], plane[1], u[2])
+
+
+def _fade(width_m, footprint_m):
+    """Contrast kept for a feature ``width_m`` wide: 1 above 1.5 px, 0 below 0.5 px."""
+    return jnp.clip(width_m / footprint_m - 0.5, 0.0, 1.0)
+
+
+def _frac(x):
+    return x - jnp.floor(x)
+
+
+def _where(mask, a, b):
+    """Per-channel select between colours given as 3-tuples (arrays or floats)."""
+    return tuple(jnp.where(mask, ai, bi) for ai, bi in zip(a, b))
+
+
+def _scale(a, s):
+    return tuple(ai * s for ai in a)
+
+
+def _lerp(a, b, w):
+    return tuple(ai + w * (bi - ai) for ai, bi in zip(a, b))
+
+
+def surface_albedo(scene: S.Scene, prim_id, points, normals, footprint):
+    """Albedo and LiDAR material flags at hit points.
+
+    Colours travel as 3-tuples of ``(R,)`` arrays: XLA recomputes everything
+    that feeds an ``(R, 3)`` array once per channel.
+
+    Args:
+      scene: one scene.
+      prim_id: ``(R,)`` int32 primitive ids (0 = no hit; those rows are junk).
+      points: ``(x, y, z)`` world hit coordinates, each ``(R,)``, metres.
+      normals: ``(nx, ny, nz)`` unit normals, each ``(R,)``.
+      footprint: ``(R,)`` metres covered by one pixel at the hit (isotropic).
+
+    Returns:
+      ``albedo`` 3-tuple of ``(R,)`` float32 in [0, 1], ``glass (R,)`` bool
+      (dark, specular: weak LiDAR echo) and ``retro (R,)`` bool
+      (retro-reflective: strong echo).
+    """
+    (cat,) = gather_rows(scene.category, prim_id)
+    g = gather_rows(scene.geom, prim_id)
+    c1 = gather_rows(scene.color, prim_id)
+    c2 = gather_rows(scene.color2, prim_id)
+    prm = gather_rows(scene.params, prim_id)
+    cell_seed = scene.texture_seed + jnp.maximum(prim_id, 0).astype(jnp.uint32)
+    seed = scene.texture_seed
+    x, y, z = points
+    nx, ny, nz = normals
+    fp = footprint
+    ay = jnp.abs(y)
+    road = scene.road
+    half_w = road[0]
+    cell = lambda *a: hash_cells(cell_seed, *a)
+
+    # Road plane: asphalt, patches, markings, dark ground under cars.
+    grain = 0.85 + 0.3 * value_noise2(seed, x / 2.0, y / 2.0)
+    grain = grain * (1.0 + 0.12 * _fade(0.15, fp) * (hash_cells(seed, jnp.floor(x / 0.15), jnp.floor(y / 0.15)) - 0.5))
+    grain = grain * jnp.where(value_noise2(seed + 5, x / 7.0, y / 7.0) > 0.72, 0.85, 1.0)
+    asphalt = _scale(tuple(scene.asphalt[i] for i in range(3)), grain)
+    style = road[4]
+    dash = (style == 1) | ((style == 0) & (_frac((x + road[5]) / 9.0) < 1.0 / 3.0))
+    centre = (ay < 0.06) & dash & (style < 2)
+    edge = jnp.abs(ay - (half_w - 0.35)) < 0.07
+    zebra = (road[7] > 0) & (jnp.abs(x - road[6]) < 1.6) & (ay < half_w - 0.6) & (_frac(y) < 0.5)
+    marking = (centre | edge) * _fade(0.12, fp) + zebra * _fade(0.5, fp)
+    road_alb = _lerp(asphalt, (0.85, 0.85, 0.8), marking)
+    under = jnp.zeros(x.shape, bool)
+    for k in range(S._CARBODY0, S._CABIN0):
+        b = scene.geom[k]
+        under = under | (scene.active[k] & (x >= b[0] - 0.1) & (x <= b[3] + 0.1) & (y >= b[1] - 0.1) & (y <= b[4] + 0.1))
+    road_alb = _scale(road_alb, jnp.where(under, 0.45, 1.0))
+    road_retro = marking > 0.5
+
+    # Sidewalk slab: curb stones, paving tiles, yard behind the facades.
+    rel = ay - half_w
+    aniso = fp / jnp.maximum(jnp.abs(nz), 0.05)
+    grout = (_frac(x / 0.5) < 0.08) | (_frac(rel / 0.5) < 0.08)
+    tile = _scale(c1, (0.9 + 0.2 * cell(jnp.floor(x / 0.5), jnp.floor(rel / 0.5))) * (1.0 - 0.3 * grout * _fade(0.04, aniso)))
+    curb_alb = _scale(c2, 0.95 + 0.1 * value_noise2(seed, x / 0.8, z / 0.8))
+    yard = _scale((0.33, 0.38, 0.22), 0.75 + 0.5 * value_noise2(seed + 9, x / 1.5, y / 1.5))
+    sw_alb = _where((rel < 0.22) | (nz < 0.5), curb_alb, tile)
+    sw_alb = _where(rel > prm[1] - half_w + 1.2, yard, sw_alb)
+
+    # Buildings: windows with frames on the street facades, wall styles, plinth.
+    facade = jnp.abs(ny) > 0.5
+    roof = nz > 0.5
+    s = jnp.where(facade, x - g[0], y)
+    fh, spacing, wfrac, wh, shop, wstyle = prm
+    inv_sp = 1.0 / spacing
+    col = jnp.floor(s * inv_sp)
+    sf = s * inv_sp - col
+    floor_i = jnp.floor(z / fh)
+    zf = z - floor_i * fh
+    upper = facade & (floor_i >= 1) & (z < g[5] - 0.6)
+    dsf = jnp.abs(sf - 0.5)
+    window = upper & (dsf < 0.5 * wfrac) & (zf > 0.9) & (zf < 0.9 + wh)
+    frame = upper & (dsf < 0.5 * wfrac + 0.08 * inv_sp) & (zf > 0.82) & (zf < 0.98 + wh) & ~window
+    shopfront = facade & (shop > 0.5) & (z > 0.45) & (z < jnp.minimum(2.7, fh - 0.3)) & (dsf < 0.42)
+    glass_v = cell(col, floor_i)
+    glass_alb = _where(glass_v > 0.82, (0.42, 0.47, 0.55), _scale((0.09, 0.11, 0.15), 0.6 + 1.2 * glass_v))
+    plaster = 0.93 + 0.14 * value_noise2(seed, s / 3.0, z / 3.0)
+    row = jnp.floor(z / 0.3)
+    stagger = s / 0.6 + 0.5 * jnp.mod(row, 2.0)
+    mortar = (_frac(z / 0.3) < 0.1) | (_frac(stagger) < 0.05)
+    blocks = (0.88 + 0.24 * cell(jnp.floor(stagger), row)) * (1.0 - 0.25 * mortar * _fade(0.03, fp))
+    panels = jnp.where((zf < 0.25) | (sf < 0.02), 0.8, 1.0)
+    wall = jnp.where(wstyle < 0.5, plaster, jnp.where(wstyle < 1.5, blocks, panels))
+    wall = jnp.where(facade, wall, 0.95 * plaster) * jnp.where(z < 0.5, 0.65, 1.0)
+    bld = _where(frame, c2, _scale(c1, wall))
+    bld_glass = window | shopfront
+    bld = _where(bld_glass, glass_alb, bld)
+    bld = _where(roof, (0.3, 0.3, 0.32), bld)
+
+    # Car bodies: wheels, sills, bumpers, plate, lights, grille.
+    heading, xc, yc, length, width, body_top = prm
+    side = jnp.abs(ny) > 0.5
+    endf = jnp.abs(nx) > 0.5
+    sx = jnp.sign(x - xc)
+    wheel_x = xc + sx * (0.5 * length - 0.85)
+    wr2 = (x - wheel_x) ** 2 + (z - 0.33) ** 2
+    front = sx == heading
+    dyc = jnp.abs(y - yc)
+    plate = endf & (dyc < 0.26) & (z > 0.36) & (z < 0.48)
+    lamp = endf & (dyc > 0.5 * width - 0.38) & (dyc < 0.5 * width - 0.06) & (z > body_top - 0.25) & (z < body_top - 0.08)
+    car = _where((side & (z < 0.3)) | (endf & (z < 0.35)), (0.1, 0.1, 0.1), c1)
+    car = _where(endf & front & (dyc < 0.45) & (z > 0.4) & (z < body_top - 0.15), (0.15, 0.15, 0.15), car)
+    car = _where(lamp, _where(front, (0.95, 0.95, 0.85), (0.75, 0.05, 0.05)), car)
+    car = _where(plate, (0.9, 0.9, 0.85), car)
+    car = _where(side & (wr2 < 0.33**2), _where(wr2 < 0.19**2, (0.55, 0.55, 0.56), (0.04, 0.04, 0.04)), car)
+
+    # Car cabins: glass between pillars, roof in the body colour.
+    zlo, zhi = g[2], g[5]
+    pillar_x = (x - g[0] > 0.12) & (g[3] - x > 0.12) & (jnp.abs(x - 0.5 * (g[0] + g[3])) > 0.05)
+    pillar_y = dyc < 0.5 * (g[4] - g[1]) - 0.1
+    cab_glass = ~roof & (z > zlo + 0.05) & (z < zhi - 0.07) & jnp.where(side, pillar_x, pillar_y)
+    sky_ref = 0.2 * jnp.clip((z - zlo) / jnp.maximum(zhi - zlo, 0.1), 0.0, 1.0)
+    cabin = _where(cab_glass, tuple(ci + sky_ref * k for ci, k in zip(c2, (0.8, 0.85, 0.9))), c1)
+
+    # Poles, signs, trunks, crowns, pedestrians.
+    pole = _scale(c1, 0.9 + 0.1 * value_noise2(seed, z / 0.5, x))
+    ring = jnp.maximum(jnp.abs((y - prm[0]) / (0.5 * prm[2])), jnp.abs((z - prm[1]) / (0.5 * prm[3])))
+    sign_front = nx < -0.5
+    sign = _where(sign_front, _where((ring > 0.78) | (ring < 0.25), c2, c1), (0.55, 0.55, 0.56))
+    angle = jnp.arctan2(y - g[1], x - g[0])
+    trunk = _scale(c1, 0.75 + 0.5 * value_noise2(seed, angle * 4.0, z * 3.0))
+    leaf = value_noise3(seed, x / 0.35, y / 0.35, z / 0.35)
+    crown = _scale(_lerp(c2, c1, leaf), 0.7 + 0.3 * jnp.clip((z - g[2]) / g[5] + 0.5, 0.0, 1.0))
+    f = z / jnp.maximum(prm[4], 0.5)
+    ped = _where(f < 0.47, c2, c1)
+    ped = _where(f >= 0.81, prm[:3], ped)
+    ped = _where(f >= 0.92, _scale((1.0, 0.8, 0.6), prm[3]), ped)
+
+    albedo = ped
+    for k, value in ((S.CROWN, crown), (S.TRUNK, trunk), (S.SIGN, sign), (S.POLE, pole), (S.CAR_CABIN, cabin),
+                     (S.CAR_BODY, car), (S.BUILDING, bld), (S.SIDEWALK, sw_alb), (S.ROAD, road_alb)):
+        albedo = _where(cat == k, value, albedo)
+    glass = ((cat == S.BUILDING) & bld_glass) | ((cat == S.CAR_CABIN) & cab_glass)
+    retro = ((cat == S.ROAD) & road_retro) | ((cat == S.CAR_BODY) & (plate | lamp)) | ((cat == S.SIGN) & sign_front)
+    return tuple(jnp.clip(a, 0.0, 1.0) for a in albedo), glass, retro
+
+
+def sky_color(scene: S.Scene, dirs):
+    """Sky radiance for world directions ``(dx, dy, dz)``: gradient plus soft clouds (3-tuple)."""
+    dx, dy, dz = dirs
+    zen, hor = scene.sky[0], scene.sky[1]
+    w = jnp.sqrt(jnp.clip(dz / 0.45, 0.0, 1.0))
+    base = tuple(hor[i] + w * (zen[i] - hor[i]) for i in range(3))
+    inv = 1.5 / (jnp.maximum(dz, 0.0) + 0.08)
+    u, v = dx * inv, dy * inv
+    seed = scene.texture_seed + jnp.uint32(17)
+    cloud = 0.65 * value_noise2(seed, u, v) + 0.35 * value_noise2(seed, 3 * u, 3 * v)
+    cover = 0.8 * jnp.clip((cloud - 0.55) / 0.25, 0.0, 1.0) * jnp.clip(dz * 8.0, 0.0, 1.0)
+    return _lerp(base, (0.93, 0.93, 0.94), cover)
+
+
+def shade(scene: S.Scene, albedo, normals, distance, lit):
+    """Lambertian radiance with hemispherical ambient, cast shadows and distance haze.
+
+    Args:
+      scene: one scene.
+      albedo: 3-tuple of ``(R,)`` albedos.
+      normals: ``(nx, ny, nz)`` unit normals.
+      distance: ``(R,)`` distance from the camera, metres.
+      lit: ``(R,)`` bool, False where the sun is blocked.
+
+    Returns:
+      3-tuple of ``(R,)`` radiances (display space, about [0, 1.3]).
+    """
+    sun, ambient, exposure = scene.light[0], scene.light[1], scene.light[2]
+    nx, ny, nz = normals
+    lambert = jnp.maximum(nx * scene.sun_dir[0] + ny * scene.sun_dir[1] + nz * scene.sun_dir[2], 0.0)
+    lambert = jnp.where(lit, lambert, 0.0)
+    irradiance = ambient * (0.75 + 0.25 * nz) + sun * lambert
+    haze = 1.0 - jnp.exp(-distance / 600.0)
+    return tuple(exposure * (a * irradiance + haze * (scene.sky[1, i] - a * irradiance)) for i, a in enumerate(albedo))
+
+
+_CATEGORY_GAIN = (0.0, 0.8, 0.8, 0.7, 0.6, 0.6, 0.6, 1.0, 0.8, 1.2, 0.7)
+
+
+def lidar_intensity(scene: S.Scene, prim_id, albedo, glass, retro, cos_incidence):
+    """Reflectance in [0, 1] before noise: material gain, brightness, incidence."""
+    (cat,) = gather_rows(scene.category, prim_id)
+    gain = jnp.asarray(_CATEGORY_GAIN, jnp.float32)[cat]
+    lum = 0.3 * albedo[0] + 0.59 * albedo[1] + 0.11 * albedo[2]
+    value = gain * (0.15 + 0.7 * lum) * (0.5 + 0.5 * jnp.abs(cos_incidence))
+    value = jnp.where(retro, 0.9, value)
+    return jnp.where(glass, 0.04, value)

@@ -1,0 +1,398 @@
+"""Evaluation of the stage chain on a split with fixed decalibrations.
+
+``eval.py`` at the repository root is the command line; this module is the
+library a notebook can call too:
+
+- :func:`frame_batches`: frames (KITTI readers, synthetic scenes) -> the
+  batch contract of :mod:`lccnet_jax.data.pipeline`, for sources that are not
+  TFDS datasets.
+- :func:`evaluate`: runs the jitted chain (:func:`lccnet_jax.refine.refine_decalibrated`)
+  over batches, each frame starting from its row of the decalibration CSV, and
+  returns the per-frame errors after every stage, the tables, the multi-frame
+  analysis and the timing.
+- :func:`write_outputs`: ``table.md``, ``summary.json``, ``per_frame.json``,
+  ``tables.csv``, ``per_frame.csv``, ``errors_per_stage.png`` and
+  ``overlays/*.png``.
+
+Multi-frame analysis (the paper's temporal filtering): trial ``j`` applies the
+CSV row of record ``j`` (``j < multi_frame_trials``) to every one of the first
+``multi_frame_frames`` records, refines each, takes the median of the
+estimated extrinsics per stage (:func:`lccnet_jax.refine.multi_frame_median`)
+and scores it with ``E = T_true @ inv(T_median)``. Its table gives mean,
+median and std over the trials. The frames of a trial must share one
+ground-truth extrinsic (one sequence / rig); a trial whose frames do not is
+left out and counted.
+
+Timing: the chain is compiled ahead of time (``lower().compile()``, the
+compile time reported apart), every call is followed by ``block_until_ready``;
+the per-batch latency of the whole chain and of a one-stage chain (the
+per-stage latency: re-projection + network) are medians over repeated calls
+on the first batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+import time
+from typing import Any, Iterable, Iterator
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lccnet_jax.data.pipeline import fit_points, place_on_canvas
+from lccnet_jax.data.record import Frame
+from lccnet_jax.evaluation import metrics as M
+from lccnet_jax.evaluation import plots, report
+from lccnet_jax.geometry import CANVAS_HW, decalibration_from_params
+from lccnet_jax.refine import multi_frame_median, num_stages, refine_decalibrated, stack_variables, stage_variables
+
+PathLike = str | os.PathLike
+_BATCH_KEYS = ("image", "native_hw", "points_cam", "valid", "K", "T_cam_lidar", "index")
+
+
+# ----------------------------------------------------------------------------- batches
+
+
+def frame_batches(
+    frames: Iterable[Frame],
+    *,
+    batch_size: int,
+    num_points: int,
+    canvas_hw: tuple[int, int] = CANVAS_HW,
+    seed: int = 0,
+) -> Iterator[dict]:
+    """Batches in the pipeline's contract from an iterable of frames (record index = position).
+
+    Clouds larger than ``num_points`` are cropped to a random subset drawn from
+    ``default_rng([seed, index])``, as the evaluation pipeline does; the last
+    batch may be smaller.
+    """
+    if batch_size < 1 or num_points < 1:
+        raise ValueError(f"batch_size and num_points must be >= 1, got {batch_size}, {num_points}")
+    buf: list[dict] = []
+    for index, frame in enumerate(frames):
+        points, valid = fit_points(frame.points_cam, np.random.default_rng([seed, index]), num_points=num_points)
+        buf.append({
+            "image": place_on_canvas(frame.image, canvas_hw=canvas_hw),
+            "native_hw": np.asarray(frame.image_hw, np.int32),
+            "points_cam": points, "valid": valid,
+            "K": np.asarray(frame.K, np.float32), "T_cam_lidar": np.asarray(frame.T_cam_lidar, np.float32),
+            "index": np.int64(index),
+        })
+        if len(buf) == batch_size:
+            yield {k: np.stack([b[k] for b in buf]) for k in _BATCH_KEYS}
+            buf = []
+    if buf:
+        yield {k: np.stack([b[k] for b in buf]) for k in _BATCH_KEYS}
+
+
+def open_batches(
+    *,
+    dataset: str,
+    split: str,
+    batch_size: int,
+    num_points: int,
+    canvas_hw: tuple[int, int] = CANVAS_HW,
+    seed: int = 0,
+    data_dir: PathLike = "~/tensorflow_datasets",
+    builder_config: str | None = None,
+    manual_dir: PathLike | None = None,
+    kitti_root: PathLike | None = None,
+    sequence: str = "00",
+    num_frames: int = 0,
+) -> tuple[int, Iterator[dict]]:
+    """``(number of records, batch iterator)`` of an evaluation source, in record order.
+
+    Sources: a KITTI odometry folder read directly (``kitti_root`` + ``sequence``),
+    ``dataset="random"`` (noise frames of :mod:`lccnet_jax.train.random_data`,
+    ``num_frames`` of them, default 16; for smoke tests), or a TFDS builder
+    (``lccnet_synthetic``, ``kitti_odometry``) through the evaluation pipeline.
+    """
+    if kitti_root:
+        from lccnet_jax.data import KittiOdometry
+
+        frames = KittiOdometry(pathlib.Path(kitti_root).expanduser(), sequence)
+        return len(frames), frame_batches(frames, batch_size=batch_size, num_points=num_points,
+                                          canvas_hw=canvas_hw, seed=seed)
+    from lccnet_jax.data.pipeline import make_dataset, open_source
+
+    if dataset == "random":
+        from lccnet_jax.train.random_data import RandomFrames
+
+        source = RandomFrames(num_frames or 16, image_hw=canvas_hw, num_points=num_points, seed=seed,
+                              name=f"random/{split}")
+    else:
+        source = open_source(dataset, data_dir=pathlib.Path(data_dir).expanduser(), config=builder_config,
+                             split=split, manual_dir=pathlib.Path(manual_dir).expanduser() if manual_dir else None)
+    batches = make_dataset(source, split=split, batch_size=batch_size, num_points=num_points, seed=seed,
+                           train=False, canvas_hw=canvas_hw)
+    return len(source), batches
+
+
+def pad_batch(batch: dict, batch_size: int) -> tuple[dict, int]:
+    """Pads a short batch to ``batch_size`` by repeating its last example (one compilation)."""
+    n = int(batch["index"].shape[0])
+    if n > batch_size:
+        raise ValueError(f"batch of {n} examples exceeds batch_size {batch_size}")
+    if n == batch_size:
+        return batch, n
+    return {k: np.concatenate([v, np.repeat(v[-1:], batch_size - n, axis=0)]) for k, v in batch.items()}, n
+
+
+# ----------------------------------------------------------------------------- running
+
+
+@dataclasses.dataclass
+class EvalRun:
+    """Everything :func:`evaluate` measured (numpy, frames in evaluation order).
+
+    Attributes:
+      indices: ``(N,)`` record indices.
+      visible: ``(N,)`` initially visible points.
+      residuals: ``(K + 1, N, 4, 4)`` error transforms, initial first.
+      errors: ``(K + 1, N, 8)`` metrics (:data:`lccnet_jax.evaluation.metrics.METRICS`).
+      T_cam_lidar_hat: ``(K, N, 4, 4)`` estimated extrinsic after each stage.
+      summary: JSON-able summary (tables, counts, multi-frame, timing, config).
+      overlays: ``[(index, image, K, [clouds], [labels])]`` for the first frames.
+    """
+
+    indices: np.ndarray
+    visible: np.ndarray
+    residuals: np.ndarray
+    errors: np.ndarray
+    T_cam_lidar_hat: np.ndarray
+    summary: dict
+    overlays: list
+
+
+def _device_args(batch: dict, G: np.ndarray) -> dict:
+    return dict(image=jnp.asarray(batch["image"]), points_cam=jnp.asarray(batch["points_cam"]),
+                K=jnp.asarray(batch["K"]), T_cam_lidar=jnp.asarray(batch["T_cam_lidar"]),
+                G=jnp.asarray(G, jnp.float32), valid=jnp.asarray(batch["valid"]),
+                native_hw=jnp.asarray(batch["native_hw"]))
+
+
+def _decalibrations(params: np.ndarray) -> np.ndarray:
+    return np.asarray(decalibration_from_params(jnp.asarray(params, jnp.float32)), np.float64)
+
+
+def _median_ms(fn, repeats: int) -> float:
+    times = []
+    for _ in range(int(repeats)):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
+def _time_chain(model, stacked, args: dict, *, repeats: int, batch_size: int) -> tuple[Any, dict]:
+    """AOT-compiles the chain (and a one-stage chain) and times both, synchronised."""
+    t0 = time.perf_counter()
+    compiled = refine_decalibrated.lower(model, stacked, **args).compile()
+    compile_s = time.perf_counter() - t0
+    k = num_stages(stacked)
+    timing = {"device": str(jax.devices()[0]), "batch_size": batch_size, "num_stages": k, "compile_s": compile_s}
+    if repeats <= 0:
+        return compiled, timing
+    one = stack_variables([stage_variables(stacked, 0)])
+    t0 = time.perf_counter()
+    compiled_one = refine_decalibrated.lower(model, one, **args).compile()
+    compile_one_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(stacked, **args))  # warm-up (allocation), not timed
+    jax.block_until_ready(compiled_one(one, **args))
+    chain_ms = _median_ms(lambda: compiled(stacked, **args), repeats)
+    stage_ms = _median_ms(lambda: compiled_one(one, **args), repeats)
+    timing.update({
+        "compile_one_stage_s": compile_one_s,
+        "chain_ms_per_batch": chain_ms,
+        "chain_ms_per_frame": chain_ms / batch_size,
+        "stage_ms_per_batch": stage_ms,
+        "stage_ms_per_frame": stage_ms / batch_size,
+        "timing_repeats": int(repeats),
+    })
+    return compiled, timing
+
+
+def evaluate(
+    model,
+    stacked_variables: dict,
+    batches: Iterable[dict],
+    decalibration_params: np.ndarray,
+    *,
+    batch_size: int,
+    max_frames: int = 0,
+    multi_frame_trials: int = 10,
+    multi_frame_frames: int = 100,
+    num_overlays: int = 3,
+    timing_repeats: int = 5,
+) -> EvalRun:
+    """Runs the chain over the batches and scores every stage.
+
+    Args:
+      model: the ``LCCNet`` of all stages.
+      stacked_variables: stacked stage variables (:func:`lccnet_jax.refine.stack_variables`).
+      batches: batches in the pipeline's contract (``index`` = CSV id).
+      decalibration_params: ``(n, 6)`` ``H_init`` parameters; row ``i`` for record ``i``.
+      batch_size: the compiled batch size (short batches are padded).
+      max_frames: stop after records ``0 .. max_frames - 1`` (0 = all).
+      multi_frame_trials: fixed miscalibrations of the multi-frame analysis (0 = off).
+      multi_frame_frames: frames per trial (the first records).
+      num_overlays: frames kept for overlay images.
+      timing_repeats: calls per latency median (0: compile time only, no latency).
+
+    Returns:
+      :class:`EvalRun`.
+    """
+    params = np.asarray(decalibration_params, np.float64)
+    k = num_stages(stacked_variables)
+    trials = min(int(multi_frame_trials), params.shape[0])
+    G_trials = _decalibrations(params[:trials]) if trials else np.zeros((0, 4, 4))
+    compiled, timing, loop_ms = None, {}, []
+    idx, vis, res, T_hat, overlays = [], [], [], [], []
+    mf = [{"T_hat": [], "T_true": [], "visible": []} for _ in range(trials)]
+    wall0 = time.perf_counter()
+    for batch in batches:
+        batch = {key: np.asarray(batch[key]) for key in _BATCH_KEYS}
+        keep = batch["index"] < max_frames if max_frames else np.ones(batch["index"].shape, bool)
+        if not keep.any():
+            break
+        batch = {key: v[keep] for key, v in batch.items()}
+        if batch["index"].max() >= params.shape[0]:
+            raise ValueError(f"record {int(batch['index'].max())} has no decalibration row "
+                             f"(the file has {params.shape[0]}); regenerate it for this split")
+        batch, n = pad_batch(batch, batch_size)
+        G = _decalibrations(params[batch["index"]])
+        args = _device_args(batch, G)
+        if compiled is None:
+            compiled, timing = _time_chain(model, stacked_variables, args, repeats=timing_repeats, batch_size=batch_size)
+        t0 = time.perf_counter()
+        out, visible = jax.device_get(compiled(stacked_variables, **args))
+        loop_ms.append((time.perf_counter() - t0) * 1e3)
+        idx.append(batch["index"][:n])
+        vis.append(np.asarray(visible)[:n])
+        res.append(np.concatenate([np.linalg.inv(G)[None], np.asarray(out.RT, np.float64)], axis=0)[:, :n])
+        T_hat.append(np.asarray(out.T_cam_lidar, np.float64)[:, :n])
+        for b in range(n):
+            if len(overlays) < num_overlays and visible[b] > M.MIN_VISIBLE_POINTS:
+                overlays.append(_overlay_item(batch, b, G[b], np.asarray(out.G_hat[-1, b], np.float64)))
+        in_mf = batch["index"][:n] < multi_frame_frames
+        if trials and in_mf.any():
+            for j in range(trials):
+                args_j = dict(args, G=jnp.asarray(np.broadcast_to(G_trials[j], G.shape), jnp.float32))
+                out_j, vis_j = jax.device_get(compiled(stacked_variables, **args_j))
+                mf[j]["T_hat"].append(np.asarray(out_j.T_cam_lidar, np.float64)[:, :n][:, in_mf])
+                mf[j]["T_true"].append(batch["T_cam_lidar"][:n][in_mf].astype(np.float64))
+                mf[j]["visible"].append(np.asarray(vis_j)[:n][in_mf])
+    if compiled is None:
+        raise ValueError("no frame to evaluate (empty split or max_frames excludes every record)")
+    timing["eval_wall_s"] = time.perf_counter() - wall0
+    timing["loop_ms_per_batch_with_transfer"] = float(np.median(loop_ms))
+
+    indices, visible = np.concatenate(idx), np.concatenate(vis)
+    residuals = np.concatenate(res, axis=1)
+    T_hat = np.concatenate(T_hat, axis=1)
+    errors = M.error_metrics(residuals)
+    ok = visible > M.MIN_VISIBLE_POINTS
+    summary = {
+        "frames": {"total": int(indices.size), "evaluated": int(ok.sum()), "skipped": int((~ok).sum()),
+                   "skipped_indices": indices[~ok].tolist(), "min_visible_points": M.MIN_VISIBLE_POINTS},
+        "num_stages": k,
+        "single_frame": M.stage_table(errors[:, ok]),
+        "multi_frame": _multi_frame_summary(mf, G_trials, frames=multi_frame_frames),
+        "timing": timing,
+    }
+    return EvalRun(indices, visible, residuals, errors, T_hat, summary, overlays)
+
+
+def _multi_frame_summary(mf: list[dict], G_trials: np.ndarray, *, frames: int) -> dict:
+    rows, left_out = [], []
+    for j, trial in enumerate(mf):
+        if not trial["T_hat"]:
+            continue
+        T_hat = np.concatenate(trial["T_hat"], axis=1)
+        T_true = np.concatenate(trial["T_true"], axis=0)
+        ok = np.concatenate(trial["visible"]) > M.MIN_VISIBLE_POINTS
+        if not ok.any() or np.abs(T_true[ok] - T_true[ok][0]).max() > 1e-5:
+            left_out.append(j)  # nothing visible, or frames from rigs with different extrinsics
+            continue
+        median = np.asarray(multi_frame_median(jnp.asarray(T_hat[:, ok], jnp.float32)), np.float64)
+        E = np.concatenate([np.linalg.inv(G_trials[j])[None], M.residual_from_extrinsics(T_true[ok][0], median)])
+        rows.append(M.error_metrics(E))
+    table = M.stage_table(np.stack(rows, axis=1)) if rows else []
+    return {"num_trials": len(rows), "num_frames": int(frames), "left_out_trials": left_out, "table": table}
+
+
+def _overlay_item(batch: dict, b: int, G: np.ndarray, G_hat: np.ndarray):
+    h, w = batch["native_hw"][b]
+    points = batch["points_cam"][b][batch["valid"][b]].astype(np.float64)
+    seen = points @ G[:3, :3].T + G[:3, 3]
+    corr = np.linalg.inv(G_hat)
+    estimated = seen @ corr[:3, :3].T + corr[:3, 3]
+    return (int(batch["index"][b]), batch["image"][b, :h, :w], batch["K"][b].astype(np.float64),
+            [seen, estimated, points], ["initial extrinsic", "estimated extrinsic", "ground truth"])
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def per_frame_records(run: EvalRun) -> list[dict]:
+    """JSON-able per-frame records: index, visible points, skipped, errors and residual per stage."""
+    ok = run.visible > M.MIN_VISIBLE_POINTS
+    return [
+        {"index": int(run.indices[i]), "visible_points": int(run.visible[i]), "skipped": bool(not ok[i]),
+         "errors": [M.metrics_dict(run.errors[s, i]) for s in range(run.errors.shape[0])],
+         "residual": run.residuals[:, i].reshape(-1, 16).tolist()}
+        for i in range(run.indices.size)
+    ]
+
+
+def write_outputs(out_dir: PathLike, run: EvalRun, *, config: dict | None = None) -> dict[str, pathlib.Path]:
+    """Writes every output file of an evaluation; returns ``{name: path}``."""
+    out_dir = pathlib.Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = dict(run.summary, config=config or {})
+    ok = run.visible > M.MIN_VISIBLE_POINTS
+    tables = {"single_frame": summary["single_frame"], "multi_frame": summary["multi_frame"]["table"]}
+    paths = {
+        "table_md": out_dir / "table.md",
+        "summary_json": report.write_json(out_dir / "summary.json", summary),
+        "per_frame_json": report.write_json(out_dir / "per_frame.json", per_frame_records(run)),
+        "tables_csv": report.write_table_csv(out_dir / "tables.csv", tables),
+        "per_frame_csv": report.write_per_frame_csv(out_dir / "per_frame.csv", run.indices, run.errors, skipped=~ok),
+        "errors_png": plots.plot_error_distributions(
+            out_dir / "errors_per_stage.png", run.errors[:, ok], stage_labels=M.stage_names(run.errors.shape[0] - 1),
+            title=f"{int(ok.sum())} frames"),
+    }
+    paths["table_md"].write_text(report.markdown_report(summary), encoding="utf-8")
+    for index, image, K, clouds, labels in run.overlays:
+        paths[f"overlay_{index}"] = plots.save_overlay_panel(out_dir / "overlays" / f"frame_{index:06d}.png",
+                                                             image, K, clouds, labels)
+    return paths
+
+
+def decalibration_rows(path: PathLike, n: int, *, max_translation_m: float, max_rotation_deg: float,
+                       seed: int) -> np.ndarray:
+    """The ``(n, 6)`` CSV rows for records ``0 .. n-1``: read, or generated with ``seed`` and written.
+
+    An existing file may hold more rows than ``n`` (e.g. a full sequence when
+    evaluating its first frames) but must have every id ``0 .. n-1``.
+    """
+    from lccnet_jax.data import decal_csv
+
+    path = pathlib.Path(path)
+    if not path.exists():
+        params = decal_csv.generate_decalibrations(n, max_translation_m=max_translation_m,
+                                                   max_rotation_deg=max_rotation_deg, seed=seed)
+        decal_csv.write_decalibrations(path, params)
+        return params
+    ids, params = decal_csv.read_decalibrations(path)
+    lookup = dict(zip(ids.tolist(), range(len(ids))))
+    missing = [i for i in range(n) if i not in lookup]
+    if missing:
+        raise ValueError(f"decalibration file {path} has no row for ids {missing[:10]}"
+                         f"{' ...' if len(missing) > 10 else ''} ({len(missing)} of the {n} records)")
+    return params[[lookup[i] for i in range(n)]]
+

@@ -1,0 +1,124 @@
+"""Checks of a training config, run before any data is read or anything compiled.
+
+Each problem raises with the offending field and value: ``ValueError`` for
+bad values (an unknown dataset, a range that is not one of the five, a
+batch that does not split over the devices), ``FileNotFoundError`` for
+missing folders (KITTI data, ``init_from``). Unknown fields are rejected
+earlier, by the locked ConfigDict / the command-line parser.
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+
+from lccnet_jax.train.state import COMPUTE_DTYPES, SCHEDULES
+
+# The five range models of LCCNet, (max_translation_m, max_rotation_deg).
+RANGES = {1: (1.5, 20.0), 2: (1.0, 10.0), 3: (0.5, 5.0), 4: (0.2, 2.0), 5: (0.1, 1.0)}
+DATASETS = ("lccnet_synthetic", "kitti_odometry", "random")  # random: noise frames for smoke tests
+
+
+def _fail(field: str, value, why: str):
+    raise ValueError(f"config.{field} = {value!r}: {why}")
+
+
+def _positive_int(c, field: str, *, allow_zero: bool = False):
+    value = c
+    for part in field.split("."):
+        value = value[part]
+    low = 0 if allow_zero else 1
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        _fail(field, value, f"must be an int >= {low}")
+
+
+def _hw(c, field: str):
+    section, name = field.split(".")
+    value = c[section][name]
+    if len(value) != 2 or not all(isinstance(v, int) and v >= 8 for v in value):
+        _fail(field, value, "must be (height, width), two ints >= 8")
+
+
+def check_config(c, *, num_devices: int = 1) -> None:
+    """Validates ``c`` (a ConfigDict with the fields of ``configs/common.py``).
+
+    Raises:
+      ValueError: a bad value, naming the field.
+      FileNotFoundError: a missing data folder or ``init_from``.
+    """
+    if not c.workdir:
+        _fail("workdir", c.workdir, "must name the run's folder")
+    # Range.
+    index = c.range.index
+    t, r = c.range.max_translation_m, c.range.max_rotation_deg
+    if index == 0:  # a custom range
+        if not (t > 0 and r > 0 and r <= 180):
+            _fail("range", (t, r), "a custom range (index 0) needs max_translation_m > 0 and 0 < max_rotation_deg <= 180")
+    elif index not in RANGES:
+        _fail("range.index", index, f"must be one of {sorted(RANGES)} (or 0 for a custom range)")
+    elif not (math.isclose(t, RANGES[index][0]) and math.isclose(r, RANGES[index][1])):
+        _fail(
+            "range", (t, r),
+            f"range {index} is +-{RANGES[index][0]} m / +-{RANGES[index][1]} deg; set range.index=0 for a custom range",
+        )
+    # Data.
+    if c.data.dataset not in DATASETS:
+        _fail("data.dataset", c.data.dataset, f"must be one of {DATASETS}")
+    _hw(c, "data.canvas_hw")
+    _hw(c, "model.input_hw")
+    _positive_int(c, "data.num_points")
+    _positive_int(c, "data.worker_count", allow_zero=True)
+    if not 0 <= c.data.jitter < 1:
+        _fail("data.jitter", c.data.jitter, "must be in [0, 1)")
+    _check_data_dir(c)
+    # Model and optimiser.
+    if not c.model.width > 0:
+        _fail("model.width", c.model.width, "must be > 0")
+    _positive_int(c, "model.max_displacement", allow_zero=True)
+    if c.model.resnet18_pth and not pathlib.Path(c.model.resnet18_pth).expanduser().is_file():
+        raise FileNotFoundError(f"config.model.resnet18_pth = {c.model.resnet18_pth!r}: no such file")
+    if c.train.compute_dtype not in COMPUTE_DTYPES:
+        _fail("train.compute_dtype", c.train.compute_dtype, f"must be one of {sorted(COMPUTE_DTYPES)}")
+    if not (math.isfinite(c.optim.learning_rate) and c.optim.learning_rate > 0):
+        _fail("optim.learning_rate", c.optim.learning_rate, "must be a positive finite number")
+    if c.optim.weight_decay < 0:
+        _fail("optim.weight_decay", c.optim.weight_decay, "must be >= 0")
+    if c.optim.schedule not in SCHEDULES:
+        _fail("optim.schedule", c.optim.schedule, f"must be one of {SCHEDULES}")
+    _positive_int(c, "optim.warmup_steps", allow_zero=True)
+    # Loop.
+    for field in ("train.batch_size", "train.steps", "train.log_every", "train.keep_checkpoints", "val.batch_size"):
+        _positive_int(c, field)
+    for field in ("train.checkpoint_every", "val.every", "val.num_examples", "val.num_overlays"):
+        _positive_int(c, field, allow_zero=True)
+    for field in ("train.batch_size", "val.batch_size"):
+        section, name = field.split(".")
+        if c[section][name] % num_devices:
+            _fail(field, c[section][name], f"must be divisible by the number of devices ({num_devices})")
+    for field in ("loss.translation_scale", "loss.rotation_scale"):
+        section, name = field.split(".")
+        if c[section][name] < 0:
+            _fail(field, c[section][name], "must be >= 0")
+    if not 0 <= c.loss.point_cloud_weight <= 1:
+        _fail("loss.point_cloud_weight", c.loss.point_cloud_weight, "must be in [0, 1]")
+    if c.init_from and not pathlib.Path(c.init_from).expanduser().exists():
+        raise FileNotFoundError(
+            f"config.init_from = {c.init_from!r}: no such checkpoint folder (train the previous range first, "
+            "or set --config.init_from='' to start from scratch)"
+        )
+
+
+def _check_data_dir(c) -> None:
+    """KITTI needs either built records in data_dir or the raw folder in manual_dir."""
+    if c.data.dataset != "kitti_odometry":
+        return
+    from lccnet_jax.data.pipeline import get_builder
+
+    builder = get_builder(c.data.dataset, data_dir=pathlib.Path(c.data.data_dir).expanduser(), config=c.data.builder_config or None)
+    built = (pathlib.Path(builder.data_dir) / "dataset_info.json").exists()
+    manual = pathlib.Path(c.data.manual_dir).expanduser() if c.data.manual_dir else None
+    if not built and (manual is None or not (manual / "sequences").is_dir()):
+        raise FileNotFoundError(
+            f"config.data: kitti_odometry is not built in {builder.data_dir} and config.data.manual_dir = "
+            f"{c.data.manual_dir!r} has no sequences/ folder; point data.manual_dir at the KITTI odometry folder"
+        )

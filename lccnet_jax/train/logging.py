@@ -1,0 +1,118 @@
+"""Run outputs: TensorBoard summaries, a JSON-lines metrics log, the progress bar.
+
+Only process 0 writes (every process may call these). Files in the workdir:
+
+- ``events.out.tfevents.*``: TensorBoard (tensorboardX) scalars and images;
+- ``metrics.jsonl``: one JSON object per logged step, ``{"step", "kind",
+  ...metrics}`` with ``kind`` ``"train"`` or ``"val"`` (what the learning
+  curve plot reads).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+import sys
+import time
+from typing import Mapping
+
+import jax
+import numpy as np
+
+PathLike = str | os.PathLike
+
+
+def _summary_writer_class():
+    """tensorboardX's SummaryWriter, imported without torch.
+
+    tensorboardX imports torch when it is installed (only to accept torch
+    tensors, which this project never passes), which costs seconds per run;
+    it is hidden during the import when nobody has imported it yet.
+    """
+    if "tensorboardX" in sys.modules or "torch" in sys.modules:
+        from tensorboardX import SummaryWriter
+
+        return SummaryWriter
+    sys.modules["torch"] = None  # makes `import torch` raise ImportError
+    try:
+        from tensorboardX import SummaryWriter
+    finally:
+        del sys.modules["torch"]
+    return SummaryWriter
+
+
+class MetricWriter:
+    """Scalars and images to TensorBoard and ``metrics.jsonl`` (process 0 only)."""
+
+    def __init__(self, workdir: PathLike, *, tensorboard: bool = True):
+        self.active = jax.process_index() == 0
+        self.workdir = pathlib.Path(workdir)
+        self._tb = None
+        self._jsonl = None
+        if self.active:
+            self.workdir.mkdir(parents=True, exist_ok=True)
+            self._jsonl = open(self.workdir / "metrics.jsonl", "a", buffering=1)
+            if tensorboard:
+                self._tb = _summary_writer_class()(os.fspath(self.workdir), flush_secs=30)
+
+    def scalars(self, step: int, values: Mapping[str, float], *, kind: str) -> None:
+        if not self.active:
+            return
+        clean = {k: float(v) for k, v in values.items()}
+        self._jsonl.write(json.dumps({"step": int(step), "kind": kind, "time": time.time(), **clean}) + "\n")
+        if self._tb is not None:
+            for k, v in clean.items():
+                if math.isfinite(v):
+                    self._tb.add_scalar(f"{kind}/{k}", v, int(step))
+
+    def images(self, step: int, images: Mapping[str, np.ndarray]) -> None:
+        """``(H, W, 3)`` uint8 RGB images."""
+        if not self.active or self._tb is None:
+            return
+        for name, image in images.items():
+            self._tb.add_image(name, np.asarray(image), int(step), dataformats="HWC")
+
+    def text(self, tag: str, text: str, step: int = 0) -> None:
+        if self.active and self._tb is not None:
+            self._tb.add_text(tag, text, step)
+
+    def flush(self) -> None:
+        if self._tb is not None:
+            self._tb.flush()
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+            self._tb = None
+        if self._jsonl is not None:
+            self._jsonl.close()
+            self._jsonl = None
+
+
+class Progress:
+    """A tqdm bar over the train steps (process 0 only), showing loss and samples/s."""
+
+    def __init__(self, *, total: int, initial: int, enabled: bool):
+        self._bar = None
+        if enabled and jax.process_index() == 0:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True, smoothing=0.1)
+
+    def update(self, n: int, **postfix) -> None:
+        if self._bar is not None:
+            self._bar.update(n)
+            if postfix:
+                self._bar.set_postfix({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in postfix.items()})
+
+    def write(self, message: str) -> None:
+        if self._bar is not None:
+            self._bar.write(message)
+        elif jax.process_index() == 0:
+            print(message, flush=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()

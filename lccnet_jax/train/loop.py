@@ -1,0 +1,350 @@
+"""The training driver: data, state, compiled steps, validation, checkpoints, logs.
+
+:func:`train_and_evaluate` runs one range model from a config
+(``configs/common.py`` lists every field). In order, so that every mistake
+is reported before anything is compiled:
+
+1. config checks, ``jax.distributed`` (multi-process), the ``data`` mesh;
+2. the TFDS sources (built on first use) and the fixed validation
+   decalibrations (``workdir/val_decalibrations.csv``, one row per record);
+3. the state: resumed from ``workdir/checkpoints`` (parameters, optimiser,
+   BatchNorm statistics, RNG key, data iterator position), else initialised
+   from ``init_from`` (the previous range), else fresh;
+4. the loop: one jitted step per batch; every ``log_every`` steps the means
+   of the train metrics; every ``val.every`` steps a validation pass (mean and
+   median translation / rotation errors after one stage, cm / deg, on the
+   fixed decalibrations) saved with its checkpoint; a checkpoint every
+   ``checkpoint_every`` steps and at the end.
+
+A non-finite loss or gradient stops the run with :class:`NonFiniteLossError`
+naming the step; the checkpoints saved before it are kept (each one was saved
+after a finite step).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+import time
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+
+from lccnet_jax.data import decal_csv
+from lccnet_jax.data.pipeline import make_dataset, open_source
+from lccnet_jax.train import distributed
+from lccnet_jax.train.checkpoint import CONFIG_JSON, Checkpointer, load_variables
+from lccnet_jax.train.config import check_config
+from lccnet_jax.train.logging import MetricWriter, Progress
+from lccnet_jax.train.state import TrainState, build_model, create_train_state, make_optimizer, shape_mismatches
+from lccnet_jax.train.step import EVAL_KEYS, TRAIN_KEYS, make_eval_step, make_train_step
+
+
+class NonFiniteLossError(FloatingPointError):
+    """The loss or the gradients became NaN / infinite."""
+
+
+def enable_compilation_cache(directory: str) -> None:
+    """Keeps compiled steps on disk (``""``: off), so a resumed or repeated run skips compiling."""
+    if directory:
+        path = pathlib.Path(directory).expanduser()
+        path.mkdir(parents=True, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", str(path))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+# --------------------------------------------------------------------------
+# Data.
+
+RANDOM_RECORDS = {"train": 64, "validation": 16}
+
+
+def open_sources(config) -> tuple[Any, Any]:
+    """The train and validation sources of ``config.data`` (TFDS, built on first use, or random frames)."""
+    if config.data.dataset == "random":
+        from lccnet_jax.train.random_data import RandomFrames
+
+        hw, p = tuple(config.data.canvas_hw), config.data.num_points
+        return tuple(
+            RandomFrames(RANDOM_RECORDS[split], image_hw=hw, num_points=p, seed=config.seed + i, name=f"random/{split}")
+            for i, split in enumerate(("train", "validation"))
+        )
+    kwargs = dict(
+        data_dir=pathlib.Path(config.data.data_dir).expanduser(), config=config.data.builder_config or None,
+        manual_dir=pathlib.Path(config.data.manual_dir).expanduser() if config.data.manual_dir else None,
+    )
+    return (
+        open_source(config.data.dataset, split=config.data.train_split, **kwargs),
+        open_source(config.data.dataset, split=config.data.val_split, **kwargs),
+    )
+
+
+# --------------------------------------------------------------------------
+# Validation.
+
+
+class _Head:
+    """The first ``n`` records of a data source (same indices)."""
+
+    def __init__(self, source, n: int):
+        self._source, self._n = source, min(int(n), len(source))
+        self.dataset_info = getattr(source, "dataset_info", None)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i):
+        if not 0 <= int(i) < self._n:
+            raise IndexError(i)
+        return self._source[i]
+
+
+def _pad_batch(local: dict[str, np.ndarray] | None, template: dict[str, np.ndarray], size: int):
+    """Pads a (possibly short or missing) batch to ``size`` rows; returns it and its row mask."""
+    if local is None:
+        local = {k: v[:0] for k, v in template.items()}
+    n = len(local["index"])
+    mask = np.arange(size) < n
+    out = {}
+    for k, v in template.items():
+        v = local[k]
+        pad = np.zeros((size - n,) + v.shape[1:], dtype=v.dtype)
+        out[k] = np.concatenate([v, pad]) if n < size else v
+    return out, mask
+
+
+class Validator:
+    """Validation passes over the first ``num_examples`` records with fixed decalibrations."""
+
+    def __init__(self, config, source, *, decalibrations: np.ndarray, mesh, eval_step):
+        self.config = config
+        n = len(source) if config.val.num_examples == 0 else min(config.val.num_examples, len(source))
+        self.source = _Head(source, n)
+        self.num_examples = n
+        self.decalibrations = decalibrations.astype(np.float32)
+        self.mesh = mesh
+        self.global_bs = int(config.val.batch_size)
+        self.local_bs = distributed.local_batch_size(self.global_bs, mesh)
+        self.num_steps = math.ceil(n / self.global_bs)
+        self.eval_step = distributed.jit_eval_step(eval_step, mesh)
+
+    def _batches(self):
+        it = make_dataset(
+            self.source, split=self.config.data.val_split, batch_size=self.local_bs,
+            num_points=self.config.data.num_points, seed=self.config.seed, train=False,
+            canvas_hw=tuple(self.config.data.canvas_hw), worker_count=0,
+            shard_index=jax.process_index(), shard_count=jax.process_count(),
+            read_threads=self.config.data.read_threads,
+        )
+        template = None
+        for _ in range(self.num_steps):  # the same number of steps on every process
+            local = next(it, None)
+            if local is not None:
+                local = dict(local)
+                local["index"] = np.asarray(local["index"], np.int64)
+                local["decalibration"] = self.decalibrations[local["index"]]
+                template = template or local
+            if template is None:
+                raise ValueError(f"validation split {self.config.data.val_split!r} gave this process no example")
+            yield _pad_batch(local, template, self.local_bs)
+
+    def run(self, variables) -> tuple[dict[str, float], dict[str, np.ndarray]]:
+        """One pass. Returns the summary and (process 0) overlay images."""
+        rows, overlays = [], {}
+        for local, mask in self._batches():
+            batch = distributed.global_batch({k: local[k] for k in EVAL_KEYS}, self.mesh)
+            out = self.eval_step(variables, batch)
+            extra = distributed.global_batch({"mask": mask, "index": local["index"].astype(np.int32)}, self.mesh)
+            got = distributed.gather({**out, **extra})
+            keep = got["mask"]
+            rows.append({k: v[keep] for k, v in got.items()})
+            if len(overlays) < self.config.val.num_overlays and jax.process_index() == 0:
+                overlays.update(_overlays(local, mask, got, limit=self.config.val.num_overlays - len(overlays)))
+        cat = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
+        err_t_cm, err_r_deg = 100.0 * cat["err_t_m"], np.rad2deg(cat["err_r_rad"])
+        init_t_cm, init_r_deg = 100.0 * cat["init_t_m"], np.rad2deg(cat["init_r_rad"])
+        summary = {
+            "err_t_cm_mean": float(err_t_cm.mean()), "err_t_cm_median": float(np.median(err_t_cm)),
+            "err_r_deg_mean": float(err_r_deg.mean()), "err_r_deg_median": float(np.median(err_r_deg)),
+            "init_t_cm_median": float(np.median(init_t_cm)), "init_r_deg_median": float(np.median(init_r_deg)),
+            "num_examples": float(len(err_t_cm)),
+        }
+        # The score that picks the best checkpoint: median translation (m) + median rotation (rad).
+        summary["val_score"] = float(np.median(cat["err_t_m"]) + np.median(cat["err_r_rad"]))
+        return summary, overlays
+
+
+def _overlays(local, mask, got, *, limit: int) -> dict[str, np.ndarray]:
+    """Points on the image: top = as decalibrated (``G @ P``), bottom = corrected (``inv(G_pred) @ G @ P``)."""
+    try:
+        from lccnet_jax.visualize import overlay_points
+    except ImportError:  # pragma: no cover - visualize is optional
+        return {}
+    images = {}
+    for row in np.flatnonzero(mask)[:limit]:
+        index = int(local["index"][row])
+        where = np.flatnonzero((got["index"] == index) & got["mask"])
+        if not len(where):
+            continue
+        G, G_pred = got["G"][where[0]].astype(np.float64), got["G_pred"][where[0]].astype(np.float64)
+        h, w = (int(v) for v in local["native_hw"][row])
+        image = local["image"][row, :h, :w]
+        points = local["points_cam"][row][local["valid"][row]].astype(np.float64)
+        seen = points @ G[:3, :3].T + G[:3, 3]
+        fixed = (seen - G_pred[:3, 3]) @ G_pred[:3, :3]  # inv(G_pred) @ seen
+        K = local["K"][row]
+        images[f"overlay/{index}"] = np.concatenate([overlay_points(image, seen, K), overlay_points(image, fixed, K)], 0)
+    return images
+
+
+# --------------------------------------------------------------------------
+# The loop.
+
+
+def _initial_state(config, model, tx, mesh, abstract, key, checkpointer, log) -> tuple[TrainState, bytes | None]:
+    """Resumed, fine-tuned from ``init_from``, or fresh; always replicated on the mesh."""
+    rep = distributed.replicated(mesh)
+    if config.resume and checkpointer.latest_step() is not None:
+        target = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep), abstract)
+        state, data_state, step = checkpointer.restore(target)
+        log(f"resumed from {checkpointer.workdir / 'checkpoints' / str(step)}")
+        return state, data_state
+    variables = None
+    if config.init_from:
+        variables, _ = load_variables(config.init_from)
+        problems = shape_mismatches(abstract.variables, variables)
+        if problems:
+            raise ValueError(
+                f"config.init_from = {config.init_from!r} does not fit this model: {'; '.join(problems[:8])}"
+            )
+        log(f"initialised from {config.init_from}")
+    elif config.model.resnet18_pth:
+        from lccnet_jax.models import init_lccnet
+
+        variables = init_lccnet(jax.random.split(key)[0], model, resnet18_pth=config.model.resnet18_pth)
+    if variables is None:
+        return distributed.jit_init(lambda: create_train_state(key, model, tx), mesh)(), None
+    variables = distributed.replicate(variables, mesh)
+    return distributed.jit_init(lambda v: create_train_state(key, model, tx, variables=v), mesh)(variables), None
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
+    """Trains one range model as configured; returns the last validation summary.
+
+    Raises:
+      ValueError / FileNotFoundError: a bad config, data folder or checkpoint
+        (before compiling).
+      NonFiniteLossError: the loss became NaN or infinite.
+    """
+    distributed.initialize(**config.distributed)
+    mesh = distributed.make_mesh()
+    check_config(config, num_devices=mesh.devices.size)
+    workdir = pathlib.Path(config.workdir).expanduser()
+    config_dict = json.loads(config.to_json())
+    if jax.process_index() == 0:
+        workdir.mkdir(parents=True, exist_ok=True)
+        (workdir / CONFIG_JSON).write_text(json.dumps(config_dict, indent=2) + "\n")
+    writer = MetricWriter(workdir)
+    progress = Progress(total=config.train.steps, initial=0, enabled=config.train.progress_bar)
+    log = progress.write
+
+    # Data first: a missing or bad dataset is reported before any compilation.
+    train_source, val_source = open_sources(config)
+    csv_path = pathlib.Path(config.val.decalibration_csv or workdir / "val_decalibrations.csv").expanduser()
+    decal_kwargs = dict(max_translation_m=config.range.max_translation_m, max_rotation_deg=config.range.max_rotation_deg)
+    if jax.process_index() == 0 or csv_path.exists():
+        decalibrations = decal_csv.load_or_create_decalibrations(csv_path, len(val_source), seed=config.val.seed, **decal_kwargs)
+    else:
+        decalibrations = decal_csv.generate_decalibrations(len(val_source), seed=config.val.seed, **decal_kwargs)
+
+    # Model, optimiser, state.
+    model = build_model(config.model, compute_dtype=config.train.compute_dtype)
+    tx, schedule = make_optimizer(config.optim, total_steps=config.train.steps)
+    key = jax.random.PRNGKey(config.seed)
+    abstract = jax.eval_shape(lambda: create_train_state(key, model, tx))
+    checkpointer = Checkpointer(workdir, keep=config.train.keep_checkpoints, config=config_dict)
+    state, data_state = _initial_state(config, model, tx, mesh, abstract, key, checkpointer, log)
+    start = int(jax.device_get(state.step))
+
+    train_iter = make_dataset(
+        train_source, split=config.data.train_split,
+        batch_size=distributed.local_batch_size(config.train.batch_size, mesh),
+        num_points=config.data.num_points, seed=config.seed, train=True, canvas_hw=tuple(config.data.canvas_hw),
+        worker_count=config.data.worker_count, shard_index=jax.process_index(), shard_count=jax.process_count(),
+        jitter=config.data.jitter, read_threads=config.data.read_threads,
+    )
+    if data_state is not None:
+        train_iter.set_state(data_state)
+
+    canvas_hw = tuple(config.data.canvas_hw)
+    train_step = distributed.jit_train_step(
+        make_train_step(
+            model, tx, max_translation_m=config.range.max_translation_m,
+            max_rotation_deg=config.range.max_rotation_deg, canvas_hw=canvas_hw, loss_weights=dict(config.loss),
+        ),
+        mesh, state,
+    )
+    validator = Validator(config, val_source, decalibrations=decalibrations, mesh=mesh,
+                          eval_step=make_eval_step(model, canvas_hw=canvas_hw))
+
+    total = int(config.train.steps)
+    progress.update(start)
+    summary: dict[str, float] = {}
+    window: list[dict[str, float]] = []
+    t_window, timed = time.perf_counter(), 0
+    try:
+        local = next(train_iter) if start < total else None
+        for step in range(start + 1, total + 1):
+            t0 = time.perf_counter()
+            lr = np.float32(schedule(step - 1))  # update number step - 1 (0-based)
+            state, metrics = train_step(state, distributed.global_batch({k: local[k] for k in TRAIN_KEYS}, mesh), lr)
+            validate = bool(config.val.every and step % config.val.every == 0) or step == total
+            save = validate or bool(config.train.checkpoint_every and step % config.train.checkpoint_every == 0)
+            # Where the iterator stands after this step's batch; then read the next batch while the step runs.
+            data_state = train_iter.get_state() if save else None
+            local = next(train_iter) if step < total else None
+            metrics = jax.device_get(metrics)
+            if step == start + 1:
+                log(f"step {step}: compile + first step {time.perf_counter() - t0:.1f} s")
+                t_window, timed = time.perf_counter(), 0  # samples/s counts the steps after the compiled one
+            else:
+                timed += 1
+            if not bool(metrics["finite"]):
+                last = checkpointer.latest_step()
+                raise NonFiniteLossError(
+                    f"non-finite loss or gradient at step {step} (loss={float(metrics['loss'])}, "
+                    f"grad_norm={float(metrics['grad_norm'])}); stopping. Last good checkpoint: "
+                    + (f"{workdir / 'checkpoints' / str(last)}" if last is not None else "none saved")
+                )
+            window.append({k: float(v) for k, v in metrics.items() if k != "finite"})
+            progress.update(1, loss=window[-1]["loss"])
+            if step % config.train.log_every == 0 or step == total:
+                elapsed = time.perf_counter() - t_window
+                means = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
+                if timed:
+                    means["samples_per_s"] = timed * config.train.batch_size / max(elapsed, 1e-9)
+                writer.scalars(step, means, kind="train")
+                progress.update(0, loss=means["loss"], **({"samples_s": means["samples_per_s"]} if timed else {}))
+                window, t_window, timed = [], time.perf_counter(), 0
+            if validate:
+                summary, images = validator.run(state.variables)
+                writer.scalars(step, summary, kind="val")
+                writer.images(step, images)
+                log(
+                    f"step {step}: val median {summary['err_t_cm_median']:.1f} cm / {summary['err_r_deg_median']:.2f} deg "
+                    f"(mean {summary['err_t_cm_mean']:.1f} cm / {summary['err_r_deg_mean']:.2f} deg; initial median "
+                    f"{summary['init_t_cm_median']:.1f} cm / {summary['init_r_deg_median']:.2f} deg)"
+                )
+            if save:
+                checkpointer.save(step, state, data_state=data_state, metrics=summary if validate else None)
+                log(f"step {step}: checkpoint saved")
+            if save:
+                t_window, timed = time.perf_counter(), 0  # do not count validation and saving in samples/s
+    finally:
+        checkpointer.close()
+        writer.close()
+        progress.close()
+    return summary

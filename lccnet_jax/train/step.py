@@ -1,0 +1,188 @@
+"""The jitted train and evaluation steps (everything after the host batch is on device).
+
+One train step, for a batch of calibrated clouds::
+
+    key   = fold_in(state.key, state.step)
+    G     = sample_decalibration(key, range, batch_shape=(B,))   # global batch B
+    depth = depth_image(G @ points_cam, K, canvas, valid)        # Z-buffer
+    rgb_in, depth_in = prepare_rgb(image), prepare_depth(depth)  # canvas -> network input
+    t, q  = model.apply(..., train=True)                         # BN in train mode
+    loss  = lccnet_loss(t, q, G, points_cam, valid)
+    grads -> optax update
+
+The decalibrations are drawn for the *global* batch from a replicated key,
+so one device and N devices (or N processes) see the same ``G``. The step is
+written for the global batch: under ``jax.jit`` with the batch sharded over
+a ``data`` mesh axis (see :mod:`lccnet_jax.train.distributed`), XLA inserts
+the gradient all-reduce, and BatchNorm's mean and variance over the batch
+axis are already statistics of the global batch (no ``axis_name`` needed).
+
+The evaluation step uses one fixed decalibration per record (the parameters
+of ``H_init``, looked up by the host from the CSV of the validation split) and
+returns per-example errors of the corrected pose: with ``E = inv(G) @ G_pred``
+(the residual after one stage, identity when the prediction is exact) the
+translation error is ``||E[:3, 3]||`` and the rotation error the angle of
+``E[:3, :3]``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from lccnet_jax.geometry import (
+    decalibration_from_params,
+    depth_image,
+    matrix_to_quat,
+    prepare_depth,
+    prepare_rgb,
+    sample_decalibration,
+    se3_from_tq,
+    se3_inverse,
+    transform_points,
+)
+from lccnet_jax.losses import lccnet_loss
+from lccnet_jax.train.state import TrainState, set_learning_rate
+
+Batch = dict[str, jax.Array]
+
+# The batch fields each step reads (the host batch has more: index, T_cam_lidar).
+TRAIN_KEYS = ("image", "native_hw", "points_cam", "valid", "K")
+EVAL_KEYS = TRAIN_KEYS + ("decalibration",)
+
+
+def network_inputs(batch: Batch, G: jax.Array, *, canvas_hw: tuple[int, int], input_hw: tuple[int, int]):
+    """Miscalibrated depth image and RGB image at the network's input size.
+
+    Args:
+      batch: host batch with ``image (B, Hc, Wc, 3) uint8``, ``native_hw (B, 2)``,
+        ``points_cam (B, P, 3)``, ``valid (B, P)``, ``K (B, 3, 3)``.
+      G: ``(B, 4, 4)`` decalibration applied to the calibrated cloud.
+      canvas_hw: the canvas the images sit on (static).
+      input_hw: the network input size (static).
+
+    Returns:
+      ``rgb_in (B, h, w, 3)`` float32 ImageNet-normalised and ``depth_in (B, h, w, 1)`` depth / 80.
+    """
+    points_seen = transform_points(G, batch["points_cam"])
+    depth = depth_image(points_seen, batch["K"], image_hw=canvas_hw, valid=batch["valid"])
+    native_hw = batch["native_hw"]
+    rgb_in = prepare_rgb(batch["image"], native_hw=native_hw, canvas_hw=canvas_hw, out_hw=input_hw)
+    depth_in = prepare_depth(depth, native_hw=native_hw, canvas_hw=canvas_hw, out_hw=input_hw)
+    return rgb_in, depth_in
+
+
+def calibration_errors(G: jax.Array, t_pred: jax.Array, q_pred: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Errors of one correction stage.
+
+    Args:
+      G: ``(B, 4, 4)`` true decalibration.
+      t_pred, q_pred: ``(B, 3)``, ``(B, 4)`` predicted decalibration.
+
+    Returns:
+      ``(translation_m (B,), rotation_rad (B,))`` of ``E = inv(G) @ G_pred``.
+    """
+    E = jnp.matmul(se3_inverse(G), se3_from_tq(t_pred, q_pred))
+    q = matrix_to_quat(E[..., :3, :3])
+    rot = 2.0 * jnp.arctan2(jnp.linalg.norm(q[..., 1:], axis=-1), jnp.abs(q[..., 0]))
+    return jnp.linalg.norm(E[..., :3, 3], axis=-1), rot
+
+
+def make_train_step(
+    model,
+    tx: optax.GradientTransformation,
+    *,
+    max_translation_m: float,
+    max_rotation_deg: float,
+    canvas_hw: tuple[int, int],
+    loss_weights: dict[str, float] | None = None,
+) -> Callable[[TrainState, Batch, jax.Array], tuple[TrainState, dict[str, jax.Array]]]:
+    """The (unjitted) train step ``(state, batch, learning_rate) -> (state, metrics)``.
+
+    ``learning_rate`` is a float32 scalar, the schedule's value for this update
+    (computed on the host: one compiled step serves every schedule).
+
+    Args:
+      model: the :class:`LCCNet` (its ``input_hw`` is the network input size).
+      tx: optimiser from :func:`lccnet_jax.train.state.make_optimizer`.
+      max_translation_m, max_rotation_deg: the range of the sampled decalibrations.
+      canvas_hw: canvas of the batch images.
+      loss_weights: keyword options of :func:`lccnet_jax.losses.lccnet_loss`.
+
+    Returns:
+      A function to wrap with :func:`lccnet_jax.train.distributed.jit_train_step`.
+      Metrics (scalars): the loss terms, ``grad_norm``, ``learning_rate``,
+      ``train_err_t_m`` / ``train_err_r_deg`` (batch means) and ``finite`` (loss
+      and gradients finite).
+    """
+    loss_weights = dict(loss_weights or {})
+    canvas_hw = tuple(canvas_hw)
+    input_hw = tuple(model.input_hw)
+
+    def train_step(state: TrainState, batch: Batch, learning_rate: jax.Array):
+        batch_size = batch["points_cam"].shape[0]
+        key = jax.random.fold_in(state.key, state.step)
+        G = sample_decalibration(
+            key, max_translation_m=max_translation_m, max_rotation_deg=max_rotation_deg, batch_shape=(batch_size,)
+        )
+        rgb_in, depth_in = network_inputs(batch, G, canvas_hw=canvas_hw, input_hw=input_hw)
+
+        def loss_fn(params):
+            variables = {"params": params, "batch_stats": state.batch_stats}
+            (t, q), updates = model.apply(variables, rgb_in, depth_in, train=True, mutable=["batch_stats"])
+            loss, terms = lccnet_loss(t, q, G, batch["points_cam"], batch["valid"], **loss_weights)
+            return loss, (terms, updates["batch_stats"], t, q)
+
+        (loss, (terms, batch_stats, t, q)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        opt_state = set_learning_rate(state.opt_state, learning_rate)
+        updates, opt_state = tx.update(grads, opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        grad_norm = optax.tree.norm(grads)
+        err_t, err_r = calibration_errors(G, t, q)
+        metrics = dict(terms)
+        metrics.update(
+            grad_norm=grad_norm,
+            learning_rate=jnp.asarray(learning_rate, jnp.float32),
+            train_err_t_m=jnp.mean(err_t),
+            train_err_r_deg=jnp.rad2deg(jnp.mean(err_r)),
+            finite=jnp.isfinite(loss) & jnp.isfinite(grad_norm),
+        )
+        new_state = state.replace(
+            step=state.step + 1, params=params, batch_stats=batch_stats, opt_state=opt_state
+        )
+        return new_state, metrics
+
+    return train_step
+
+
+def make_eval_step(model, *, canvas_hw: tuple[int, int]) -> Callable[[Any, Batch], dict[str, jax.Array]]:
+    """The (unjitted) evaluation step ``(variables, batch) -> per-example errors``.
+
+    ``batch`` carries ``decalibration (B, 6)``: the ``H_init`` parameters
+    ``[tx, ty, tz, rx, ry, rz]`` (metres, radians) of each record, as in the
+    evaluation CSV files.
+
+    Returns:
+      ``{"err_t_m", "err_r_rad", "init_t_m", "init_r_rad"}`` each ``(B,)``, and
+      the true and predicted decalibrations ``G``, ``G_pred`` ``(B, 4, 4)``.
+    """
+    canvas_hw = tuple(canvas_hw)
+    input_hw = tuple(model.input_hw)
+
+    def eval_step(variables, batch: Batch):
+        G = decalibration_from_params(batch["decalibration"])
+        rgb_in, depth_in = network_inputs(batch, G, canvas_hw=canvas_hw, input_hw=input_hw)
+        t, q = model.apply(variables, rgb_in, depth_in, train=False)
+        err_t, err_r = calibration_errors(G, t, q)
+        identity_t = jnp.zeros_like(t)
+        identity_q = jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0, 0.0], q.dtype), q.shape)
+        init_t, init_r = calibration_errors(G, identity_t, identity_q)
+        return {
+            "err_t_m": err_t, "err_r_rad": err_r, "init_t_m": init_t, "init_r_rad": init_r,
+            "G": G, "G_pred": se3_from_tq(t, q),
+        }
+
+    return eval_step

@@ -1,0 +1,172 @@
+"""Tests of the calibrate command (lccnet_jax.calibrate).
+
+References: numpy/scipy for the expected composition (a tiny LCCNet whose
+last layers are zero predicts its biases exactly, so the refined extrinsic
+must be ``inv(T_a @ T_b) @ T_init``), scipy for quaternion / Euler
+consistency, numpy for the spread, the KITTI calib readers for calib files.
+"""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from lccnet_jax import calibrate as cal
+from lccnet_jax.data import kitti_calib
+from lccnet_jax.evaluation.checkpoints import save_stacked
+from lccnet_jax.models import LCCNetTiny
+from lccnet_jax.refine import stack_variables
+from test_refine import random_variables  # noqa: E402  (tests/ is on sys.path)
+
+SEQ = "odometry/sequences/90"
+
+
+def _constant_variables(model, t, q_wxyz):
+    """Tiny LCCNet variables whose output is exactly (t, q / |q|) whatever the input."""
+    v = random_variables(model, 0)
+    p = dict(v["params"])
+    p["fc2_trasl"] = {"kernel": jnp.zeros_like(p["fc2_trasl"]["kernel"]), "bias": jnp.asarray(t, jnp.float32)}
+    p["fc2_rot"] = {"kernel": jnp.zeros_like(p["fc2_rot"]["kernel"]), "bias": jnp.asarray(q_wxyz, jnp.float32)}
+    return {"params": p, "batch_stats": v["batch_stats"]}
+
+
+def _T(t, q_wxyz):
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(q_wxyz, scalar_first=True).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+@pytest.fixture(scope="module")
+def kitti_pairs(kitti_dir):
+    images, scans = cal.kitti_dir_pairs(kitti_dir / SEQ, ["0", "1"])
+    K, T = cal.read_calibration(kitti_dir / SEQ / "calib.txt")
+    return [cal.read_image_rgb(p) for p in images], [cal.read_scan(p) for p in scans], K, T
+
+
+# ----------------------------------------------------------------------------- inputs
+
+
+def test_read_calibration_json_and_kitti(tmp_path, kitti_dir):
+    K = [[700.0, 0, 600], [0, 700, 180], [0, 0, 1]]
+    T = np.eye(4)
+    T[:3, 3] = [0.1, -0.2, 0.3]
+    good = tmp_path / "rig.json"
+    good.write_text(json.dumps({"K": K, "T_cam_lidar": T.tolist()}))
+    K2, T2 = cal.read_calibration(good)
+    np.testing.assert_array_equal(K2, K)
+    np.testing.assert_array_equal(T2, T)
+    # KITTI odometry calib.txt and object calib give the readers' values.
+    np.testing.assert_array_equal(cal.read_calibration(kitti_dir / SEQ / "calib.txt")[1],
+                                  kitti_calib.odometry_calibration(kitti_dir / SEQ / "calib.txt")[1])
+    obj = kitti_dir / "object/training/calib/000001.txt"
+    np.testing.assert_array_equal(cal.read_calibration(obj)[0], kitti_calib.object_calibration(obj)[0])
+
+    bad_k = tmp_path / "bad_k.json"
+    bad_k.write_text(json.dumps({"K": [[700.0, 0, 600], [0, 700, 180]], "T_cam_lidar": T.tolist()}))
+    with pytest.raises(ValueError, match=r"K must be a 3x3 matrix, got shape \(2, 3\)"):
+        cal.read_calibration(bad_k)
+    missing = tmp_path / "missing.json"
+    missing.write_text(json.dumps({"K": K}))
+    with pytest.raises(ValueError, match=r"missing keys \['T_cam_lidar'\]"):
+        cal.read_calibration(missing)
+    skew = tmp_path / "skew.json"
+    S = T.copy()
+    S[0, 1] = 0.5
+    skew.write_text(json.dumps({"K": K, "T_cam_lidar": S.tolist()}))
+    with pytest.raises(ValueError, match="not a rigid transform"):
+        cal.read_calibration(skew)
+    with pytest.raises(FileNotFoundError, match="calibration file not found"):
+        cal.read_calibration(tmp_path / "nope.json")
+
+
+def test_read_scan_npy_and_bin(tmp_path, kitti_dir):
+    pts = np.random.default_rng(0).normal(size=(50, 4)).astype(np.float32)
+    np.save(tmp_path / "s.npy", pts)
+    np.testing.assert_array_equal(cal.read_scan(tmp_path / "s.npy"), pts[:, :3])
+    np.save(tmp_path / "bad.npy", pts[:, :2])
+    with pytest.raises(ValueError, match="expected an \\(N, 3\\) or \\(N, 4\\) array"):
+        cal.read_scan(tmp_path / "bad.npy")
+    scan = cal.read_scan(kitti_dir / SEQ / "velodyne/000000.bin")
+    assert scan.shape[1] == 3 and scan.dtype == np.float32
+
+
+def test_calibrate_input_errors(kitti_pairs):
+    images, scans, K, T = kitti_pairs
+    model = LCCNetTiny()
+    stacked = stack_variables([random_variables(model, 0)])
+    with pytest.raises(ValueError, match="got 2 images but 1 scans"):
+        cal.calibrate(model, stacked, images, scans[:1], K, T)
+    with pytest.raises(ValueError, match=r"K must be a 3x3 matrix, got shape \(3, 4\)"):
+        cal.calibrate(model, stacked, images, scans, np.zeros((3, 4)), T)
+    flip = np.diag([1.0, 1.0, -1.0, 1.0]) @ np.diag([-1.0, 1.0, 1.0, 1.0]) @ T  # camera turned around (rigid)
+    with pytest.raises(ValueError, match="behind the camera under the initial extrinsic"):
+        cal.calibrate(model, stacked, images, [scans[0][scans[0][:, 0] > 1.0]] * 2, K, flip)
+
+
+def test_cli_mismatched_counts_message(tmp_path, capsys, kitti_dir):
+    rc = cal.main(["--images", "a.png", "b.png", "--scans", "a.bin", "--calib", "x.json",
+                   "--checkpoints", str(tmp_path), "--out_dir", str(tmp_path / "o")])
+    assert rc == 1
+    assert "got 2 images but 1 scans" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- composition
+
+
+def test_calibrate_composes_stage_predictions(kitti_pairs, tmp_path):
+    """Two constant stages T_a, T_b: every frame's estimate and the median are inv(T_a T_b) @ T_init (1e-5)."""
+    images, scans, K, T_init = kitti_pairs
+    model = LCCNetTiny()
+    qa, qb = np.array([0.99, 0.05, -0.03, 0.02]), np.array([0.98, -0.02, 0.06, 0.01])
+    ta, tb = np.array([0.1, -0.05, 0.2]), np.array([-0.03, 0.04, 0.01])
+    stacked = stack_variables([_constant_variables(model, ta, qa), _constant_variables(model, tb, qb)])
+    result = cal.calibrate(model, stacked, images, scans, K, T_init, names=["a", "b"], num_points=20000,
+                           batch_size=2)
+    T_a, T_b = _T(ta, qa / np.linalg.norm(qa)), _T(tb, qb / np.linalg.norm(qb))
+    expected = np.linalg.inv(T_a @ T_b) @ T_init
+    np.testing.assert_allclose(result["calibrated"]["T_cam_lidar"], expected, atol=1e-5)
+    for f in result["frames"]:
+        np.testing.assert_allclose(f["T_cam_lidar"], expected, atol=1e-5)
+        assert f["deviation_from_median_cm"] < 1e-3
+    np.testing.assert_allclose(result["per_stage_median"][0]["T_cam_lidar"], np.linalg.inv(T_a) @ T_init, atol=1e-5)
+    np.testing.assert_allclose(result["initial"]["T_cam_lidar"], T_init)
+    assert [f["frame"] for f in result["frames"]] == ["a", "b"] and result["skipped_frames"] == []
+
+
+def test_cli_on_kitti_sample_writes_outputs(kitti_dir, tmp_path, capsys):
+    """The command on two real KITTI frames with a random tiny model: files, and self-consistent numbers."""
+    model = LCCNetTiny()
+    export = save_stacked(tmp_path / "export", model,
+                          stack_variables([random_variables(model, 0), random_variables(model, 1)]))
+    out = tmp_path / "out"
+    rc = cal.main(["--kitti_dir", str(kitti_dir / SEQ), "--frames", "0", "1", "--checkpoints", str(export),
+                   "--num_points", "20000", "--batch_size", "2", "--out_dir", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    assert "calibrated T_cam_lidar" in capsys.readouterr().out
+    data = json.loads((out / "calibration.json").read_text())
+    T = np.asarray(data["calibrated"]["T_cam_lidar"])
+    R = Rotation.from_matrix(T[:3, :3])
+    q = np.asarray(data["calibrated"]["quaternion_wxyz"])
+    assert abs(abs(np.dot(q, R.as_quat(scalar_first=True))) - 1) < 1e-6
+    np.testing.assert_allclose(np.abs(data["calibrated"]["roll_pitch_yaw_deg"]),
+                               np.abs(R.as_euler("XYZ", degrees=True)), atol=1e-3)
+    np.testing.assert_allclose(data["calibrated"]["translation_m"], T[:3, 3])
+    # Spread recomputed from the per-frame estimates (numpy).
+    dev = []
+    for f in data["frames"]:
+        Tf = np.asarray(f["T_cam_lidar"])
+        dev.append(np.linalg.norm(Tf[:3, 3] - T[:3, 3]) * 100)
+        assert f["deviation_from_median_cm"] == pytest.approx(dev[-1], abs=1e-6)
+    assert data["spread"]["deviation_cm"]["max"] == pytest.approx(max(dev), abs=1e-6)
+    # Two frames: the per-axis median translation is their mean.
+    np.testing.assert_allclose(T[:3, 3], np.mean([np.asarray(f["T_cam_lidar"])[:3, 3] for f in data["frames"]], 0),
+                               atol=1e-6)
+    for name in ("overlay_000000.png", "overlay_000001.png"):
+        img = cv2.imread(str(out / name))
+        assert img is not None and img.shape == (2 * 375, 1242, 3)

@@ -1,0 +1,203 @@
+"""Checkpoints, resume, NaN stop and config errors of ``train.py`` (smoke config, subprocesses).
+
+- Kill and resume: a run killed with SIGKILL after a checkpoint and started
+  again ends bit-identical (every array of the saved state: parameters,
+  Adam moments, BatchNorm statistics, step, RNG key) to an uninterrupted run
+  of the same length, and logs the same losses after the resume point.
+  Reference: the uninterrupted run; tolerance: exact equality.
+- A save interrupted mid-way (a partial ``<step>.orbax-checkpoint-tmp`` folder)
+  is ignored: loading and resuming use the previous complete step.
+- A learning rate blown up to 3e30 after step 4 stops the run with a message
+  naming the step; the last checkpoint kept (step 4) holds finite,
+  unexploded parameters.
+- Bad configs fail with a clear message before anything is compiled.
+
+The runs share a persistent compilation cache, so only the first compiles.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+
+from lccnet_jax.train.checkpoint import load_variables, resolve_step
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+STEPS = 12
+
+
+@pytest.fixture(scope="module")
+def cache_dir():
+    """Shared by the runs of this file and kept between sessions (keyed by the compiled program)."""
+    return pathlib.Path(tempfile.gettempdir()) / "lccnet_jax_test_xla_cache"
+
+
+def command(workdir, cache_dir, *overrides):
+    return [
+        sys.executable, str(REPO / "train.py"), "--config", str(REPO / "configs" / "smoke.py"),
+        f"--config.workdir={workdir}", f"--config.compilation_cache_dir={cache_dir}",
+        f"--config.train.steps={STEPS}", "--config.train.checkpoint_every=3", "--config.val.every=0",
+        "--config.train.progress_bar=False", *overrides,
+    ]
+
+
+def run(workdir, cache_dir, *overrides, timeout=600):
+    proc = subprocess.run(command(workdir, cache_dir, *overrides), cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    return proc
+
+
+@pytest.mark.filterwarnings("ignore:Sharding info not provided")
+def restore_all(step_dir: pathlib.Path) -> dict:
+    """Every array of a saved train state, as numpy, keyed by path (independent of our loaders)."""
+    import jax
+
+    tree = ocp.PyTreeCheckpointer().restore(step_dir / "state")
+    return {jax.tree_util.keystr(p): np.asarray(v) for p, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def train_losses(workdir: pathlib.Path) -> dict[int, float]:
+    rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    return {r["step"]: r["loss"] for r in rows if r["kind"] == "train"}
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory, cache_dir):
+    workdir = tmp_path_factory.mktemp("full")
+    proc = run(workdir, cache_dir)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return workdir
+
+
+def test_sigkill_then_resume_is_bit_identical(tmp_path, cache_dir, uninterrupted):
+    workdir = tmp_path / "killed"
+    child = subprocess.Popen(command(workdir, cache_dir), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                             text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    seen = []
+    try:
+        for line in child.stdout:
+            seen.append(line)
+            if "step 6: checkpoint saved" in line:
+                child.send_signal(signal.SIGKILL)
+                break
+    finally:
+        child.wait(timeout=60)
+    assert child.returncode == -signal.SIGKILL, "".join(seen[-30:])
+    killed_at = max(train_losses(workdir))
+    assert killed_at < STEPS
+
+    proc = run(workdir, cache_dir)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "resumed from" in proc.stdout
+    want = restore_all(uninterrupted / "checkpoints" / str(STEPS))
+    got = restore_all(workdir / "checkpoints" / str(STEPS))
+    assert set(got) == set(want) and len(want) > 100
+    for name in want:
+        np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+    # The steps after the resume logged exactly the losses of the uninterrupted run.
+    full, resumed = train_losses(uninterrupted), train_losses(workdir)
+    assert all(resumed[s] == full[s] for s in range(1, STEPS + 1)), (resumed, full)
+
+
+def test_partial_save_is_ignored(tmp_path, uninterrupted):
+    from lccnet_jax.train.checkpoint import Checkpointer
+
+    workdir = tmp_path / "partial"
+    shutil.copytree(uninterrupted, workdir)
+    ckpts = workdir / "checkpoints"
+    # A save of step 15 killed half-way: orbax's temporary folder, with truncated array files.
+    partial = ckpts / "15.orbax-checkpoint-tmp"
+    shutil.copytree(ckpts / str(STEPS), partial)
+    (partial / "commit_success.txt").unlink(missing_ok=True)  # written only when a save completes
+    for f in sorted(p for p in partial.rglob("*") if p.is_file())[:3]:
+        f.write_bytes(f.read_bytes()[: len(f.read_bytes()) // 2])
+    assert resolve_step(workdir, "latest").name == str(STEPS)
+    variables, model_config = load_variables(workdir, step="latest")
+    assert model_config["width"] == 0.25 and tuple(model_config["input_hw"]) == (64, 128)
+    want = restore_all(uninterrupted / "checkpoints" / str(STEPS))
+    np.testing.assert_array_equal(variables["params"]["fc1"]["kernel"], want["['params']['fc1']['kernel']"])
+    # What a resumed run opens: the last complete step; the partial folder is removed.
+    checkpointer = Checkpointer(workdir, keep=2, config={})
+    assert checkpointer.latest_step() == STEPS
+    for _ in range(100):  # orbax removes leftover temporary folders in the background
+        if not partial.exists():
+            break
+        time.sleep(0.1)
+    checkpointer.close()
+    assert not partial.exists()
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, cache_dir):
+    workdir = tmp_path / "nan"
+    proc = run(workdir, cache_dir, "--config.train.steps=8", "--config.train.checkpoint_every=2",
+               "--config.optim.schedule=multistep", "--config.optim.boundaries=(4,)", "--config.optim.decay_factor=1e34")
+    assert proc.returncode == 1, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "non-finite loss or gradient at step" in proc.stderr
+    failed = int(proc.stderr.split("at step ")[1].split()[0])
+    assert 5 <= failed <= 8
+    last = resolve_step(workdir, "latest")
+    assert int(last.name) == 4 and str(last) in proc.stderr
+    variables, _ = load_variables(workdir, step="latest")
+    import jax
+
+    leaves = jax.tree_util.tree_leaves(variables["params"])
+    assert all(np.isfinite(v).all() for v in leaves)
+    assert max(float(np.abs(v).max()) for v in leaves) < 1e3  # saved before the blow-up
+
+
+def test_unknown_field_is_an_error(tmp_path, cache_dir):
+    proc = run(tmp_path / "bad", cache_dir, "--config.train.stepz=3")
+    assert proc.returncode != 0
+    assert "stepz" in proc.stderr, proc.stderr[-2000:]
+    assert "compile + first step" not in proc.stdout
+
+
+def test_bad_configs_fail_before_compiling(tmp_path, monkeypatch, uninterrupted):
+    from configs import smoke
+    from lccnet_jax.train import distributed, loop
+
+    def no_compile(*args, **kwargs):
+        raise AssertionError("compiled before reporting the config error")
+
+    monkeypatch.setattr(distributed, "jit_train_step", no_compile)
+    monkeypatch.setattr(distributed, "jit_init", no_compile)
+
+    def config(**fields):
+        c = smoke.get_config()
+        c.workdir = str(tmp_path / "bad")
+        c.compilation_cache_dir = ""
+        for name, value in fields.items():
+            section, key = name.split("__")
+            c[section][key] = value
+        return c
+
+    cases = [
+        (config(range__max_rotation_deg=15.0), ValueError, r"range 1 is \+-1.5 m / \+-20.0 deg"),
+        (config(range__index=7), ValueError, "range.index"),
+        (config(train__batch_size=0), ValueError, "train.batch_size"),
+        (config(model__width=-1.0), ValueError, "model.width"),
+        (config(data__dataset="kitti_odometry", data__data_dir=str(tmp_path / "tfds"),
+                data__manual_dir=str(tmp_path / "no_kitti")), FileNotFoundError, "has no sequences/ folder"),
+    ]
+    missing_init = config()
+    missing_init.init_from = str(tmp_path / "nope")
+    cases.append((missing_init, FileNotFoundError, "no such checkpoint folder"))
+    # A checkpoint of another model (half-width towers) in the workdir.
+    other = config(model__width=0.5)
+    other.workdir = str(tmp_path / "other")
+    shutil.copytree(uninterrupted, other.workdir)
+    cases.append((other, ValueError, "does not fit this config's model/optimiser"))
+    for c, error, message in cases:
+        with pytest.raises(error, match=message):
+            loop.train_and_evaluate(c)

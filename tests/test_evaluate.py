@@ -1,0 +1,281 @@
+"""Tests of the evaluation: metrics (vs scipy / numpy), tables, files, the driver on a tiny model.
+
+References: scipy ``Rotation`` (rotation angle, intrinsic 'XYZ' Euler angles
+for roll/pitch/yaw), numpy statistics (population std), the csv module and
+JSON for the written files.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import cv2
+import jax
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from lccnet_jax import evaluate as ev
+from lccnet_jax.data.record import Frame
+from lccnet_jax.evaluation import checkpoints as ck
+from lccnet_jax.evaluation import metrics as M
+from lccnet_jax.evaluation import plots, report
+from lccnet_jax.models import LCCNetTiny
+from lccnet_jax.refine import stack_variables
+from test_refine import random_variables  # noqa: E402  (tests/ is on sys.path)
+
+CANVAS_HW = (128, 256)
+K_NATIVE = np.array([[200.0, 0.0, 120.0], [0.0, 200.0, 60.0], [0.0, 0.0, 1.0]])
+
+
+def _random_E(rng, n, max_angle=0.5):
+    E = np.tile(np.eye(4), (n, 1, 1))
+    E[:, :3, :3] = Rotation.from_rotvec(rng.uniform(-1, 1, (n, 3)) * max_angle).as_matrix()
+    E[:, :3, 3] = rng.normal(scale=0.3, size=(n, 3))
+    return E
+
+
+# ----------------------------------------------------------------------------- metrics
+
+
+def test_error_metrics_against_scipy():
+    """Tolerances: 1e-4 cm and 2e-4 deg (float32 E through float32 geometry)."""
+    rng = np.random.default_rng(0)
+    E = _random_E(rng, 50)
+    E[0] = np.eye(4)
+    got = M.error_metrics(E.astype(np.float32))
+    t = E[:, :3, 3]
+    np.testing.assert_allclose(got[:, 0], np.linalg.norm(t, axis=1) * 100, atol=1e-4)
+    np.testing.assert_allclose(got[:, 1:4], np.abs(t) * 100, atol=1e-4)
+    rot = Rotation.from_matrix(E[:, :3, :3])
+    np.testing.assert_allclose(got[:, 4], np.rad2deg(rot.magnitude()), atol=2e-4)
+    # E = Rx(roll) @ Ry(pitch) @ Rz(yaw): scipy's intrinsic 'XYZ' sequence.
+    np.testing.assert_allclose(got[:, 5:8], np.abs(np.rad2deg(rot.as_euler("XYZ"))), atol=2e-4)
+    np.testing.assert_allclose(got[0], 0.0, atol=1e-6)
+    # Small errors stay accurate (angle from the quaternion's vector part).
+    tiny = np.eye(4)
+    tiny[:3, :3] = Rotation.from_rotvec([1e-4, 0, 0]).as_matrix()
+    assert abs(M.error_metrics(tiny)[4] - np.rad2deg(1e-4)) < 1e-5
+
+
+def test_summarize_and_stage_table_against_numpy():
+    rng = np.random.default_rng(1)
+    errors = rng.uniform(0, 10, (3, 7, 8))
+    table = M.stage_table(errors)
+    assert [r["name"] for r in table] == ["initial", "stage 1", "stage 2"]
+    for k, row in enumerate(table):
+        assert row["num_frames"] == 7
+        for i, name in enumerate(M.METRICS):
+            col = errors[k, :, i]
+            assert row["metrics"][name]["mean"] == pytest.approx(np.mean(col), rel=1e-12)
+            assert row["metrics"][name]["median"] == pytest.approx(np.median(col), rel=1e-12)
+            assert row["metrics"][name]["std"] == pytest.approx(np.std(col, ddof=0), rel=1e-12)
+    with pytest.raises(ValueError, match=r"\(K \+ 1, N, 8\)"):
+        M.stage_table(errors[0])
+
+
+def test_residual_from_extrinsics_equals_chain_residual():
+    """T_true @ inv(T_hat) with T_hat = inv(G_hat) @ G @ T_true is inv(G) @ G_hat (the chain's RT)."""
+    rng = np.random.default_rng(2)
+    T_true, G, G_hat = _random_E(rng, 3)
+    T_hat = np.linalg.inv(G_hat) @ G @ T_true
+    np.testing.assert_allclose(M.residual_from_extrinsics(T_true, T_hat), np.linalg.inv(G) @ G_hat, atol=1e-12)
+
+
+def test_markdown_and_csv_tables(tmp_path):
+    rng = np.random.default_rng(3)
+    table = M.stage_table(rng.uniform(0, 5, (2, 4, 8)))
+    md = report.markdown_table(table, statistic="median", title="t")
+    lines = md.splitlines()
+    assert lines[2].startswith("| median | Et (cm)")
+    assert len(lines) == 2 + 2 + 2  # title, blank, header, rule, two stages
+    cells = lines[-1].strip("|").split("|")
+    assert cells[0].strip() == "stage 1"
+    assert float(cells[1]) == pytest.approx(table[1]["metrics"]["Et_cm"]["median"], abs=5e-4)
+    path = report.write_table_csv(tmp_path / "t.csv", {"single_frame": table})
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 * 8
+    for r in rows:
+        assert float(r["std"]) == table[int(r["stage"])]["metrics"][r["metric"]]["std"]
+    with pytest.raises(ValueError, match="statistic"):
+        report.markdown_table(table, statistic="max")
+
+
+def test_plots_and_overlay_panel(tmp_path):
+    rng = np.random.default_rng(4)
+    path = plots.plot_error_distributions(tmp_path / "e.png", rng.uniform(0.01, 50, (3, 10, 8)),
+                                          stage_labels=M.stage_names(2))
+    img = cv2.imread(str(path))
+    assert img is not None and img.shape[0] > 100
+    image = np.full((40, 60, 3), 128, np.uint8)
+    cloud = np.array([[0.0, 0.0, 10.0]])
+    panel = plots.overlay_panel(image, K_NATIVE * 0.25 + np.diag([0, 0, 0.75]), [cloud, cloud + [5.0, 0, 0]],
+                                ["a", "b"], radius=0)
+    assert panel.shape == (80, 60, 3)
+    with pytest.raises(ValueError, match="one label per cloud"):
+        plots.overlay_panel(image, K_NATIVE, [cloud], ["a", "b"])
+
+
+# ----------------------------------------------------------------------------- decalibration rows
+
+
+def test_decalibration_rows_generate_read_and_missing(tmp_path):
+    from lccnet_jax.data import decal_csv
+
+    path = tmp_path / "val.csv"
+    a = ev.decalibration_rows(path, 5, max_translation_m=1.5, max_rotation_deg=20.0, seed=3)
+    assert path.exists() and a.shape == (5, 6)
+    assert np.abs(a[:, :3]).max() <= 1.5 and np.abs(a[:, 3:]).max() <= np.deg2rad(20.0)
+    np.testing.assert_array_equal(ev.decalibration_rows(path, 5, max_translation_m=1.5, max_rotation_deg=20.0,
+                                                        seed=99), a)
+    np.testing.assert_array_equal(ev.decalibration_rows(path, 3, max_translation_m=1.5, max_rotation_deg=20.0,
+                                                        seed=0), a[:3])
+    decal_csv.write_decalibrations(path, a[:2], ids=np.array([0, 2]))
+    with pytest.raises(ValueError, match=r"no row for ids \[1\]"):
+        ev.decalibration_rows(path, 3, max_translation_m=1.5, max_rotation_deg=20.0, seed=0)
+
+
+# ----------------------------------------------------------------------------- the driver
+
+
+def _frames(n, rng, *, behind=()):
+    frames = []
+    T_cam_lidar = np.eye(4)
+    T_cam_lidar[:3, :3] = Rotation.from_euler("xyz", [-90, 0, -90], degrees=True).as_matrix()
+    T_cam_lidar[:3, 3] = [0.05, -0.08, -0.27]
+    for i in range(n):
+        h, w = 120, 240
+        pix = np.stack([rng.uniform(0, w, 800), rng.uniform(0, h, 800)], -1)
+        z = rng.uniform(4.0, 40.0, 800)
+        cam = np.concatenate([pix, np.ones((800, 1))], -1) @ np.linalg.inv(K_NATIVE).T * z[:, None]
+        if i in behind:
+            cam[:, 2] *= -1.0
+        lidar = (cam - T_cam_lidar[:3, 3]) @ T_cam_lidar[:3, :3]
+        frames.append(Frame(image=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+                            points_lidar=lidar.astype(np.float32), reflectance=np.zeros(800, np.float32),
+                            points_cam=cam.astype(np.float32), K=K_NATIVE.copy(), T_cam_lidar=T_cam_lidar,
+                            sequence="test", frame_id=str(i)))
+    return frames
+
+
+@pytest.fixture(scope="module")
+def tiny_eval():
+    model = LCCNetTiny()
+    stacked = stack_variables([random_variables(model, 0), random_variables(model, 1)])
+    rng = np.random.default_rng(5)
+    frames = _frames(5, rng, behind=(3,))
+    params = np.concatenate([rng.uniform(-0.2, 0.2, (5, 3)), np.deg2rad(rng.uniform(-3, 3, (5, 3)))], -1)
+    batches = ev.frame_batches(frames, batch_size=2, num_points=1024, canvas_hw=CANVAS_HW, seed=0)
+    run = ev.evaluate(model, stacked, batches, params, batch_size=2, multi_frame_trials=2, multi_frame_frames=4,
+                      num_overlays=2, timing_repeats=1)
+    return frames, params, run
+
+
+def _G(params):
+    H = np.tile(np.eye(4), (len(params), 1, 1))
+    H[:, :3, :3] = Rotation.from_euler("xyz", params[:, 3:]).as_matrix()
+    H[:, :3, 3] = params[:, :3]
+    return np.linalg.inv(H)
+
+
+def test_evaluate_counts_skips_and_tables(tiny_eval):
+    frames, params, run = tiny_eval
+    s = run.summary
+    assert s["frames"] == {"total": 5, "evaluated": 4, "skipped": 1, "skipped_indices": [3], "min_visible_points": 10}
+    np.testing.assert_array_equal(run.indices, np.arange(5))
+    assert run.visible[3] == 0 and (np.delete(run.visible, 3) > 500).all()
+    assert run.residuals.shape == (3, 5, 4, 4) and run.errors.shape == (3, 5, 8)
+    # Initial residual = H_init = inv(G) of each frame's CSV row (scipy), float32 tolerance.
+    np.testing.assert_allclose(run.residuals[0], np.linalg.inv(_G(params)), atol=1e-5)
+    # Tables recomputed with numpy from the per-frame residuals via scipy angles, skipped frame excluded.
+    ok = np.arange(5) != 3
+    for k, row in enumerate(s["single_frame"]):
+        E = run.residuals[k, ok]
+        et = np.linalg.norm(E[:, :3, 3], axis=1) * 100
+        er = np.rad2deg(Rotation.from_matrix(E[:, :3, :3]).magnitude())
+        assert row["metrics"]["Et_cm"]["mean"] == pytest.approx(et.mean(), rel=1e-5)
+        assert row["metrics"]["ER_deg"]["median"] == pytest.approx(np.median(er), abs=1e-4)
+        assert row["metrics"]["Z_cm"]["std"] == pytest.approx(np.std(np.abs(E[:, 2, 3]) * 100), abs=1e-4)
+    # Stage k's residual and estimated extrinsic agree: E = T_true @ inv(T_hat).
+    T_true = np.stack([f.T_cam_lidar for f in frames])
+    np.testing.assert_allclose(run.residuals[1:], M.residual_from_extrinsics(T_true, run.T_cam_lidar_hat), atol=1e-4)
+
+
+def test_evaluate_multi_frame_and_timing(tiny_eval):
+    frames, params, run = tiny_eval
+    mf = run.summary["multi_frame"]
+    assert mf["num_trials"] == 2 and mf["left_out_trials"] == []
+    initial = M.error_metrics(np.linalg.inv(_G(params[:2])))  # trial j starts from row j
+    for i, name in enumerate(M.METRICS):
+        assert mf["table"][0]["metrics"][name]["mean"] == pytest.approx(initial[:, i].mean(), abs=1e-4)
+    assert len(mf["table"]) == 3 and mf["table"][0]["num_frames"] == 2
+    t = run.summary["timing"]
+    for key in ("compile_s", "chain_ms_per_batch", "stage_ms_per_batch", "eval_wall_s"):
+        assert t[key] > 0
+    assert t["batch_size"] == 2 and t["num_stages"] == 2
+
+
+def test_write_outputs(tiny_eval, tmp_path):
+    _, _, run = tiny_eval
+    paths = ev.write_outputs(tmp_path, run, config={"note": "test"})
+    for name in ("table.md", "summary.json", "per_frame.json", "tables.csv", "per_frame.csv", "errors_per_stage.png"):
+        assert (tmp_path / name).is_file(), name
+    overlays = sorted((tmp_path / "overlays").glob("*.png"))
+    assert [p.name for p in overlays] == ["frame_000000.png", "frame_000001.png"]
+    img = cv2.imread(str(overlays[0]))
+    assert img.shape == (3 * 120, 240, 3)
+    per_frame = json.loads((tmp_path / "per_frame.json").read_text())
+    assert [f["skipped"] for f in per_frame] == [False, False, False, True, False]
+    # The per-frame metrics in the JSON give the summary's numbers (numpy).
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    for k in range(3):
+        vals = np.array([f["errors"][k]["ER_deg"] for f in per_frame if not f["skipped"]])
+        assert summary["single_frame"][k]["metrics"]["ER_deg"]["mean"] == pytest.approx(vals.mean(), rel=1e-9)
+    md = (tmp_path / "table.md").read_text()
+    assert "4 frames evaluated, 1 skipped" in md and "Multi-frame median" in md and "| stage 2 |" in md
+    assert summary["config"] == {"note": "test"}
+    assert set(paths) >= {"table_md", "summary_json", "per_frame_json", "tables_csv", "errors_png"}
+
+
+def test_frame_batches_pad_and_crop():
+    rng = np.random.default_rng(6)
+    frames = _frames(3, rng)
+    batches = list(ev.frame_batches(frames, batch_size=2, num_points=500, canvas_hw=CANVAS_HW, seed=1))
+    assert [b["index"].tolist() for b in batches] == [[0, 1], [2]]
+    b = batches[0]
+    assert b["image"].shape == (2, 128, 256, 3) and b["valid"].all() and b["points_cam"].shape == (2, 500, 3)
+    np.testing.assert_array_equal(b["image"][0, :120, :240], frames[0].image)
+    assert not b["image"][0, 120:].any() and b["native_hw"].tolist() == [[120, 240]] * 2
+    # cropped points are a subset of the frame's cloud, in order
+    src = frames[0].points_cam
+    pos = [int(np.flatnonzero((src == p).all(axis=1))[0]) for p in b["points_cam"][0]]
+    assert pos == sorted(pos)
+    padded, n = ev.pad_batch(batches[1], 2)
+    assert n == 1 and padded["index"].tolist() == [2, 2]
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def test_stacked_export_round_trip_and_errors(tmp_path):
+    model = LCCNetTiny()
+    stacked = stack_variables([random_variables(model, 0), random_variables(model, 1)])
+    out = ck.save_stacked(tmp_path / "export", model, stacked, sources=["a", "b"])
+    assert ck.is_stacked_export(out)
+    model2, stacked2, sources = ck.load_stages([out])
+    assert model2 == model and sources == ["a", "b"]
+    for a, b in zip(jax.tree_util.tree_leaves(stacked), jax.tree_util.tree_leaves(stacked2)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(FileExistsError):
+        ck.save_stacked(out, model, stacked)
+    with pytest.raises(FileNotFoundError, match="not found"):
+        ck.load_stages([tmp_path / "nope"])
+    with pytest.raises(ValueError, match="at least one"):
+        ck.load_stages([])
+    with pytest.raises(ValueError, match="does not apply"):
+        ck.load_stages([out], repeat=3)
+    assert ck.model_from_config(ck.model_config(model)) == model
+    with pytest.raises(ValueError, match="unknown model config keys"):
+        ck.model_from_config({"input_hw": [64, 128], "bogus": 1})
