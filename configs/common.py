@@ -1,7 +1,10 @@
 """The common default: every field, a short CPU-sized run of the largest range.
 
-Synthetic scenes, range 1 (+-1.5 m, +-20 deg), a reduced network input so
-that a 2-core CPU shows learning within minutes. The other configs override
+Synthetic scenes (the ``cpu`` config of ``lccnet_synthetic``: 400 / 50 / 50
+KITTI-size scenes, built on first use in a few minutes), range 1
+(+-1.5 m, +-20 deg), and a CPU-sized network: half-width towers at a
+128x256 input (the paper's is full width at 256x512), batch 8, at most 30
+minutes, so that a 2-core CPU shows learning within minutes. The other configs override
 only what differs; any field can be overridden on the command line, an
 unknown one is an error::
 
@@ -37,20 +40,20 @@ def get_config() -> ml_collections.ConfigDict:
 
     c.data = ml_collections.ConfigDict()
     c.data.dataset = "lccnet_synthetic"  # or "kitti_odometry", or "random" (noise frames, smoke tests)
-    c.data.builder_config = ""  # TFDS builder config name ("" = the builder's default)
+    c.data.builder_config = "cpu"  # TFDS builder config name ("" = the builder's default)
     c.data.data_dir = "~/tensorflow_datasets"  # TFDS data folder (built records)
     c.data.manual_dir = ""  # kitti_odometry: folder holding sequences/ (needed to build)
     c.data.train_split = "train"
     c.data.val_split = "validation"
     c.data.canvas_hw = (384, 1280)  # images are placed top-left on this canvas
-    c.data.num_points = 131072  # points per cloud after padding / cropping
+    c.data.num_points = 65536  # points per cloud after padding / cropping (KITTI: 131072 keeps every point)
     c.data.jitter = 0.1  # colour jitter strength (train only)
     c.data.worker_count = 0  # grain worker processes (0 = in-process)
     c.data.read_threads = 4
 
     c.model = ml_collections.ConfigDict()
-    c.model.input_hw = (256, 512)  # network input; the canvas is resized to it
-    c.model.width = 1.0  # tower channel multiplier (1.0 = ResNet-18)
+    c.model.input_hw = (128, 256)  # network input; the canvas is resized to it (paper: 256x512)
+    c.model.width = 0.5  # tower channel multiplier (1.0 = ResNet-18, the paper)
     c.model.max_displacement = 4
     c.model.resnet18_pth = ""  # optional local torchvision resnet18-*.pth for the RGB tower's BN
 
@@ -71,17 +74,18 @@ def get_config() -> ml_collections.ConfigDict:
     c.optim.warmup_steps = 0  # linear warm-up from 0 (any schedule)
 
     c.train = ml_collections.ConfigDict()
-    c.train.batch_size = 4  # global (all processes and devices)
-    c.train.steps = 1500
+    c.train.batch_size = 8  # global (all processes and devices)
+    c.train.steps = 2000
+    c.train.time_limit_min = 30.0  # stop (validate, save) after this many minutes; 0 = no limit
     c.train.compute_dtype = "float32"  # or "bfloat16" (params stay float32; for accelerators)
     c.train.log_every = 10
-    c.train.checkpoint_every = 250
+    c.train.checkpoint_every = 200
     c.train.keep_checkpoints = 3
     c.train.progress_bar = True
 
     c.val = ml_collections.ConfigDict()
-    c.val.every = 250  # steps; 0 = only at the end
-    c.val.num_examples = 64  # first N records of the split (0 = all)
+    c.val.every = 100  # steps; 0 = only at the end
+    c.val.num_examples = 48  # first N records of the split (0 = all)
     c.val.batch_size = 8
     c.val.seed = 1234  # fixed decalibration per record (written to workdir/val_decalibrations.csv)
     c.val.decalibration_csv = ""  # an existing CSV (id,tx,ty,tz,rx,ry,rz) instead
@@ -109,7 +113,10 @@ def use_kitti(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     c.data.builder_config = "default"  # train 01-21 except 06, validation 06, test 00
     c.data.manual_dir = "~/data/kitti/odometry"
     c.data.worker_count = 8
+    c.data.num_points = 131072
     c.model.input_hw = (256, 512)
+    c.model.width = 1.0
+    c.train.time_limit_min = 0.0
     c.train.batch_size = 120
     c.train.steps = 39000  # about 120 epochs of 39k frames at batch 120
     c.train.checkpoint_every = 1000

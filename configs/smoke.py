@@ -27,6 +27,7 @@ def get_config(source: str = "random"):
     c.model.width = 0.25
     c.train.batch_size = 4
     c.train.steps = 6
+    c.train.time_limit_min = 0.0
     c.train.log_every = 1
     c.train.checkpoint_every = 2
     c.train.keep_checkpoints = 2

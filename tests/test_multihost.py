@@ -59,6 +59,14 @@ def _child(process_id: int, num_processes: int, port: int, out_path: str) -> Non
         rows = slice(process_id * per_process, (process_id + 1) * per_process)
         batch = distributed.global_batch({k: full[k][rows] for k in step_lib.TRAIN_KEYS}, mesh)
         assert batch["image"].shape[0] == GLOBAL_BATCH
+        if num_processes > 1 and not losses:
+            # Compile first, then meet at a coordinator barrier: under load one
+            # process can finish compiling long after the other, and gloo's
+            # context set-up inside the first collective waits only 30 s.
+            step = step.lower(state, batch, np.float32(3e-4)).compile()
+            from jax._src import distributed as jax_distributed
+
+            jax_distributed.global_state.client.wait_at_barrier("lccnet_compiled", 600_000)
         state, metrics = step(state, batch, np.float32(3e-4))
         losses.append(float(metrics["loss"]))
     local = lambda x: np.asarray(x.addressable_data(0))

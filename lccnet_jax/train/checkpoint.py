@@ -81,7 +81,7 @@ class Checkpointer:
     """
 
     def __init__(self, workdir: PathLike, *, keep: int, config: dict):
-        self.workdir = pathlib.Path(workdir)
+        self.workdir = pathlib.Path(workdir).expanduser().resolve()  # orbax wants absolute paths
         self.config = config
         self.manager = _manager(self.workdir / CHECKPOINTS, keep=keep)
 
@@ -175,7 +175,7 @@ def _strip_metadata(tree: Any) -> Any:
 
 
 def _resolve(ckpt_dir: PathLike) -> pathlib.Path:
-    path = pathlib.Path(ckpt_dir).expanduser()
+    path = pathlib.Path(ckpt_dir).expanduser().resolve()
     if not path.exists():
         raise FileNotFoundError(f"checkpoint folder {path} does not exist")
     if (path / CHECKPOINTS).is_dir():

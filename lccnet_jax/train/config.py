@@ -95,6 +95,8 @@ def check_config(c, *, num_devices: int = 1) -> None:
         section, name = field.split(".")
         if c[section][name] % num_devices:
             _fail(field, c[section][name], f"must be divisible by the number of devices ({num_devices})")
+    if not c.train.time_limit_min >= 0:
+        _fail("train.time_limit_min", c.train.time_limit_min, "must be >= 0 (0 = no limit)")
     for field in ("loss.translation_scale", "loss.rotation_scale"):
         section, name = field.split(".")
         if c[section][name] < 0:

@@ -47,8 +47,7 @@ def initialize(*, coordinator_address: str = "", num_processes: int = 0, process
             f"distributed: coordinator {address!r} needs num_processes >= 1 and 0 <= process_id < num_processes, "
             f"got num_processes={n}, process_id={pid} (set distributed.* or JAX_NUM_PROCESSES / JAX_PROCESS_ID)"
         )
-    if jax.config.jax_platforms in (None, "", "cpu") or os.environ.get("JAX_PLATFORMS", "") == "cpu":
-        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU backend only; harmless elsewhere
     jax.distributed.initialize(address, num_processes=n, process_id=pid)
     return True
 

@@ -116,3 +116,54 @@ class Progress:
     def close(self) -> None:
         if self._bar is not None:
             self._bar.close()
+
+
+def read_metrics(path: PathLike) -> list[dict]:
+    """The rows of a ``metrics.jsonl`` file (a resumed run appends; later rows of a step win)."""
+    rows: dict[tuple[str, int], dict] = {}
+    for line in pathlib.Path(path).read_text().splitlines():
+        if line.strip():
+            row = json.loads(line)
+            rows[(row["kind"], row["step"])] = row
+    return sorted(rows.values(), key=lambda r: (r["kind"], r["step"]))
+
+
+def plot_learning_curve(metrics_jsonl: PathLike, out_png: PathLike, *, title: str = "") -> pathlib.Path:
+    """Validation median translation (cm) and rotation (deg) errors vs step, with the initial spread.
+
+    Args:
+      metrics_jsonl: a run's ``metrics.jsonl``.
+      out_png: the figure to write.
+      title: figure title.
+
+    Returns:
+      The written path.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    val = [r for r in read_metrics(metrics_jsonl) if r["kind"] == "val"]
+    if not val:
+        raise ValueError(f"{metrics_jsonl}: no validation rows to plot")
+    steps = [r["step"] for r in val]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for ax, key, unit in ((axes[0], "err_t", "cm"), (axes[1], "err_r", "deg")):
+        init = key.replace("err", "init")
+        ax.plot(steps, [r[f"{key}_{unit}_median"] for r in val], "o-", label="median after one stage")
+        ax.plot(steps, [r[f"{key}_{unit}_mean"] for r in val], "s--", alpha=0.6, label="mean")
+        ax.plot(steps, [r[f"{init}_{unit}_median"] for r in val], ":", color="grey", label="median before (initial)")
+        ax.set_xlabel("train step")
+        ax.set_ylabel(f"{'translation' if key == 'err_t' else 'rotation'} error ({unit})")
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    out_png = pathlib.Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+    return out_png

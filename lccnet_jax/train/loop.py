@@ -231,6 +231,31 @@ def _initial_state(config, model, tx, mesh, abstract, key, checkpointer, log) ->
     return distributed.jit_init(lambda v: create_train_state(key, model, tx, variables=v), mesh)(variables), None
 
 
+class _Window:
+    """Means of the train metrics since the last log, and samples/s over the timed steps."""
+
+    def __init__(self, batch_size: int):
+        self.batch_size = batch_size
+        self.rows: list[dict[str, float]] = []
+        self.restart()
+
+    def restart(self) -> None:
+        """Starts timing afresh (after compiling, validating or saving)."""
+        self.t0, self.timed = time.perf_counter(), 0
+
+    def add(self, metrics: dict[str, float], *, timed: bool) -> None:
+        self.rows.append(metrics)
+        self.timed += int(timed)
+
+    def flush(self) -> dict[str, float]:
+        means = {k: float(np.mean([r[k] for r in self.rows])) for k in self.rows[0]}
+        if self.timed:
+            means["samples_per_s"] = self.timed * self.batch_size / max(time.perf_counter() - self.t0, 1e-9)
+        self.rows = []
+        self.restart()
+        return means
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     """Trains one range model as configured; returns the last validation summary.
 
@@ -242,14 +267,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     distributed.initialize(**config.distributed)
     mesh = distributed.make_mesh()
     check_config(config, num_devices=mesh.devices.size)
-    workdir = pathlib.Path(config.workdir).expanduser()
+    workdir = pathlib.Path(config.workdir).expanduser().resolve()  # orbax wants absolute paths
     config_dict = json.loads(config.to_json())
     if jax.process_index() == 0:
         workdir.mkdir(parents=True, exist_ok=True)
         (workdir / CONFIG_JSON).write_text(json.dumps(config_dict, indent=2) + "\n")
-    writer = MetricWriter(workdir)
-    progress = Progress(total=config.train.steps, initial=0, enabled=config.train.progress_bar)
-    log = progress.write
 
     # Data first: a missing or bad dataset is reported before any compilation.
     train_source, val_source = open_sources(config)
@@ -260,7 +282,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     else:
         decalibrations = decal_csv.generate_decalibrations(len(val_source), seed=config.val.seed, **decal_kwargs)
 
-    # Model, optimiser, state.
+    # Model, optimiser, state (resumed, fine-tuned or fresh).
+    writer = MetricWriter(workdir)
+    progress = Progress(total=config.train.steps, initial=0, enabled=config.train.progress_bar)
+    log = progress.write
     model = build_model(config.model, compute_dtype=config.train.compute_dtype)
     tx, schedule = make_optimizer(config.optim, total_steps=config.train.steps)
     key = jax.random.PRNGKey(config.seed)
@@ -269,6 +294,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     state, data_state = _initial_state(config, model, tx, mesh, abstract, key, checkpointer, log)
     start = int(jax.device_get(state.step))
 
+    # Input iterator at its saved position, compiled steps.
     train_iter = make_dataset(
         train_source, split=config.data.train_split,
         batch_size=distributed.local_batch_size(config.train.batch_size, mesh),
@@ -278,7 +304,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     )
     if data_state is not None:
         train_iter.set_state(data_state)
-
     canvas_hw = tuple(config.data.canvas_hw)
     train_step = distributed.jit_train_step(
         make_train_step(
@@ -290,45 +315,42 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     validator = Validator(config, val_source, decalibrations=decalibrations, mesh=mesh,
                           eval_step=make_eval_step(model, canvas_hw=canvas_hw))
 
+    # The loop.
     total = int(config.train.steps)
+    deadline = time.perf_counter() + 60.0 * config.train.time_limit_min if config.train.time_limit_min else math.inf
     progress.update(start)
     summary: dict[str, float] = {}
-    window: list[dict[str, float]] = []
-    t_window, timed = time.perf_counter(), 0
+    window = _Window(config.train.batch_size)
     try:
         local = next(train_iter) if start < total else None
         for step in range(start + 1, total + 1):
             t0 = time.perf_counter()
-            lr = np.float32(schedule(step - 1))  # update number step - 1 (0-based)
+            lr = np.float32(schedule(step - 1))  # the rate of update number step - 1 (0-based)
             state, metrics = train_step(state, distributed.global_batch({k: local[k] for k in TRAIN_KEYS}, mesh), lr)
-            validate = bool(config.val.every and step % config.val.every == 0) or step == total
+            last = step == total or time.perf_counter() > deadline
+            validate = last or bool(config.val.every and step % config.val.every == 0)
             save = validate or bool(config.train.checkpoint_every and step % config.train.checkpoint_every == 0)
             # Where the iterator stands after this step's batch; then read the next batch while the step runs.
             data_state = train_iter.get_state() if save else None
-            local = next(train_iter) if step < total else None
+            local = None if last else next(train_iter)
             metrics = jax.device_get(metrics)
-            if step == start + 1:
-                log(f"step {step}: compile + first step {time.perf_counter() - t0:.1f} s")
-                t_window, timed = time.perf_counter(), 0  # samples/s counts the steps after the compiled one
-            else:
-                timed += 1
             if not bool(metrics["finite"]):
-                last = checkpointer.latest_step()
+                saved = checkpointer.latest_step()
                 raise NonFiniteLossError(
                     f"non-finite loss or gradient at step {step} (loss={float(metrics['loss'])}, "
                     f"grad_norm={float(metrics['grad_norm'])}); stopping. Last good checkpoint: "
-                    + (f"{workdir / 'checkpoints' / str(last)}" if last is not None else "none saved")
+                    + (f"{workdir / 'checkpoints' / str(saved)}" if saved is not None else "none saved")
                 )
-            window.append({k: float(v) for k, v in metrics.items() if k != "finite"})
-            progress.update(1, loss=window[-1]["loss"])
-            if step % config.train.log_every == 0 or step == total:
-                elapsed = time.perf_counter() - t_window
-                means = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
-                if timed:
-                    means["samples_per_s"] = timed * config.train.batch_size / max(elapsed, 1e-9)
+            first = step == start + 1
+            if first:
+                log(f"step {step}: compile + first step {time.perf_counter() - t0:.1f} s")
+                window.restart()  # samples/s counts the steps after the compiled one
+            window.add({k: float(v) for k, v in metrics.items() if k != "finite"}, timed=not first)
+            progress.update(1, loss=float(metrics["loss"]))
+            if step % config.train.log_every == 0 or last:
+                means = window.flush()
                 writer.scalars(step, means, kind="train")
-                progress.update(0, loss=means["loss"], **({"samples_s": means["samples_per_s"]} if timed else {}))
-                window, t_window, timed = [], time.perf_counter(), 0
+                progress.update(0, loss=means["loss"], **({"samples_s": means["samples_per_s"]} if "samples_per_s" in means else {}))
             if validate:
                 summary, images = validator.run(state.variables)
                 writer.scalars(step, summary, kind="val")
@@ -341,8 +363,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
             if save:
                 checkpointer.save(step, state, data_state=data_state, metrics=summary if validate else None)
                 log(f"step {step}: checkpoint saved")
-            if save:
-                t_window, timed = time.perf_counter(), 0  # do not count validation and saving in samples/s
+                window.restart()  # validation and saving are not training throughput
+            if last:
+                if step < total:
+                    log(f"step {step}: time limit of {config.train.time_limit_min} min reached, stopping")
+                break
     finally:
         checkpointer.close()
         writer.close()

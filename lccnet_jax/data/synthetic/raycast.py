@@ -49,7 +49,7 @@ assert scene_lib.N_PRIMITIVES <= _ID_MASK + 1
 _CAPPED = frozenset(range(scene_lib.CYL_START + scene_lib.N_POLES + scene_lib.N_TREES, scene_lib.ELL_START))
 
 
-def _rsqrt(x: jax.Array, steps: int = 3) -> jax.Array:
+def fast_rsqrt(x: jax.Array, steps: int = 3) -> jax.Array:
     """``1 / sqrt(x)`` for ``x > 0`` from cheap ops only (bit-trick guess + 3 Newton steps).
 
     XLA's CPU fusion will not duplicate an expensive op (sqrt, divide) into
@@ -98,11 +98,13 @@ def _nearest_keys(scene: scene_lib.Scene, origin: jax.Array, dirs: jax.Array, t_
         cx, cy, r, z1 = g[p, 0] - ox, g[p, 1] - oy, g[p, 2], g[p, 4]
         # Ray origin relative to the axis is (-cx, -cy). The error of the
         # 2-step root is <= 5e-6 * radius (the half chord is at most r).
-        c = cx * cx + cy * cy - r * r
+        # disc = b^2 - a c written as a r^2 - (o x d)^2, which does not cancel
+        # catastrophically in float32 for distant, thin cylinders.
         b = -(cx * dx + cy * dy)
-        disc = b * b - a * c
+        cross = cy * dx - cx * dy
+        disc = a * r * r - cross * cross
         disc_pos = jnp.maximum(disc, 1e-30)
-        t_side = (-b - disc_pos * _rsqrt(disc_pos, 2)) * inv_a
+        t_side = (-b - disc_pos * fast_rsqrt(disc_pos, 2)) * inv_a
         side_ok = (disc >= 0) & (t_side > t_min) & (oz + t_side * dz <= z1)
         if p in _CAPPED:
             t_top = (z1 - oz) * iz
@@ -116,14 +118,15 @@ def _nearest_keys(scene: scene_lib.Scene, origin: jax.Array, dirs: jax.Array, t_
     for p in range(scene_lib.ELL_START, scene_lib.N_PRIMITIVES):
         irx, iry, irz = 1.0 / g[p, 3], 1.0 / g[p, 4], 1.0 / g[p, 5]
         qx, qy, qz = (ox - g[p, 0]) * irx, (oy - g[p, 1]) * iry, (oz - g[p, 2]) * irz
-        c = qx * qx + qy * qy + qz * qz - 1.0
         ex, ey, ez = dx * irx, dy * iry, dz * irz
         a_e = ex * ex + ey * ey + ez * ez
         b = qx * ex + qy * ey + qz * ez
-        disc = b * b - a_e * c
+        # b^2 - a (|q|^2 - 1) = a - |q x e|^2 (Lagrange), stable in float32.
+        wx, wy, wz = qy * ez - qz * ey, qz * ex - qx * ez, qx * ey - qy * ex
+        disc = a_e - (wx * wx + wy * wy + wz * wz)
         disc_pos = jnp.maximum(disc, 1e-30)
-        inv_sqrt_a = _rsqrt(a_e)
-        t = (-b - disc_pos * _rsqrt(disc_pos)) * (inv_sqrt_a * inv_sqrt_a)
+        inv_sqrt_a = fast_rsqrt(a_e)
+        t = (-b - disc_pos * fast_rsqrt(disc_pos)) * (inv_sqrt_a * inv_sqrt_a)
         state = keep(t, (disc >= 0) & (t > t_min), p, state)
 
     return state
@@ -186,12 +189,13 @@ def occluded(scene: scene_lib.Scene, points, direction: jax.Array, *, t_min: flo
         cx, cy, r, z1 = g[p, 0], g[p, 1], g[p, 2], g[p, 4]
         rx, ry = x - cx, y - cy
         b = b_ray - (cx * dx + cy * dy)
-        c = rx * rx + ry * ry - r * r
-        disc = jnp.maximum(b * b - a * c, 1e-30)
-        half = disc * _rsqrt(disc, 1) * inv_a
+        cross = rx * dy - ry * dx
+        disc = a * r * r - cross * cross
+        disc_pos = jnp.maximum(disc, 1e-30)
+        half = disc_pos * fast_rsqrt(disc_pos, 1) * inv_a
         t_exit = jnp.minimum(-b * inv_a + half, (z1 - z) * iz)
         t_enter = jnp.maximum(-b * inv_a - half, t_min)
-        blocked = blocked | (act[p] & (b * b - a * c >= 0) & (t_enter <= t_exit))
+        blocked = blocked | (act[p] & (disc >= 0) & (t_enter <= t_exit))
 
     for p in range(scene_lib.ELL_START, scene_lib.N_PRIMITIVES):
         irx, iry, irz = 1.0 / g[p, 3], 1.0 / g[p, 4], 1.0 / g[p, 5]
@@ -200,10 +204,10 @@ def occluded(scene: scene_lib.Scene, points, direction: jax.Array, *, t_min: flo
         inv_ae = 1.0 / a_e
         qx, qy, qz = x * irx - g[p, 0] * irx, y * iry - g[p, 1] * iry, z * irz - g[p, 2] * irz
         b = qx * ex + qy * ey + qz * ez
-        c = qx * qx + qy * qy + qz * qz - 1.0
-        disc = b * b - a_e * c
+        wx, wy, wz = qy * ez - qz * ey, qz * ex - qx * ez, qx * ey - qy * ex
+        disc = a_e - (wx * wx + wy * wy + wz * wz)
         disc_pos = jnp.maximum(disc, 1e-30)
-        t_exit = (-b + disc_pos * _rsqrt(disc_pos, 1)) * inv_ae
+        t_exit = (-b + disc_pos * fast_rsqrt(disc_pos, 1)) * inv_ae
         blocked = blocked | (act[p] & (disc >= 0) & (t_exit > t_min))
     return blocked
 
@@ -244,24 +248,24 @@ def surface_normals(scene: scene_lib.Scene, prim_id: jax.Array, points) -> tuple
     is_cyl = (idx >= scene_lib.CYL_START) & (idx < scene_lib.ELL_START)
     is_ell = idx >= scene_lib.ELL_START
 
-    # Box: the face whose normalised coordinate is largest in magnitude.
-    q = [(v - 0.5 * (g[i] + g[i + 3])) / jnp.maximum(0.5 * (g[i + 3] - g[i]), 1e-6) for i, v in enumerate((x, y, z))]
-    aq = [jnp.abs(v) for v in q]
-    on_x = (aq[0] >= aq[1]) & (aq[0] >= aq[2])
-    on_y = ~on_x & (aq[1] >= aq[2])
+    # Box: the axis of the nearest face (no division, so it fuses cheaply).
+    gap = [jnp.minimum(jnp.abs(v - g[i]), jnp.abs(v - g[i + 3])) for i, v in enumerate((x, y, z))]
+    on_x = (gap[0] <= gap[1]) & (gap[0] <= gap[2])
+    on_y = ~on_x & (gap[1] <= gap[2])
     on_z = ~on_x & ~on_y
-    box = [jnp.where(m, jnp.sign(v), 0.0) for m, v in zip((on_x, on_y, on_z), q)]
+    box = [jnp.where(m, jnp.where(v > 0.5 * (g[i] + g[i + 3]), 1.0, -1.0), 0.0)
+           for i, (m, v) in enumerate(zip((on_x, on_y, on_z), (x, y, z)))]
 
     # Cylinder: radial on the side, +z on the top cap.
     rx, ry = x - g[0], y - g[1]
-    rho = jnp.sqrt(rx * rx + ry * ry)
-    on_top = jnp.abs(z - g[4]) < jnp.abs(rho - g[2])
-    inv_rho = 1.0 / jnp.maximum(rho, 1e-6)
+    rho2 = jnp.maximum(rx * rx + ry * ry, 1e-12)
+    inv_rho = fast_rsqrt(rho2)
+    on_top = jnp.abs(z - g[4]) < jnp.abs(rho2 * inv_rho - g[2])
     cyl = [jnp.where(on_top, 0.0, rx * inv_rho), jnp.where(on_top, 0.0, ry * inv_rho), jnp.where(on_top, 1.0, 0.0)]
 
     # Ellipsoid: gradient of the implicit function.
     e = [(v - g[i]) / jnp.maximum(g[i + 3], 1e-6) ** 2 for i, v in enumerate((x, y, z))]
-    inv_e = 1.0 / jnp.maximum(jnp.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]), 1e-9)
+    inv_e = fast_rsqrt(jnp.maximum(e[0] * e[0] + e[1] * e[1] + e[2] * e[2], 1e-18))
     ell = [v * inv_e for v in e]
 
     up = (0.0, 0.0, 1.0)

@@ -54,7 +54,7 @@ def camera_rays(config: SyntheticConfig) -> jax.Array:
     v = (jnp.arange(H, dtype=jnp.float32) + 0.5 - K[1, 2]) / K[1, 1]
     d = jnp.stack(jnp.broadcast_arrays(u[None, :], v[:, None], jnp.ones((1, 1), jnp.float32)), axis=-1)
     d = d.reshape(-1, 3)
-    return d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+    return d * raycast.fast_rsqrt(jnp.sum(d * d, axis=-1, keepdims=True))
 
 
 def lidar_rays(config: SyntheticConfig) -> jax.Array:

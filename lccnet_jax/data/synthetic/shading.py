@@ -20,7 +20,8 @@ import jax.numpy as jnp
 from lccnet_jax.data.synthetic import scene as S
 from lccnet_jax.data.synthetic.raycast import gather_rows
 
-_GOLDEN = 0x9E3779B9
+# Odd multipliers that spread lattice coordinates over 32 bits before mixing.
+_AXIS_PRIMES = (0x8DA6B343, 0xD8163841, 0xCB1AB31F)
 
 
 def _mix32(x: jax.Array) -> jax.Array:
@@ -33,11 +34,11 @@ def _mix32(x: jax.Array) -> jax.Array:
 
 
 def hash_cells(seed: jax.Array, *cells: jax.Array) -> jax.Array:
-    """Uniform [0, 1) float32 value per integer lattice cell (any shape, broadcast)."""
+    """Uniform [0, 1) float32 value per integer lattice cell (up to 3 coordinates, broadcast)."""
     h = jnp.asarray(seed, jnp.uint32)
-    for c in cells:
-        h = _mix32(h ^ (c.astype(jnp.int32).astype(jnp.uint32) + jnp.uint32(_GOLDEN)))
-    return (h >> 8).astype(jnp.float32) * (1.0 / 16777216.0)
+    for c, prime in zip(cells, _AXIS_PRIMES, strict=False):
+        h = h ^ (c.astype(jnp.int32).astype(jnp.uint32) * jnp.uint32(prime))
+    return (_mix32(h) >> 8).astype(jnp.float32) * (1.0 / 16777216.0)
 
 
 def value_noise2(seed, x, y):
@@ -49,22 +50,6 @@ def value_noise2(seed, x, y):
     top = h(0, 0) + ux * (h(1, 0) - h(0, 0))
     bot = h(0, 1) + ux * (h(1, 1) - h(0, 1))
     return top + uy * (bot - top)
-
-
-def value_noise3(seed, x, y, z):
-    """Smooth 3-D value noise in [0, 1) with unit cells."""
-    ix, iy, iz = jnp.floor(x), jnp.floor(y), jnp.floor(z)
-    f = [x - ix, y - iy, z - iz]
-    u = [v * v * (3 - 2 * v) for v in f]
-    h = lambda a, b, c: hash_cells(seed, ix + a, iy + b, iz + c)
-    lerp = lambda a, b, w: a + w * (b - a)
-    plane = [lerp(lerp(h(0, 0, c), h(1, 0, c), u[0]), lerp(h(0, 1, c), h(1, 1, c), u[0]), u[1]) for c in (0, 1)]
-    return lerp(plane[0], plane[1], u[2])
-
-
-def _fade(width_m, footprint_m):
-    """Contrast kept for a feature ``width_m`` wide: 1 above 1.5 px, 0 below 0.5 px."""
-    return jnp.clip(width_m / footprint_m - 0.5, 0.0, 1.0)
 
 
 def _frac(x):
@@ -111,42 +96,15 @@ def surface_albedo(scene: S.Scene, prim_id, points, normals, footprint):
     seed = scene.texture_seed
     x, y, z = points
     nx, ny, nz = normals
-    fp = footprint
+    inv_fp = 1.0 / footprint
+    fade = lambda width: jnp.clip(width * inv_fp - 0.5, 0.0, 1.0)  # 1 above 1.5 px, 0 below 0.5 px
     ay = jnp.abs(y)
     road = scene.road
     half_w = road[0]
-    cell = lambda *a: hash_cells(cell_seed, *a)
+    rel = ay - half_w  # distance from the curb line
+    is_ = lambda k: cat == k
 
-    # Road plane: asphalt, patches, markings, dark ground under cars.
-    grain = 0.85 + 0.3 * value_noise2(seed, x / 2.0, y / 2.0)
-    grain = grain * (1.0 + 0.12 * _fade(0.15, fp) * (hash_cells(seed, jnp.floor(x / 0.15), jnp.floor(y / 0.15)) - 0.5))
-    grain = grain * jnp.where(value_noise2(seed + 5, x / 7.0, y / 7.0) > 0.72, 0.85, 1.0)
-    asphalt = _scale(tuple(scene.asphalt[i] for i in range(3)), grain)
-    style = road[4]
-    dash = (style == 1) | ((style == 0) & (_frac((x + road[5]) / 9.0) < 1.0 / 3.0))
-    centre = (ay < 0.06) & dash & (style < 2)
-    edge = jnp.abs(ay - (half_w - 0.35)) < 0.07
-    zebra = (road[7] > 0) & (jnp.abs(x - road[6]) < 1.6) & (ay < half_w - 0.6) & (_frac(y) < 0.5)
-    marking = (centre | edge) * _fade(0.12, fp) + zebra * _fade(0.5, fp)
-    road_alb = _lerp(asphalt, (0.85, 0.85, 0.8), marking)
-    under = jnp.zeros(x.shape, bool)
-    for k in range(S._CARBODY0, S._CABIN0):
-        b = scene.geom[k]
-        under = under | (scene.active[k] & (x >= b[0] - 0.1) & (x <= b[3] + 0.1) & (y >= b[1] - 0.1) & (y <= b[4] + 0.1))
-    road_alb = _scale(road_alb, jnp.where(under, 0.45, 1.0))
-    road_retro = marking > 0.5
-
-    # Sidewalk slab: curb stones, paving tiles, yard behind the facades.
-    rel = ay - half_w
-    aniso = fp / jnp.maximum(jnp.abs(nz), 0.05)
-    grout = (_frac(x / 0.5) < 0.08) | (_frac(rel / 0.5) < 0.08)
-    tile = _scale(c1, (0.9 + 0.2 * cell(jnp.floor(x / 0.5), jnp.floor(rel / 0.5))) * (1.0 - 0.3 * grout * _fade(0.04, aniso)))
-    curb_alb = _scale(c2, 0.95 + 0.1 * value_noise2(seed, x / 0.8, z / 0.8))
-    yard = _scale((0.33, 0.38, 0.22), 0.75 + 0.5 * value_noise2(seed + 9, x / 1.5, y / 1.5))
-    sw_alb = _where((rel < 0.22) | (nz < 0.5), curb_alb, tile)
-    sw_alb = _where(rel > prm[1] - half_w + 1.2, yard, sw_alb)
-
-    # Buildings: windows with frames on the street facades, wall styles, plinth.
+    # Building facade coordinates (also used for the shared lookups below).
     facade = jnp.abs(ny) > 0.5
     roof = nz > 0.5
     s = jnp.where(facade, x - g[0], y)
@@ -156,18 +114,59 @@ def surface_albedo(scene: S.Scene, prim_id, points, normals, footprint):
     sf = s * inv_sp - col
     floor_i = jnp.floor(z / fh)
     zf = z - floor_i * fh
+    angle = jnp.arctan2(y - g[1], x - g[0])
+
+    # One smooth noise and one cell hash per point, at category-specific
+    # coordinates (computing each category's own noise everywhere would
+    # cost as much again as the ray cast).
+    noise_u = jnp.where(is_(S.ROAD), 0.5 * x, jnp.where(is_(S.SIDEWALK), x, jnp.where(is_(S.BUILDING), s / 3.0,
+              jnp.where(is_(S.POLE), 2.0 * z, jnp.where(is_(S.TRUNK), 4.0 * angle, (x + 0.6 * z) / 0.35)))))
+    noise_v = jnp.where(is_(S.ROAD), 0.5 * y, jnp.where(is_(S.SIDEWALK), y + z, jnp.where(is_(S.BUILDING), z / 3.0,
+              jnp.where(is_(S.POLE), x, jnp.where(is_(S.TRUNK), 3.0 * z, (y - 0.4 * z) / 0.35)))))
+    noise = value_noise2(seed, noise_u, noise_v)
+    cell_u = jnp.where(is_(S.ROAD), jnp.floor(x / 0.15), jnp.where(is_(S.SIDEWALK), jnp.floor(x / 0.5), col))
+    cell_v = jnp.where(is_(S.ROAD), jnp.floor(y / 0.15), jnp.where(is_(S.SIDEWALK), jnp.floor(rel / 0.5), floor_i))
+    cell = hash_cells(cell_seed, cell_u, cell_v)
+
+    # Road plane: asphalt, patches, markings, dark ground under cars.
+    grain = (0.85 + 0.3 * noise) * (1.0 + 0.12 * fade(0.15) * (cell - 0.5))
+    grain = grain * jnp.where(value_noise2(seed + 5, x / 7.0, y / 7.0) > 0.72, 0.85, 1.0)
+    asphalt = _scale(tuple(scene.asphalt[i] for i in range(3)), grain)
+    style = road[4]
+    dash = (style == 1) | ((style == 0) & (_frac((x + road[5]) / 9.0) < 1.0 / 3.0))
+    centre = (ay < 0.06) & dash & (style < 2)
+    edge = jnp.abs(ay - (half_w - 0.35)) < 0.07
+    zebra = (road[7] > 0) & (jnp.abs(x - road[6]) < 1.6) & (ay < half_w - 0.6) & (_frac(y) < 0.5)
+    marking = (centre | edge) * fade(0.12) + zebra * fade(0.5)
+    road_alb = _lerp(asphalt, (0.85, 0.85, 0.8), marking)
+    under = jnp.zeros(x.shape, bool)
+    for k in range(S._CARBODY0, S._CABIN0):
+        b = scene.geom[k]
+        under = under | (scene.active[k] & (x >= b[0] - 0.1) & (x <= b[3] + 0.1) & (y >= b[1] - 0.1) & (y <= b[4] + 0.1))
+    road_alb = _scale(road_alb, jnp.where(under, 0.45, 1.0))
+    road_retro = marking > 0.5
+
+    # Sidewalk slab: curb stones, paving tiles, yard behind the facades.
+    grout = (_frac(x / 0.5) < 0.08) | (_frac(rel / 0.5) < 0.08)
+    aniso_fade = jnp.clip(0.04 * inv_fp * jnp.maximum(jnp.abs(nz), 0.05) - 0.5, 0.0, 1.0)
+    tile = _scale(c1, (0.9 + 0.2 * cell) * (1.0 - 0.3 * grout * aniso_fade))
+    curb_alb = _scale(c2, 0.95 + 0.1 * noise)
+    yard = _scale((0.33, 0.38, 0.22), 0.75 + 0.5 * noise)
+    sw_alb = _where((rel < 0.22) | (nz < 0.5), curb_alb, tile)
+    sw_alb = _where(rel > prm[1] - half_w + 1.2, yard, sw_alb)
+
+    # Buildings: windows with frames on the street facades, wall styles, plinth.
     upper = facade & (floor_i >= 1) & (z < g[5] - 0.6)
     dsf = jnp.abs(sf - 0.5)
     window = upper & (dsf < 0.5 * wfrac) & (zf > 0.9) & (zf < 0.9 + wh)
     frame = upper & (dsf < 0.5 * wfrac + 0.08 * inv_sp) & (zf > 0.82) & (zf < 0.98 + wh) & ~window
     shopfront = facade & (shop > 0.5) & (z > 0.45) & (z < jnp.minimum(2.7, fh - 0.3)) & (dsf < 0.42)
-    glass_v = cell(col, floor_i)
-    glass_alb = _where(glass_v > 0.82, (0.42, 0.47, 0.55), _scale((0.09, 0.11, 0.15), 0.6 + 1.2 * glass_v))
-    plaster = 0.93 + 0.14 * value_noise2(seed, s / 3.0, z / 3.0)
+    glass_alb = _where(cell > 0.82, (0.42, 0.47, 0.55), _scale((0.09, 0.11, 0.15), 0.6 + 1.2 * cell))
+    plaster = 0.93 + 0.14 * noise
     row = jnp.floor(z / 0.3)
     stagger = s / 0.6 + 0.5 * jnp.mod(row, 2.0)
     mortar = (_frac(z / 0.3) < 0.1) | (_frac(stagger) < 0.05)
-    blocks = (0.88 + 0.24 * cell(jnp.floor(stagger), row)) * (1.0 - 0.25 * mortar * _fade(0.03, fp))
+    blocks = (0.88 + 0.24 * hash_cells(cell_seed + 7, jnp.floor(stagger), row)) * (1.0 - 0.25 * mortar * fade(0.03))
     panels = jnp.where((zf < 0.25) | (sf < 0.02), 0.8, 1.0)
     wall = jnp.where(wstyle < 0.5, plaster, jnp.where(wstyle < 1.5, blocks, panels))
     wall = jnp.where(facade, wall, 0.95 * plaster) * jnp.where(z < 0.5, 0.65, 1.0)
@@ -202,14 +201,12 @@ def surface_albedo(scene: S.Scene, prim_id, points, normals, footprint):
     cabin = _where(cab_glass, tuple(ci + sky_ref * k for ci, k in zip(c2, (0.8, 0.85, 0.9))), c1)
 
     # Poles, signs, trunks, crowns, pedestrians.
-    pole = _scale(c1, 0.9 + 0.1 * value_noise2(seed, z / 0.5, x))
+    pole = _scale(c1, 0.9 + 0.1 * noise)
     ring = jnp.maximum(jnp.abs((y - prm[0]) / (0.5 * prm[2])), jnp.abs((z - prm[1]) / (0.5 * prm[3])))
     sign_front = nx < -0.5
     sign = _where(sign_front, _where((ring > 0.78) | (ring < 0.25), c2, c1), (0.55, 0.55, 0.56))
-    angle = jnp.arctan2(y - g[1], x - g[0])
-    trunk = _scale(c1, 0.75 + 0.5 * value_noise2(seed, angle * 4.0, z * 3.0))
-    leaf = value_noise3(seed, x / 0.35, y / 0.35, z / 0.35)
-    crown = _scale(_lerp(c2, c1, leaf), 0.7 + 0.3 * jnp.clip((z - g[2]) / g[5] + 0.5, 0.0, 1.0))
+    trunk = _scale(c1, 0.75 + 0.5 * noise)
+    crown = _scale(_lerp(c2, c1, noise), 0.7 + 0.3 * jnp.clip((z - g[2]) / g[5] + 0.5, 0.0, 1.0))
     f = z / jnp.maximum(prm[4], 0.5)
     ped = _where(f < 0.47, c2, c1)
     ped = _where(f >= 0.81, prm[:3], ped)
