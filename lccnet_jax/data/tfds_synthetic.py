@@ -106,8 +106,12 @@ class LccnetSyntheticBuilder(tfds.core.GeneratorBasedBuilder):
     """Procedural street scenes seen by a KITTI-like camera and LiDAR."""
 
     name = "lccnet_synthetic"
-    VERSION = tfds.core.Version("1.0.0")
-    RELEASE_NOTES = {"1.0.0": "First release."}
+    VERSION = tfds.core.Version("1.1.0")
+    RELEASE_NOTES = {
+        "1.0.0": "First release.",
+        "1.1.0": "Renderer: cast shadows, optics blur, triangular sensor noise at the configured level, "
+        "LiDAR dropouts and retro-reflective intensities; faster on CPU.",
+    }
     BUILDER_CONFIGS = [
         SyntheticBuilderConfig(name="default", description="KITTI-size scenes, 2000 / 200 / 200"),
         SyntheticBuilderConfig(

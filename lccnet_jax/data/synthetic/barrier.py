@@ -24,7 +24,7 @@ def materialize(x: jax.Array) -> jax.Array:
     """
     flat = x.reshape(-1)
     n = flat.shape[0]
-    out = jnp.zeros_like(flat).at[jnp.arange(n)].set(flat, unique_indices=True, indices_are_sorted=True)
+    out = flat.at[jnp.arange(n)].set(flat, unique_indices=True, indices_are_sorted=True)
     return out.reshape(x.shape)
 
 
@@ -61,3 +61,30 @@ def _take_vmap(axis_size, in_batched, values, index):
         index = jnp.broadcast_to(index, (axis_size,) + index.shape)
     offsets = (jnp.arange(axis_size, dtype=index.dtype) * values.shape[1]).reshape((axis_size,) + (1,) * (index.ndim - 1))
     return take(values.reshape(-1), index + offsets), True
+
+
+def materialize_many(arrays):
+    """:func:`materialize` for a list of same-shape arrays with one scatter of whole rows.
+
+    Cheaper than one :func:`materialize` each: the scatter indices are one per
+    array instead of one per element.
+    """
+    arrays = list(arrays)
+    if not arrays:
+        return []
+    stacked = jnp.stack([a.reshape(-1) for a in arrays])
+    out = _materialize_rows(stacked)
+    return [out[i].reshape(arrays[i].shape) for i in range(len(arrays))]
+
+
+@jax.custom_batching.custom_vmap
+def _materialize_rows(stacked: jax.Array) -> jax.Array:
+    rows = stacked.shape[0]
+    return stacked.at[jnp.arange(rows)].set(stacked, unique_indices=True, indices_are_sorted=True)
+
+
+@_materialize_rows.def_vmap
+def _materialize_rows_vmap(axis_size, in_batched, stacked):
+    if not in_batched[0]:
+        return _materialize_rows(stacked), False
+    return jnp.stack([_materialize_rows(stacked[b]) for b in range(axis_size)]), True

@@ -212,6 +212,16 @@ def occluded(scene: scene_lib.Scene, points, direction: jax.Array, *, t_min: flo
     return blocked
 
 
+def category_of(prim_id: jax.Array) -> jax.Array:
+    """``(R,)`` int32 category of each primitive id (``scene.SKY`` for 0), without a gather."""
+    table = scene_lib.category_of_id()
+    starts = [i for i in range(1, table.shape[0]) if table[i] != table[i - 1]]
+    cat = jnp.full(prim_id.shape, int(table[0]), jnp.int32)
+    for i in starts:
+        cat = jnp.where(prim_id >= i, int(table[i]), cat)
+    return cat
+
+
 def gather_rows(table: jax.Array, prim_id: jax.Array) -> list[jax.Array]:
     """Per-ray values of a per-primitive table, one ``(R,)`` array per column.
 
@@ -230,19 +240,20 @@ def gather_rows(table: jax.Array, prim_id: jax.Array) -> list[jax.Array]:
     return [take(table[:, c], idx) for c in range(table.shape[1])]
 
 
-def surface_normals(scene: scene_lib.Scene, prim_id: jax.Array, points) -> tuple[jax.Array, jax.Array, jax.Array]:
+def surface_normals(scene: scene_lib.Scene, prim_id: jax.Array, points, *, geom_rows=None):
     """Outward unit normals at hit points.
 
     Args:
       scene: one scene.
       prim_id: ``(R,)`` int32 primitive ids from :func:`cast_rays` (0 = none).
       points: ``(x, y, z)`` world-frame hit coordinates, each ``(R,)``, metres.
+      geom_rows: ``gather_rows(scene.geom, prim_id)`` if already gathered.
 
     Returns:
       ``(nx, ny, nz)``, each ``(R,)`` float32 (``+z`` where there is no hit).
     """
     x, y, z = points
-    g = gather_rows(scene.geom, prim_id)
+    g = gather_rows(scene.geom, prim_id) if geom_rows is None else geom_rows
     idx = prim_id - 1
     is_box = (idx >= scene_lib.BOX_START) & (idx < scene_lib.CYL_START)
     is_cyl = (idx >= scene_lib.CYL_START) & (idx < scene_lib.ELL_START)

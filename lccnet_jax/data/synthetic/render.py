@@ -25,6 +25,20 @@ Output dict (``H, W = config.image_hw``, ``R = config.num_rays``):
 
 Rays are ordered beam-major like a KITTI scan: beam 0 is the top beam, and
 within a beam the azimuth rises from -180 deg.
+
+Camera model: one ray per pixel centre, Lambertian shading with cast shadows
+towards the sun, sky gradient with clouds, a 3x3 binomial blur (optics), then
+triangular sensor noise of ``config.image_noise`` grey levels. LiDAR model:
+range noise N(0, ``config.range_noise_m``) along the beam, returns only
+within ``[min_range_m, max_range_m]``, dropouts (half of the echoes from
+glass, 0.5 % elsewhere), reflectance from the material (brightness, category,
+incidence; lane markings, plates and signs retro-reflective) plus N(0, 0.02).
+
+Performance on XLA's CPU backend hinges on a few materialisation points
+(:mod:`lccnet_jax.data.synthetic.barrier`): the ray-cast keys, the shadow
+mask, the gathered per-primitive attributes and normals, and the packed
+colours are each computed once into a buffer; everything between them is one
+vectorised element-wise pass.
 """
 
 from __future__ import annotations
@@ -35,12 +49,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lccnet_jax.data.synthetic import raycast
+from lccnet_jax.data.kitti import EGO_HALF_EXTENT_M
+from lccnet_jax.data.synthetic import raycast, shading
 from lccnet_jax.data.synthetic import scene as scene_lib
-from lccnet_jax.data.synthetic import shading
+from lccnet_jax.data.synthetic.barrier import materialize_many
 from lccnet_jax.data.synthetic.config import SyntheticConfig
 
-EGO_HALF_EXTENT_M = 3.0
 _GLASS_DROPOUT = 0.5
 _DROPOUT = 0.005
 _REFLECTANCE_NOISE = 0.02
@@ -70,14 +84,24 @@ def _rotate(R, d):
     return tuple(R[i, 0] * d[:, 0] + R[i, 1] * d[:, 1] + R[i, 2] * d[:, 2] for i in range(3))
 
 
-def _surface(scene, origin, dirs):
-    """Cast, then hit points and normals; everything as ``(R,)`` arrays."""
+def _surface(scene, origin, dirs, *, materialize_gathers):
+    """Cast, then hit points, the hit primitives' geometry and normals, as ``(R,)`` arrays.
+
+    Gathered values and normals are materialised where ``materialize_gathers``:
+    fused into the shading they would pull their gathers in with them, and a
+    loop fusion that gathers is not vectorised on CPU.
+    """
     t, pid = raycast.cast_rays(scene, origin, jnp.stack(dirs, axis=-1))
     hit = pid > 0
     t = jnp.where(hit, t, 0.0)
     points = tuple(origin[i] + t * dirs[i] for i in range(3))
-    normals = raycast.surface_normals(scene, pid, points)
-    return t, pid, hit, points, normals
+    geom_rows = raycast.gather_rows(scene.geom, pid)
+    if materialize_gathers:
+        geom_rows = materialize_many(geom_rows)
+    normals = raycast.surface_normals(scene, pid, points, geom_rows=geom_rows)
+    if materialize_gathers:
+        normals = tuple(materialize_many(normals))
+    return t, pid, hit, points, geom_rows, normals
 
 
 _LEVELS = 1023.0
@@ -108,9 +132,9 @@ def _render_camera(key, scene, config):
     d_cam = camera_rays(config)
     dirs = _rotate(T_world_cam[:3, :3], d_cam)
     origin = T_world_cam[:3, 3]
-    t, pid, hit, points, normals = _surface(scene, origin, dirs)
+    t, pid, hit, points, geom_rows, normals = _surface(scene, origin, dirs, materialize_gathers=True)
     footprint = jnp.maximum(t, 0.1) / float(config.K[0, 0])
-    albedo, _, _ = shading.surface_albedo(scene, pid, points, normals, footprint)
+    albedo, _, _ = shading.surface_albedo(scene, pid, points, normals, footprint, geom_rows=geom_rows)
     lifted = tuple(p + 0.01 * n for p, n in zip(points, normals))
     # Its own pass: fused into the shading below it would not vectorise.
     lit = ~raycast.materialize(raycast.occluded(scene, lifted, scene.sun_dir))
@@ -118,11 +142,12 @@ def _render_camera(key, scene, config):
     sky = shading.sky_color(scene, dirs)
     packed = raycast.materialize(_pack_rgb(tuple(jnp.where(hit, r, s) for r, s in zip(radiance, sky))))
     packed = packed.reshape(H, W)
-    # Sensor noise: triangular, with the standard deviation of config.image_noise.
+    # Sensor noise: triangular ((u1 + u2) / 2 - 1/2 has variance 1/24), with
+    # the standard deviation config.image_noise grey levels.
     noise_seed = jax.random.bits(key, (), jnp.uint32)
     rows = jnp.arange(H, dtype=jnp.int32)[:, None]
     cols = jnp.arange(W, dtype=jnp.int32)[None, :]
-    sigma = config.image_noise / 255.0 * np.sqrt(6.0)
+    sigma = config.image_noise / 255.0 * np.sqrt(24.0)
     channels = []
     for c in range(3):
         u1 = shading.hash_cells(noise_seed, rows, cols, jnp.int32(2 * c))
@@ -139,10 +164,13 @@ def _render_lidar(key, scene, config):
     d_lidar = lidar_rays(config)
     dirs = _rotate(scene.T_world_lidar[:3, :3], d_lidar)
     origin = scene.T_world_lidar[:3, 3]
-    t, pid, hit, points, normals = _surface(scene, origin, dirs)
-    albedo, glass, retro = shading.surface_albedo(scene, pid, points, normals, jnp.full_like(t, 0.01))
+    # Without the barriers XLA keeps this (144k-ray) shading vectorised anyway.
+    t, pid, hit, points, geom_rows, normals = _surface(scene, origin, dirs, materialize_gathers=False)
+    albedo, glass, retro = shading.surface_albedo(
+        scene, pid, points, normals, jnp.full_like(t, 0.01), geom_rows=geom_rows, materialize_gathers=False
+    )
     cos_inc = normals[0] * dirs[0] + normals[1] * dirs[1] + normals[2] * dirs[2]
-    reflect = shading.lidar_intensity(scene, pid, albedo, glass, retro, cos_inc)
+    reflect = shading.lidar_intensity(pid, albedo, glass, retro, cos_inc)
     # One materialised value carries both the intensity and the glass flag.
     packed = raycast.materialize(reflect + 2.0 * glass)
     glass = packed >= 2.0

@@ -16,8 +16,7 @@ index                 primitive
 1 .. 45               axis-aligned boxes: 2 sidewalks (raised, curb = side
                       face), 20 buildings, 10 car bodies, 10 car cabins,
                       3 sign panels
-46 .. 65              vertical cylinders with a top cap: 6 poles, 6 trunks,
-                      8 pedestrians
+46 .. 65              vertical cylinders: 6 poles, 6 trunks, 8 pedestrians
 66 .. 71              axis-aligned ellipsoids: 6 tree crowns
 ====================  =======================================================
 
@@ -25,6 +24,15 @@ index                 primitive
 ``(cx, cy, radius, z0, z1, 0)``; ellipsoid ``(cx, cy, cz, rx, ry, rz)``.
 Colours are albedos in [0, 1] (display space); ``params`` hold per-category
 texture parameters (see :mod:`lccnet_jax.data.synthetic.shading`).
+
+Layout per seed: road half-width 5.5-8 m; sidewalks 2-4.5 m wide, 10-18 cm
+curbs; per side 10 buildings (8-24 m long, 6-24 m high, random gaps and
+setbacks, plaster / block / panel walls, window grids, shop fronts); 8 parked
+cars along the curbs and 2 in traffic (random size, colour, van shape);
+poles (some carrying signs), trees and pedestrians on the sidewalks, a few
+pedestrians crossing ahead; sun elevation 20-65 deg at any azimuth, a quarter
+of the scenes overcast. The ego LiDAR sits ``lidar_height_m`` above the road
+in the right-hand lane, with yaw +-3 deg and pitch/roll +-1 deg.
 """
 
 from __future__ import annotations
@@ -63,7 +71,6 @@ _SIDEWALK0 = BOX_START
 _BUILDING0 = _SIDEWALK0 + 2
 _CARBODY0 = _BUILDING0 + 2 * N_BUILDINGS_PER_SIDE
 _CABIN0 = _CARBODY0 + N_CARS
-_SIGN0 = _CABIN0 + N_CARS
 
 _CATEGORY_OF_ID = np.concatenate([
     [SKY, ROAD], [SIDEWALK] * 2, [BUILDING] * (2 * N_BUILDINGS_PER_SIDE), [CAR_BODY] * N_CARS,

@@ -3,13 +3,15 @@
 Textures are functions of the world-frame hit point, so the camera and the
 LiDAR see the same material at the same place (a lane marking is bright in
 the image and in the reflectance). Random texture values come from an
-integer hash of lattice cells (bit-exact, no RNG state). Features thinner
-than a pixel fade out with the pixel footprint (``t / fx`` metres) instead of
-aliasing.
+integer hash of lattice cells (bit-exact, no RNG state); each point makes one
+smooth-noise lookup and one cell hash, at coordinates chosen by its
+category, since every category's texture is evaluated for every ray. Features
+thinner than a pixel fade out with the pixel footprint (``t / fx`` metres)
+instead of aliasing.
 
 Colours are albedos in [0, 1] in display space; the radiance is
-``albedo * (ambient * (0.75 + 0.25 n_z) + sun * max(n . s, 0))`` with a light
-distance haze, then scaled by the scene exposure.
+``albedo * (ambient * (0.75 + 0.25 n_z) + sun * lit * max(n . s, 0))`` with
+``lit`` the cast-shadow test, a light distance haze, and the scene exposure.
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ import jax
 import jax.numpy as jnp
 
 from lccnet_jax.data.synthetic import scene as S
-from lccnet_jax.data.synthetic.raycast import gather_rows
+from lccnet_jax.data.synthetic.barrier import materialize_many
+from lccnet_jax.data.synthetic.raycast import category_of, gather_rows
 
 # Odd multipliers that spread lattice coordinates over 32 bits before mixing.
 _AXIS_PRIMES = (0x8DA6B343, 0xD8163841, 0xCB1AB31F)
@@ -52,6 +55,16 @@ def value_noise2(seed, x, y):
     return top + uy * (bot - top)
 
 
+def _pseudo_angle(dx, dy):
+    """A cheap stand-in for ``atan2(dy, dx)``: continuous, monotonic, in (-pi, pi].
+
+    The 'diamond angle' scaled by pi / 2 (exact at multiples of 45 deg); XLA's
+    CPU atan2 is not vectorised and costs as much as a ray cast.
+    """
+    a = dy / jnp.maximum(jnp.abs(dx) + jnp.abs(dy), 1e-12)
+    return (0.5 * jnp.pi) * jnp.where(dx >= 0, a, jnp.where(dy >= 0, 2.0 - a, -2.0 - a))
+
+
 def _frac(x):
     return x - jnp.floor(x)
 
@@ -69,7 +82,7 @@ def _lerp(a, b, w):
     return tuple(ai + w * (bi - ai) for ai, bi in zip(a, b))
 
 
-def surface_albedo(scene: S.Scene, prim_id, points, normals, footprint):
+def surface_albedo(scene: S.Scene, prim_id, points, normals, footprint, *, geom_rows=None, materialize_gathers=True):
     """Albedo and LiDAR material flags at hit points.
 
     Colours travel as 3-tuples of ``(R,)`` arrays: XLA recomputes everything
@@ -81,17 +94,22 @@ def surface_albedo(scene: S.Scene, prim_id, points, normals, footprint):
       points: ``(x, y, z)`` world hit coordinates, each ``(R,)``, metres.
       normals: ``(nx, ny, nz)`` unit normals, each ``(R,)``.
       footprint: ``(R,)`` metres covered by one pixel at the hit (isotropic).
+      geom_rows: ``gather_rows(scene.geom, prim_id)`` if already gathered.
+      materialize_gathers: compute every gathered column into its own buffer
+        first; a gather fused into the long texture fusion stops XLA's CPU
+        backend from vectorising any of it (about 15x slower there).
 
     Returns:
       ``albedo`` 3-tuple of ``(R,)`` float32 in [0, 1], ``glass (R,)`` bool
       (dark, specular: weak LiDAR echo) and ``retro (R,)`` bool
       (retro-reflective: strong echo).
     """
-    (cat,) = gather_rows(scene.category, prim_id)
-    g = gather_rows(scene.geom, prim_id)
-    c1 = gather_rows(scene.color, prim_id)
-    c2 = gather_rows(scene.color2, prim_id)
-    prm = gather_rows(scene.params, prim_id)
+    cat = category_of(prim_id)
+    g = gather_rows(scene.geom, prim_id) if geom_rows is None else geom_rows
+    rows = gather_rows(scene.color, prim_id) + gather_rows(scene.color2, prim_id) + gather_rows(scene.params, prim_id)
+    if materialize_gathers:
+        rows = materialize_many(rows)
+    c1, c2, prm = rows[0:3], rows[3:6], rows[6:12]
     cell_seed = scene.texture_seed + jnp.maximum(prim_id, 0).astype(jnp.uint32)
     seed = scene.texture_seed
     x, y, z = points
@@ -114,15 +132,15 @@ def surface_albedo(scene: S.Scene, prim_id, points, normals, footprint):
     sf = s * inv_sp - col
     floor_i = jnp.floor(z / fh)
     zf = z - floor_i * fh
-    angle = jnp.arctan2(y - g[1], x - g[0])
+    angle = _pseudo_angle(x - g[0], y - g[1])
 
     # One smooth noise and one cell hash per point, at category-specific
     # coordinates (computing each category's own noise everywhere would
     # cost as much again as the ray cast).
     noise_u = jnp.where(is_(S.ROAD), 0.5 * x, jnp.where(is_(S.SIDEWALK), x, jnp.where(is_(S.BUILDING), s / 3.0,
-              jnp.where(is_(S.POLE), 2.0 * z, jnp.where(is_(S.TRUNK), 4.0 * angle, (x + 0.6 * z) / 0.35)))))
+              jnp.where(is_(S.POLE), 2.0 * z, jnp.where(is_(S.TRUNK), 4.0 * angle, angle * g[3] / 0.3)))))
     noise_v = jnp.where(is_(S.ROAD), 0.5 * y, jnp.where(is_(S.SIDEWALK), y + z, jnp.where(is_(S.BUILDING), z / 3.0,
-              jnp.where(is_(S.POLE), x, jnp.where(is_(S.TRUNK), 3.0 * z, (y - 0.4 * z) / 0.35)))))
+              jnp.where(is_(S.POLE), x, jnp.where(is_(S.TRUNK), 3.0 * z, z / 0.3)))))
     noise = value_noise2(seed, noise_u, noise_v)
     cell_u = jnp.where(is_(S.ROAD), jnp.floor(x / 0.15), jnp.where(is_(S.SIDEWALK), jnp.floor(x / 0.5), col))
     cell_v = jnp.where(is_(S.ROAD), jnp.floor(y / 0.15), jnp.where(is_(S.SIDEWALK), jnp.floor(rel / 0.5), floor_i))
@@ -260,9 +278,13 @@ def shade(scene: S.Scene, albedo, normals, distance, lit):
 _CATEGORY_GAIN = (0.0, 0.8, 0.8, 0.7, 0.6, 0.6, 0.6, 1.0, 0.8, 1.2, 0.7)
 
 
-def lidar_intensity(scene: S.Scene, prim_id, albedo, glass, retro, cos_incidence):
-    """Reflectance in [0, 1] before noise: material gain, brightness, incidence."""
-    (cat,) = gather_rows(scene.category, prim_id)
+def lidar_intensity(prim_id, albedo, glass, retro, cos_incidence):
+    """Reflectance in [0, 1] before noise: material gain, brightness, incidence.
+
+    ``gain(category) * (0.15 + 0.7 * luminance) * (0.5 + 0.5 |cos|)``; 0.9 on
+    retro-reflectors, 0.04 on glass. All inputs ``(R,)`` (albedo a 3-tuple).
+    """
+    cat = category_of(prim_id)
     gain = jnp.asarray(_CATEGORY_GAIN, jnp.float32)[cat]
     lum = 0.3 * albedo[0] + 0.59 * albedo[1] + 0.11 * albedo[2]
     value = gain * (0.15 + 0.7 * lum) * (0.5 + 0.5 * jnp.abs(cos_incidence))
