@@ -48,10 +48,15 @@ from lccnet_jax.train import distributed, state as state_lib, step as step_lib  
 from lccnet_jax.train.random_data import random_batch  # noqa: E402
 
 
+# The paper's network: full-width ResNet-18 towers at a 256x512 input (the CPU default of
+# configs/common.py is smaller).
+FULL_MODEL = {"input_hw": (256, 512), "width": 1.0, "max_displacement": 4}
+
+
 def jax_runner(batch_size: int, *, num_points: int, compute_dtype: str):
     """Returns (compile_s, run_once) for the JAX train step."""
     config = common.get_config()
-    model = state_lib.build_model(config.model, compute_dtype=compute_dtype)
+    model = state_lib.build_model(FULL_MODEL, compute_dtype=compute_dtype)
     tx, _ = state_lib.make_optimizer(config.optim, total_steps=100)
     mesh = distributed.make_mesh()
     state = distributed.jit_init(lambda: state_lib.create_train_state(jax.random.PRNGKey(0), model, tx), mesh)()

@@ -40,14 +40,14 @@ import jax.numpy as jnp
 
 from lccnet_jax.geometry import (
     depth_image,
-    matrix_to_quat,
     prepare_depth,
     prepare_rgb,
     project_points,
-    quat_to_matrix,
     se3_from_rt,
     se3_from_tq,
     se3_inverse,
+    so3_exp,
+    so3_log,
     transform_points,
 )
 
@@ -301,26 +301,6 @@ def refine_decalibrated(
 # ----------------------------------------------------------------------------- multi-frame median
 
 
-def _so3_log(R: Array) -> Array:
-    """Rotation vector ``(..., 3)`` (axis * angle, radians, angle in [0, pi])."""
-    q = matrix_to_quat(R)  # w >= 0
-    w, v = q[..., 0], q[..., 1:]
-    s = jnp.sqrt(jnp.sum(v * v, axis=-1))
-    angle = 2.0 * jnp.arctan2(s, w)
-    small = s < 1e-8
-    scale = jnp.where(small, 2.0 / jnp.where(small, jnp.maximum(w, 1e-12), 1.0), angle / jnp.where(small, 1.0, s))
-    return v * scale[..., None]
-
-
-def _so3_exp(w: Array) -> Array:
-    """Rotation matrix ``(..., 3, 3)`` of a rotation vector ``(..., 3)``."""
-    angle = jnp.sqrt(jnp.sum(w * w, axis=-1))
-    small = angle < 1e-8
-    half_sinc = jnp.where(small, 0.5, jnp.sin(0.5 * angle) / jnp.where(small, 1.0, angle))
-    q = jnp.concatenate([jnp.cos(0.5 * angle)[..., None], w * half_sinc[..., None]], axis=-1)
-    return quat_to_matrix(q)
-
-
 def _chordal_mean(R: Array) -> Array:
     """Rotation nearest (Frobenius) to the mean of ``(N, 3, 3)`` rotations."""
     U, _, Vt = jnp.linalg.svd(jnp.mean(R, axis=0))
@@ -340,8 +320,8 @@ def rotation_median(R: Array, *, num_recentre: int = 4) -> Array:
     """
     R_ref = _chordal_mean(R)
     for _ in range(int(num_recentre)):
-        offsets = _so3_log(jnp.swapaxes(R_ref, -1, -2)[None] @ R)  # (N, 3)
-        R_ref = R_ref @ _so3_exp(jnp.median(offsets, axis=0))
+        offsets = so3_log(jnp.swapaxes(R_ref, -1, -2)[None] @ R)  # (N, 3)
+        R_ref = R_ref @ so3_exp(jnp.median(offsets, axis=0))
     return R_ref
 
 

@@ -21,7 +21,7 @@ from lccnet_jax.data import kitti_calib
 from lccnet_jax.evaluation.checkpoints import save_stacked
 from lccnet_jax.models import LCCNetTiny
 from lccnet_jax.refine import stack_variables
-from test_refine import random_variables  # noqa: E402  (tests/ is on sys.path)
+from model_fixtures import random_variables  # noqa: E402  (tests/ is on sys.path)
 
 SEQ = "odometry/sequences/90"
 

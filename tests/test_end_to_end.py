@@ -75,6 +75,8 @@ def test_train_stack_evaluate_calibrate(tmp_path, capsys):
     r1, r2 = tmp_path / "range_1", tmp_path / "range_2"
     _train(r1, cache)
     _train(r2, cache, f"--config.init_from={r1}")  # same shapes: the step comes from the XLA cache
+    for run in (r1, r2):
+        assert (run / "learning_curve.png").is_file() and (run / "metrics.jsonl").is_file()
 
     out, export = tmp_path / "eval", tmp_path / "export"
     argv = ["--checkpoints", str(r1), str(r2), "--export_stacked", str(export), "--dataset", "random",

@@ -23,7 +23,7 @@ from lccnet_jax.evaluation import metrics as M
 from lccnet_jax.evaluation import plots, report
 from lccnet_jax.models import LCCNetTiny
 from lccnet_jax.refine import stack_variables
-from test_refine import random_variables  # noqa: E402  (tests/ is on sys.path)
+from model_fixtures import random_variables  # noqa: E402  (tests/ is on sys.path)
 
 CANVAS_HW = (128, 256)
 K_NATIVE = np.array([[200.0, 0.0, 120.0], [0.0, 200.0, 60.0], [0.0, 0.0, 1.0]])

@@ -118,6 +118,25 @@ def test_quat_angle_gradients(x64):
     assert np.all(np.isfinite(np.asarray(grad32)))
 
 
+def test_so3_log_matches_scipy_rotvec(x64):
+    r = Rotation.concatenate([_edge_rotations()[:9], Rotation.random(200, random_state=4)])  # angles < pi
+    got = np.asarray(g.so3_log(jnp.asarray(r.as_matrix())))
+    np.testing.assert_allclose(got, r.as_rotvec(), atol=1e-10)
+    # At exactly pi the axis sign is arbitrary: compare the rotation, not the vector.
+    at_pi = _edge_rotations()[1:7]
+    w = np.array(g.so3_log(jnp.asarray(at_pi.as_matrix())))
+    np.testing.assert_allclose(np.linalg.norm(w, axis=-1), np.pi, atol=1e-10)
+    np.testing.assert_allclose(Rotation.from_rotvec(w).as_matrix(), at_pi.as_matrix(), atol=1e-10)
+
+
+def test_so3_exp_matches_scipy_and_inverts_log(x64):
+    w = np.concatenate([RNG.normal(size=(100, 3)), [[0.0, 0.0, 0.0], [1e-10, -2e-10, 0.0], [0.0, 3.0, 0.0]]])
+    got = np.asarray(g.so3_exp(jnp.asarray(w)))
+    np.testing.assert_allclose(got, Rotation.from_rotvec(w).as_matrix(), atol=1e-12)
+    small = w[np.linalg.norm(w, axis=-1) < np.pi]
+    np.testing.assert_allclose(np.asarray(g.so3_log(g.so3_exp(jnp.asarray(small)))), small, atol=1e-10)
+
+
 def test_euler_xyz_matches_scipy(x64):
     angles = RNG.uniform(-np.pi, np.pi, size=(100, 3))
     got = np.asarray(g.euler_xyz_to_matrix(jnp.asarray(angles)))

@@ -68,6 +68,48 @@ def test_kitti_records_equal_the_reader(kitti_builder, odometry_root):
     assert "tensorflow" not in sys.modules
 
 
+def test_streaming_writer_shards_without_the_tfds_shuffler(tmp_path, odometry_root, monkeypatch):
+    # TFDS's shuffler spills splits over 1 GB through tf.io.gfile (TensorFlow): the
+    # builders must never use it. Small shards force several files per split.
+    from tensorflow_datasets.core import shuffle
+
+    from lccnet_jax.data import tfds_writer
+
+    def no_shuffler(*args, **kwargs):
+        raise AssertionError("tfds shuffler used")
+
+    monkeypatch.setattr(shuffle, "Shuffler", no_shuffler)
+    monkeypatch.setattr(tfds_writer, "SHARD_BYTES", 3 << 20)
+    builder = _build(tmp_path, SAMPLE_CONFIG, odometry_root)
+    info = builder.info.splits["test"]
+    assert info.num_shards > 1 and sum(info.shard_lengths) == 11
+    assert sorted(p.name for p in builder.data_path.glob("*.array_record*")) == [
+        f"kitti_odometry-test.array_record-{i:05d}-of-{info.num_shards:05d}" for i in range(info.num_shards)
+    ]
+    assert not list(builder.data_path.glob(".*tmp"))
+    source = builder.as_data_source("test")
+    reader = KittiOdometry(odometry_root, "90")
+    for i in (0, info.shard_lengths[0], len(source) - 1):  # across a shard boundary
+        _assert_frames_equal(example_to_frame(source[i]), reader[i])
+
+
+def test_streaming_writer_rejects_duplicate_keys_and_cleans_up(tmp_path):
+    from tensorflow_datasets.core import example_serializer, naming
+
+    from lccnet_jax.data import tfds_writer
+
+    features = tfds.features.FeaturesDict({"x": tfds.features.Scalar(np.int32)})
+    serializer = example_serializer.ExampleSerializer(features.get_serialized_info())
+    template = naming.ShardedFileTemplate(data_dir=tmp_path, dataset_name="dup", split="train",
+                                          filetype_suffix="array_record")
+    with pytest.raises(ValueError, match="duplicate example key 'a'"):
+        tfds_writer.write_split("train", [("a", {"x": 1}), ("b", {"x": 2}), ("a", {"x": 3})], serializer, template,
+                                shard_bytes=1)  # a shard per example: cleans up several files
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(ValueError, match="no examples"):
+        tfds_writer.write_split("train", [], serializer, template)
+
+
 def test_default_config_keeps_validation_apart_from_test():
     default = KittiOdometryBuilder.builder_configs["default"]
     assert default.test_sequences == ("00",)
@@ -260,3 +302,75 @@ def test_synthetic_source_feeds_the_pipeline(synthetic_builder):
         np.testing.assert_array_equal(batch["image"][b, :64, :208], record["image"])
         n = min(record["points_cam"].shape[0], 8192)
         assert batch["valid"][b].sum() == n
+
+
+# --------------------------------------------------------------------------
+# eval.py on each source: the synthetic TFDS default, KITTI records, a KITTI folder.
+
+
+def _eval_entry():
+    import importlib.util
+    import pathlib
+
+    spec = importlib.util.spec_from_file_location("lccnet_eval_entry", pathlib.Path(__file__).parents[1] / "eval.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _root(builder):
+    """The TFDS data folder a builder was made on (``data_dir`` is ``root/name/config/version``)."""
+    import pathlib
+
+    return pathlib.Path(builder.data_dir).parents[2]
+
+
+@pytest.fixture(scope="module")
+def tiny_stages(tmp_path_factory):
+    from model_fixtures import random_variables
+
+    from lccnet_jax.evaluation.checkpoints import save_stacked
+    from lccnet_jax.models import LCCNetTiny
+    from lccnet_jax.refine import stack_variables
+
+    model = LCCNetTiny()
+    stacked = stack_variables([random_variables(model, 0), random_variables(model, 1)])
+    return save_stacked(tmp_path_factory.mktemp("stages") / "export", model, stacked, sources=["s0", "s1"])
+
+
+def test_kitti_records_and_folder_give_the_same_eval_batches(kitti_builder, odometry_root):
+    # The TFDS kitti_odometry path of eval.py and the direct-folder path feed identical batches.
+    from lccnet_jax import evaluate as ev
+
+    common = dict(split="test", batch_size=4, num_points=8192, seed=3)
+    n_tfds, tfds_batches = ev.open_batches(dataset="kitti_odometry", data_dir=_root(kitti_builder),
+                                           builder_config=SAMPLE_CONFIG, **common)
+    n_dir, dir_batches = ev.open_batches(dataset="kitti_odometry", kitti_root=odometry_root, sequence="90", **common)
+    assert n_tfds == n_dir == 11
+    a, b = next(iter(tfds_batches)), next(iter(dir_batches))
+    for key in ("image", "points_cam", "valid", "K", "T_cam_lidar", "native_hw"):
+        np.testing.assert_allclose(np.asarray(a[key], np.float64), np.asarray(b[key], np.float64), atol=1e-6,
+                                   err_msg=key)
+
+
+@pytest.mark.parametrize("source", ["synthetic_tfds", "kitti_folder"])
+def test_eval_cli_runs_on_real_sources(source, tmp_path, tiny_stages, synthetic_builder, odometry_root, capsys):
+    import json
+
+    if source == "synthetic_tfds":  # the default dataset, from its TFDS records
+        data = ["--builder_config", "tiny", "--data_dir", str(_root(synthetic_builder)),
+                "--split", "test"]
+        n_frames = 4
+    else:
+        data = ["--kitti_root", str(odometry_root), "--sequence", "90", "--num_frames", "6"]
+        n_frames = 6
+    out = tmp_path / "eval"
+    argv = ["--checkpoints", str(tiny_stages), *data, "--batch_size", "2", "--num_points", "8192",
+            "--multi_frame_trials", "1", "--multi_frame_frames", "3", "--num_overlays", "1",
+            "--timing_repeats", "1", "--out_dir", str(out)]
+    assert _eval_entry().main(argv) == 0, capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"]["total"] == n_frames
+    assert summary["frames"]["evaluated"] + summary["frames"]["skipped"] == n_frames
+    assert summary["num_stages"] == 2 and len(summary["single_frame"]) == 3  # initial + 2 stages
+    assert (out / "errors_per_stage.png").is_file() and list((out / "overlays").glob("*.png"))

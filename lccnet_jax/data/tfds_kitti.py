@@ -64,6 +64,7 @@ from etils import epath
 
 from lccnet_jax.data import kitti, kitti_calib
 from lccnet_jax.data.record import Frame
+from lccnet_jax.data.tfds_writer import StreamingSplitsMixin
 
 PathLike = str | os.PathLike
 
@@ -293,7 +294,7 @@ class KittiOdometryConfig(tfds.core.BuilderConfig):
         return {"splits": {name: list(seqs) for name, seqs in self.splits.items()}}
 
 
-class KittiOdometryBuilder(tfds.core.GeneratorBasedBuilder):
+class KittiOdometryBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuilder):
     """KITTI odometry frames (cam2 image, LiDAR cloud in cam2, calibration)."""
 
     name = "kitti_odometry"

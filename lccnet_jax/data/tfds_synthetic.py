@@ -34,6 +34,7 @@ from etils import epath
 
 from lccnet_jax.data.synthetic import KITTI_IMAGE_HW, SyntheticConfig, synthetic_frame
 from lccnet_jax.data.tfds_kitti import frame_features, frame_to_example
+from lccnet_jax.data.tfds_writer import StreamingSplitsMixin
 
 _log = logging.getLogger(__name__)
 
@@ -102,7 +103,7 @@ def split_seeds(split: str, n: int) -> range:
     return range(offset, offset + n)
 
 
-class LccnetSyntheticBuilder(tfds.core.GeneratorBasedBuilder):
+class LccnetSyntheticBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuilder):
     """Procedural street scenes seen by a KITTI-like camera and LiDAR."""
 
     name = "lccnet_synthetic"

@@ -41,6 +41,8 @@ from lccnet_jax.geometry.se3 import (
     se3_from_tq,
     se3_inverse,
     se3_to_tq,
+    so3_exp,
+    so3_log,
     transform_points,
 )
 
@@ -51,5 +53,5 @@ __all__ = [
     "prepare_rgb", "project_points", "quat_angle", "quat_conjugate", "quat_multiply",
     "quat_normalize", "quat_to_matrix", "resize_bilinear", "roll_pitch_yaw",
     "sample_decalibration", "sample_decalibration_params", "se3_compose", "se3_from_euler",
-    "se3_from_rt", "se3_from_tq", "se3_inverse", "se3_to_tq", "transform_points",
+    "se3_from_rt", "se3_from_tq", "se3_inverse", "se3_to_tq", "so3_exp", "so3_log", "transform_points",
 ]

@@ -120,3 +120,27 @@ def roll_pitch_yaw(E: Array) -> Array:
     pitch = jnp.arcsin(jnp.clip(E[..., 0, 2], -1.0, 1.0))
     yaw = jnp.arctan2(-E[..., 0, 1], E[..., 0, 0])
     return jnp.stack([roll, pitch, yaw], axis=-1)
+
+
+def so3_log(R: Array) -> Array:
+    """Rotation vector of ``(..., 3, 3)`` rotations: ``(..., 3)``, axis * angle.
+
+    Radians, angle in ``[0, pi]``; exact near the identity (no division by
+    ``sin(angle)``), through the unit quaternion with ``w >= 0``.
+    """
+    q = matrix_to_quat(R)  # w >= 0
+    w, v = q[..., 0], q[..., 1:]
+    s = jnp.sqrt(jnp.sum(v * v, axis=-1))
+    angle = 2.0 * jnp.arctan2(s, w)
+    small = s < 1e-8
+    scale = jnp.where(small, 2.0 / jnp.where(small, jnp.maximum(w, 1e-12), 1.0), angle / jnp.where(small, 1.0, s))
+    return v * scale[..., None]
+
+
+def so3_exp(w: Array) -> Array:
+    """Rotation matrix ``(..., 3, 3)`` of a rotation vector ``(..., 3)`` (radians; Rodrigues)."""
+    angle = jnp.sqrt(jnp.sum(w * w, axis=-1))
+    small = angle < 1e-8
+    half_sinc = jnp.where(small, 0.5, jnp.sin(0.5 * angle) / jnp.where(small, 1.0, angle))
+    q = jnp.concatenate([jnp.cos(0.5 * angle)[..., None], w * half_sinc[..., None]], axis=-1)
+    return quat_to_matrix(q)

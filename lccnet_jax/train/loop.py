@@ -38,7 +38,7 @@ from lccnet_jax.data.pipeline import make_dataset, open_source
 from lccnet_jax.train import distributed
 from lccnet_jax.train.checkpoint import CONFIG_JSON, Checkpointer, load_variables
 from lccnet_jax.train.config import check_config
-from lccnet_jax.train.logging import MetricWriter, Progress
+from lccnet_jax.train.logging import MetricWriter, Progress, plot_learning_curve
 from lccnet_jax.train.state import TrainState, build_model, create_train_state, make_optimizer, shape_mismatches
 from lccnet_jax.train.step import EVAL_KEYS, TRAIN_KEYS, make_eval_step, make_train_step
 
@@ -372,4 +372,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
         checkpointer.close()
         writer.close()
         progress.close()
+    if jax.process_index() == 0 and summary:
+        curve = plot_learning_curve(workdir / "metrics.jsonl", workdir / "learning_curve.png",
+                                    title=f"{config.name}: validation on {config.val.num_examples or 'all'} "
+                                          f"{config.data.val_split} records")
+        log(f"learning curve: {curve}")
     return summary

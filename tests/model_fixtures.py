@@ -1,0 +1,38 @@
+"""Model variables for tests that need a network but not a trained one."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def random_variables(model, seed, *, head_scale=0.01):
+    """Random LCCNet variables without running Flax's init (eval_shape + numpy; fast).
+
+    Kernels ~ N(0, 2 / fan_in) (He), biases and BN shifts/means 0, BN scales and
+    variances 1. The last layers of both heads are scaled by ``head_scale`` and
+    the quaternion bias gets +1 on w, so each stage predicts a motion of a few
+    centimetres / degrees instead of a random rotation.
+    """
+    h, w = model.input_hw
+    shapes = jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros((1, h, w, 3)),
+                                               jnp.zeros((1, h, w, 1)), train=False))
+    rng = np.random.default_rng(seed)
+
+    def leaf(path, x):
+        name = jax.tree_util.keystr(path)
+        if "kernel" in name:
+            fan_in = int(np.prod(x.shape[:-1]))
+            a = rng.normal(scale=np.sqrt(2.0 / fan_in), size=x.shape)
+            if "fc2_" in name:
+                a *= head_scale
+        elif "scale" in name or "var" in name:
+            a = np.ones(x.shape)
+        else:
+            a = np.zeros(x.shape)
+        if "fc2_rot" in name and "bias" in name:
+            a[0] = 1.0
+        return jnp.asarray(a, x.dtype)
+
+    return jax.tree_util.tree_map_with_path(leaf, dict(shapes))
