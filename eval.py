@@ -22,7 +22,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     a("--export_stacked", default=None, help="also write the stacked stage variables to this folder")
     a("--dataset", default="lccnet_synthetic",
       help="TFDS builder lccnet_synthetic (default) or kitti_odometry; or 'random' (noise frames, smoke tests)")
-    a("--builder_config", default=None, help="TFDS builder config (default: the builder's default)")
+    a("--builder_config", default=None,
+      help="TFDS builder config (default: 'cpu' for lccnet_synthetic, the one train.py's default trains on; "
+           "the builder's default otherwise)")
     a("--data_dir", default="~/tensorflow_datasets", help="TFDS data folder")
     a("--manual_dir", default=None, help="kitti_odometry: the folder holding sequences/ (to build)")
     a("--split", default="test")
@@ -46,6 +48,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.builder_config is None and args.dataset == "lccnet_synthetic":
+        args.builder_config = "cpu"
     from lccnet_jax import evaluate as ev
     from lccnet_jax.data import decal_csv
     from lccnet_jax.evaluation.checkpoints import load_stages, save_stacked
