@@ -43,13 +43,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     a("--num_overlays", type=int, default=3)
     a("--timing_repeats", type=int, default=5)
     a("--out_dir", default="eval_out")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.builder_config is None and args.dataset == "lccnet_synthetic":
+        args.builder_config = "cpu"  # what train.py's default trains on
+    return args
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    if args.builder_config is None and args.dataset == "lccnet_synthetic":
-        args.builder_config = "cpu"
     from lccnet_jax import evaluate as ev
     from lccnet_jax.data import decal_csv
     from lccnet_jax.evaluation.checkpoints import load_stages, save_stacked

@@ -374,3 +374,12 @@ def test_eval_cli_runs_on_real_sources(source, tmp_path, tiny_stages, synthetic_
     assert summary["frames"]["evaluated"] + summary["frames"]["skipped"] == n_frames
     assert summary["num_stages"] == 2 and len(summary["single_frame"]) == 3  # initial + 2 stages
     assert (out / "errors_per_stage.png").is_file() and list((out / "overlays").glob("*.png"))
+
+
+def test_eval_cli_default_synthetic_config_is_train_defaults():
+    from configs import common
+
+    entry = _eval_entry()
+    assert entry.parse_args(["--checkpoints", "x"]).builder_config == common.get_config().data.builder_config == "cpu"
+    assert entry.parse_args(["--checkpoints", "x", "--dataset", "kitti_odometry"]).builder_config is None
+    assert entry.parse_args(["--checkpoints", "x", "--builder_config", "tiny"]).builder_config == "tiny"
