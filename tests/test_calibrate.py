@@ -154,8 +154,8 @@ def test_cli_on_kitti_sample_writes_outputs(kitti_dir, tmp_path, capsys):
     R = Rotation.from_matrix(T[:3, :3])
     q = np.asarray(data["calibrated"]["quaternion_wxyz"])
     assert abs(abs(np.dot(q, R.as_quat(scalar_first=True))) - 1) < 1e-6
-    np.testing.assert_allclose(np.abs(data["calibrated"]["roll_pitch_yaw_deg"]),
-                               np.abs(R.as_euler("XYZ", degrees=True)), atol=1e-3)
+    # Signed: KITTI's extrinsic (about -90, 0, -90 deg) is far from gimbal lock.
+    np.testing.assert_allclose(data["calibrated"]["roll_pitch_yaw_deg"], R.as_euler("XYZ", degrees=True), atol=1e-3)
     np.testing.assert_allclose(data["calibrated"]["translation_m"], T[:3, 3])
     # Spread recomputed from the per-frame estimates (numpy).
     dev = []

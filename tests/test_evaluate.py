@@ -200,7 +200,7 @@ def test_evaluate_counts_skips_and_tables(tiny_eval):
         assert row["metrics"]["Z_cm"]["std"] == pytest.approx(np.std(np.abs(E[:, 2, 3]) * 100), abs=1e-4)
     # Stage k's residual and estimated extrinsic agree: E = T_true @ inv(T_hat).
     T_true = np.stack([f.T_cam_lidar for f in frames])
-    np.testing.assert_allclose(run.residuals[1:], M.residual_from_extrinsics(T_true, run.T_cam_lidar_hat), atol=1e-4)
+    np.testing.assert_allclose(run.residuals[1:], T_true @ np.linalg.inv(run.T_cam_lidar_hat), atol=1e-4)
 
 
 def test_evaluate_multi_frame_and_timing(tiny_eval):

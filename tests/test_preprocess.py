@@ -100,7 +100,8 @@ def test_prepare_depth_scales_pads_and_masks():
     depth = np.zeros((1,) + g.CANVAS_HW, np.float32)
     mask = rng.random((375, 1242)) < 0.05
     depth[0, :375, :1242][mask] = rng.uniform(1, 80, mask.sum())
-    depth[0, 376:, :] = 50.0  # outside the native region: must be zeroed
+    depth[0, 375:, :] = 50.0  # outside the native region (rows and columns): must be zeroed
+    depth[0, :, 1242:] = 50.0
     got = np.asarray(g.prepare_depth(depth, native_hw=np.array([[375, 1242]])))
     clean = depth[0].copy()
     clean[375:, :] = 0.0
