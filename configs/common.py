@@ -27,7 +27,7 @@ from lccnet_jax.train.config import RANGES  # (max_translation_m, max_rotation_d
 def get_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.name = "synthetic_range_1"
-    c.workdir = "runs/synthetic_range_1"  # checkpoints/, best/, config.json, TensorBoard events, metrics.jsonl
+    c.workdir = "runs/synthetic_range_1"  # checkpoints/, config.json, TensorBoard events, metrics.jsonl
     c.seed = 0  # model init, decalibrations (fold_in(seed key, step)), data shuffling
     c.init_from = ""  # workdir or checkpoint folder of the previous range ("" = fresh init)
     c.resume = True  # continue from workdir/checkpoints when it holds a checkpoint

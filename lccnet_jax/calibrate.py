@@ -50,7 +50,7 @@ from lccnet_jax.evaluation import report
 from lccnet_jax.evaluation.metrics import MIN_VISIBLE_POINTS
 from lccnet_jax.evaluation.plots import save_overlay_panel
 from lccnet_jax.geometry import CANVAS_HW, matrix_to_quat, roll_pitch_yaw
-from lccnet_jax.refine import multi_frame_median, refine, se3_median
+from lccnet_jax.refine import multi_frame_median, refine
 
 PathLike = str | os.PathLike
 
@@ -246,7 +246,7 @@ def calibrate(
         T_hat.append(np.asarray(jax.device_get(out.T_cam_lidar), np.float64)[:, :n])
     T_hat = np.concatenate(T_hat, axis=1)  # (K, F, 4, 4)
     per_stage = np.asarray(multi_frame_median(jnp.asarray(T_hat, jnp.float32)), np.float64)
-    final = np.asarray(se3_median(jnp.asarray(T_hat[-1], jnp.float32)), np.float64)
+    final = per_stage[-1]  # the last stage's multi-frame median
     dev = np.array([_deviation(T, final) for T in T_hat[-1]])  # (F, 2)
     frames = [
         {"frame": name, "visible_points": vis, **_rotation_summary(T_hat[-1, i]),

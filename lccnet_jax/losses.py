@@ -26,19 +26,13 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from lccnet_jax.geometry import quat_angle, se3_from_tq, se3_inverse, se3_to_tq, transform_points
+from lccnet_jax.geometry.quaternion import safe_norm
 
 Array = jnp.ndarray
 
 TRANSLATION_SCALE = 2.0
 ROTATION_SCALE = 1.0
 POINT_CLOUD_WEIGHT = 0.5
-
-
-def _safe_norm(x: Array, axis: int = -1) -> Array:
-    """Euclidean norm with a zero (not NaN) gradient at the zero vector."""
-    sq = jnp.sum(x * x, axis=axis)
-    nonzero = sq > 0.0
-    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
 
 
 def smooth_l1(x: Array, *, beta: float = 1.0) -> Array:
@@ -98,7 +92,7 @@ def point_cloud_loss(t_pred: Array, q_pred: Array, G_gt: Array, points_cam: Arra
     residual = jnp.matmul(se3_inverse(G_pred), G_gt.astype(G_pred.dtype))
     # Padding rows may hold anything; zero them so that they cannot poison gradients.
     points = jnp.where(valid[..., None], points_cam, 0.0).astype(G_pred.dtype)
-    dist = _safe_norm(transform_points(residual, points) - points)
+    dist = safe_norm(transform_points(residual, points) - points)
     count = jnp.sum(valid, axis=-1)
     per_cloud = jnp.sum(jnp.where(valid, dist, 0.0), axis=-1) / jnp.maximum(count, 1)
     return jnp.mean(per_cloud)

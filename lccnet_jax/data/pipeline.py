@@ -443,10 +443,3 @@ def make_dataset(
         read_options=grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=read_buffer_size),
     )
     return iter(loader)
-
-
-def jax_process_shard() -> tuple[int, int]:
-    """``(shard_index, shard_count)`` of this JAX process for multi-host training."""
-    import jax
-
-    return jax.process_index(), jax.process_count()

@@ -56,8 +56,8 @@ class SyntheticBuilderConfig(tfds.core.BuilderConfig):
     """
 
     image_hw: tuple[int, int] = KITTI_IMAGE_HW
-    num_beams: int = 64
-    azimuth_step_deg: float = 0.16
+    num_beams: int = SyntheticConfig.num_beams  # the generator's defaults: one place to change them
+    azimuth_step_deg: float = SyntheticConfig.azimuth_step_deg
     num_train: int = 2000
     num_validation: int = 200
     num_test: int = 200

@@ -22,6 +22,7 @@ any TFDS array_record dataset.
 
 from __future__ import annotations
 
+import itertools
 import os
 
 import tensorflow_datasets as tfds
@@ -74,12 +75,10 @@ def write_split(split, examples, serializer, template, *, max_examples=None,
     shard_lengths: list[int] = []
     total_bytes = 0
     seen: set = set()
-    writer, written, shard_size, count = None, 0, 0, 0
+    writer, written, shard_size = None, 0, 0
     progress = tfds.core.utils.tqdm(desc=f"Generating {split} examples", unit=" examples", leave=False)
     try:
-        for key, example in examples:
-            if max_examples is not None and count >= max_examples:
-                break
+        for key, example in itertools.islice(examples, max_examples):  # None: all
             if key in seen:
                 raise ValueError(f"{template.dataset_name} {split}: duplicate example key {key!r}")
             seen.add(key)
@@ -90,7 +89,6 @@ def write_split(split, examples, serializer, template, *, max_examples=None,
                 written, shard_size = 0, 0
             writer.write(data)
             written += 1
-            count += 1
             shard_size += len(data)
             total_bytes += len(data)
             progress.update(1)

@@ -18,7 +18,7 @@ Frames are evaluated when their initial projection has more than
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -122,13 +122,3 @@ def residual_from_extrinsics(T_cam_lidar_true: np.ndarray, T_cam_lidar_hat: np.n
 def metrics_dict(row: np.ndarray) -> dict[str, float]:
     """``(8,)`` metrics -> ``{name: value}``."""
     return {name: float(v) for name, v in zip(METRICS, np.asarray(row).reshape(-1))}
-
-
-def table_rows(table: Sequence[Mapping]) -> list[list[str]]:
-    """Flattened ``[name, metric, mean, median, std]`` rows (for CSV)."""
-    rows = []
-    for entry in table:
-        for name in METRICS:
-            m = entry["metrics"][name]
-            rows.append([entry["name"], name] + [f"{m[s]:.6g}" for s in STATISTICS])
-    return rows

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 Array = jnp.ndarray
 
 
-def _safe_norm(x: Array, axis: int = -1) -> Array:
+def safe_norm(x: Array, axis: int = -1) -> Array:
     """Euclidean norm whose gradient is 0 (not NaN) at the zero vector."""
     sq = jnp.sum(x * x, axis=axis)
     nonzero = sq > 0.0
@@ -60,7 +60,7 @@ def quat_normalize(q: Array, *, eps: float = 1e-12) -> Array:
     Matches ``torch.nn.functional.normalize(q, dim=-1, eps=eps)``, which is
     what the network's rotation head applies.
     """
-    return q / jnp.maximum(_safe_norm(q)[..., None], eps)
+    return q / jnp.maximum(safe_norm(q)[..., None], eps)
 
 
 def quat_to_matrix(q: Array) -> Array:
@@ -112,7 +112,7 @@ def matrix_to_quat(R: Array) -> Array:
     q = jnp.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :]
     # The chosen candidate's pivot entry is >= 1 for a proper rotation, so the
     # norm is bounded away from zero.
-    q = q / _safe_norm(q)[..., None]
+    q = q / safe_norm(q)[..., None]
     return jnp.where(q[..., :1] < 0.0, -q, q)
 
 
@@ -132,4 +132,4 @@ def quat_angle(q1: Array, q2: Array) -> Array:
       ``(...)`` angles in radians.
     """
     d = quat_multiply(q1, quat_conjugate(q2))
-    return 2.0 * jnp.arctan2(_safe_norm(d[..., 1:]), jnp.abs(d[..., 0]))
+    return 2.0 * jnp.arctan2(safe_norm(d[..., 1:]), jnp.abs(d[..., 0]))

@@ -88,9 +88,6 @@ class Checkpointer:
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
 
-    def best_step(self) -> int | None:
-        return self.manager.best_step()
-
     def save(self, step: int, state: Any, *, data_state: bytes | None, metrics: dict | None = None) -> None:
         """Saves ``state`` (and where the data iterator is) as checkpoint ``step``.
 
@@ -135,9 +132,6 @@ class Checkpointer:
             raise ValueError(f"checkpoint {where} does not fit this config's model/optimiser: {err}") from err
         iterator = restored["data"]["iterator"]
         return restored["state"], (iterator.encode("utf-8") if isinstance(iterator, str) else iterator), step
-
-    def wait(self) -> None:
-        self.manager.wait_until_finished()
 
     def close(self) -> None:
         self.manager.wait_until_finished()

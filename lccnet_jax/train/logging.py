@@ -74,10 +74,6 @@ class MetricWriter:
         for name, image in images.items():
             self._tb.add_image(name, np.asarray(image), int(step), dataformats="HWC")
 
-    def text(self, tag: str, text: str, step: int = 0) -> None:
-        if self.active and self._tb is not None:
-            self._tb.add_text(tag, text, step)
-
     def flush(self) -> None:
         if self._tb is not None:
             self._tb.flush()
