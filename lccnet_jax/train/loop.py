@@ -321,18 +321,22 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     progress.update(start)
     summary: dict[str, float] = {}
     window = _Window(config.train.batch_size)
+    def to_device(local: dict) -> dict:
+        return distributed.global_batch({k: local[k] for k in TRAIN_KEYS}, mesh)
+
     try:
-        local = next(train_iter) if start < total else None
+        batch = to_device(next(train_iter)) if start < total else None
         for step in range(start + 1, total + 1):
             t0 = time.perf_counter()
             lr = np.float32(schedule(step - 1))  # the rate of update number step - 1 (0-based)
-            state, metrics = train_step(state, distributed.global_batch({k: local[k] for k in TRAIN_KEYS}, mesh), lr)
+            state, metrics = train_step(state, batch, lr)
             last = step == total or time.perf_counter() > deadline
             validate = last or bool(config.val.every and step % config.val.every == 0)
             save = validate or bool(config.train.checkpoint_every and step % config.train.checkpoint_every == 0)
-            # Where the iterator stands after this step's batch; then read the next batch while the step runs.
+            # Where the iterator stands after this step's batch; then read the next batch and start its
+            # transfer while the step runs, before waiting for the step's metrics.
             data_state = train_iter.get_state() if save else None
-            local = None if last else next(train_iter)
+            batch = None if last else to_device(next(train_iter))
             metrics = jax.device_get(metrics)
             if not bool(metrics["finite"]):
                 saved = checkpointer.latest_step()
