@@ -67,8 +67,9 @@ def main(argv=None) -> int:
             manual_dir=args.manual_dir, kitti_root=args.kitti_root, sequence=args.sequence, num_frames=args.num_frames)
         csv_path = pathlib.Path(args.decalibration_csv) if args.decalibration_csv else out_dir / \
             decal_csv.decalibration_filename(max_rotation_deg=args.max_rotation_deg, max_translation_m=args.max_translation_m)
-        params = ev.decalibration_rows(csv_path, n, max_translation_m=args.max_translation_m,
-                                       max_rotation_deg=args.max_rotation_deg, seed=args.seed)
+        params = decal_csv.load_or_create_decalibrations(
+            csv_path, n, max_translation_m=args.max_translation_m, max_rotation_deg=args.max_rotation_deg,
+            seed=args.seed, allow_extra_rows=True)
         run = ev.evaluate(model, stacked, batches, params, batch_size=args.batch_size, max_frames=args.num_frames,
                           multi_frame_trials=args.multi_frame_trials, multi_frame_frames=args.multi_frame_frames,
                           num_overlays=args.num_overlays, timing_repeats=args.timing_repeats)

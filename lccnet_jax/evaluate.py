@@ -373,26 +373,4 @@ def write_outputs(out_dir: PathLike, run: EvalRun, *, config: dict | None = None
     return paths
 
 
-def decalibration_rows(path: PathLike, n: int, *, max_translation_m: float, max_rotation_deg: float,
-                       seed: int) -> np.ndarray:
-    """The ``(n, 6)`` CSV rows for records ``0 .. n-1``: read, or generated with ``seed`` and written.
-
-    An existing file may hold more rows than ``n`` (e.g. a full sequence when
-    evaluating its first frames) but must have every id ``0 .. n-1``.
-    """
-    from lccnet_jax.data import decal_csv
-
-    path = pathlib.Path(path)
-    if not path.exists():
-        params = decal_csv.generate_decalibrations(n, max_translation_m=max_translation_m,
-                                                   max_rotation_deg=max_rotation_deg, seed=seed)
-        decal_csv.write_decalibrations(path, params)
-        return params
-    ids, params = decal_csv.read_decalibrations(path)
-    lookup = dict(zip(ids.tolist(), range(len(ids))))
-    missing = [i for i in range(n) if i not in lookup]
-    if missing:
-        raise ValueError(f"decalibration file {path} has no row for ids {missing[:10]}"
-                         f"{' ...' if len(missing) > 10 else ''} ({len(missing)} of the {n} records)")
-    return params[[lookup[i] for i in range(n)]]
 

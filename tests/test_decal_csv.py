@@ -148,6 +148,25 @@ def test_load_or_create(tmp_path):
         decal_csv.load_or_create_decalibrations(path, 30, max_translation_m=0.1, max_rotation_deg=10.0)
 
 
+def test_load_with_extra_rows(tmp_path):
+    # eval.py on the first n frames of a sequence whose file covers all of it
+    path = tmp_path / "val.csv"
+    full = decal_csv.generate_decalibrations(5, max_translation_m=1.5, max_rotation_deg=20.0, seed=3)
+    decal_csv.write_decalibrations(path, full[::-1], ids=np.arange(5)[::-1])
+    kw = dict(max_translation_m=1.5, max_rotation_deg=20.0, allow_extra_rows=True)
+    np.testing.assert_array_equal(decal_csv.load_or_create_decalibrations(path, 3, **kw), full[:3])
+    np.testing.assert_array_equal(decal_csv.load_or_create_decalibrations(path, 5, **kw), full)
+    with pytest.raises(ValueError, match="expected ids 0..2"):
+        decal_csv.load_or_create_decalibrations(path, 3, max_translation_m=1.5, max_rotation_deg=20.0)
+    decal_csv.write_decalibrations(path, full[:2], ids=np.array([0, 2]))
+    with pytest.raises(ValueError, match=r"no row for ids \[1\]"):
+        decal_csv.load_or_create_decalibrations(path, 3, **kw)
+    # the range check applies to the rows that are used
+    decal_csv.write_decalibrations(path, np.concatenate([full[:3] * 0.1, full[3:]]), ids=np.arange(5))
+    assert decal_csv.load_or_create_decalibrations(path, 3, max_translation_m=0.15, max_rotation_deg=2.0,
+                                                   allow_extra_rows=True).shape == (3, 6)
+
+
 def test_load_orders_rows_by_id(tmp_path):
     path = tmp_path / "perm.csv"
     path.write_text("id,tx,ty,tz,rx,ry,rz\n2,0.3,0,0,0,0,0\n0,0.1,0,0,0,0,0\n1,0.2,0,0,0,0,0\n")

@@ -118,25 +118,6 @@ def test_plots_and_overlay_panel(tmp_path):
         plots.overlay_panel(image, K_NATIVE, [cloud], ["a", "b"])
 
 
-# ----------------------------------------------------------------------------- decalibration rows
-
-
-def test_decalibration_rows_generate_read_and_missing(tmp_path):
-    from lccnet_jax.data import decal_csv
-
-    path = tmp_path / "val.csv"
-    a = ev.decalibration_rows(path, 5, max_translation_m=1.5, max_rotation_deg=20.0, seed=3)
-    assert path.exists() and a.shape == (5, 6)
-    assert np.abs(a[:, :3]).max() <= 1.5 and np.abs(a[:, 3:]).max() <= np.deg2rad(20.0)
-    np.testing.assert_array_equal(ev.decalibration_rows(path, 5, max_translation_m=1.5, max_rotation_deg=20.0,
-                                                        seed=99), a)
-    np.testing.assert_array_equal(ev.decalibration_rows(path, 3, max_translation_m=1.5, max_rotation_deg=20.0,
-                                                        seed=0), a[:3])
-    decal_csv.write_decalibrations(path, a[:2], ids=np.array([0, 2]))
-    with pytest.raises(ValueError, match=r"no row for ids \[1\]"):
-        ev.decalibration_rows(path, 3, max_translation_m=1.5, max_rotation_deg=20.0, seed=0)
-
-
 # ----------------------------------------------------------------------------- the driver
 
 

@@ -174,7 +174,8 @@ def generate_decalibrations(n: int, *, max_translation_m: float, max_rotation_de
 
 
 def load_or_create_decalibrations(
-    path: PathLike, n: int, *, max_translation_m: float, max_rotation_deg: float, seed: int = 0
+    path: PathLike, n: int, *, max_translation_m: float, max_rotation_deg: float, seed: int = 0,
+    allow_extra_rows: bool = False,
 ) -> np.ndarray:
     """The decalibration of every record of an evaluation split, from ``path``.
 
@@ -189,13 +190,17 @@ def load_or_create_decalibrations(
       max_translation_m: range of the translations, metres.
       max_rotation_deg: range of the rotations, degrees.
       seed: seed used when the file is created.
+      allow_extra_rows: the file may also hold ids ``>= n`` (ignored), e.g. a
+        full sequence's file when only its first ``n`` frames are evaluated;
+        every id ``0 .. n-1`` must still be there.
 
     Returns:
       ``(n, 6)`` float64; row ``i`` is the ``H_init`` of record ``i``.
 
     Raises:
-      ValueError: the file's ids are not ``0 .. n-1``, or a value lies outside
-        the given ranges (the file was made for another range model).
+      ValueError: the file's ids are not ``0 .. n-1`` (or miss one of them
+        with ``allow_extra_rows``), or a value lies outside the given ranges
+        (the file was made for another range model).
     """
     path = pathlib.Path(path)
     if not path.exists():
@@ -206,7 +211,16 @@ def load_or_create_decalibrations(
         return params
     _check_ranges(max_translation_m=max_translation_m, max_rotation_deg=max_rotation_deg)
     ids, params = read_decalibrations(path)
-    if len(ids) != n or ids.min() != 0 or ids.max() != n - 1:
+    if allow_extra_rows:
+        missing = np.setdiff1d(np.arange(n), ids)
+        if missing.size:
+            raise ValueError(
+                f"decalibration file {path} has no row for ids {missing[:10].tolist()}"
+                f"{' ...' if missing.size > 10 else ''} ({missing.size} of the {n} records)"
+            )
+        keep = ids < n
+        ids, params = ids[keep], params[keep]
+    elif len(ids) != n or ids.min() != 0 or ids.max() != n - 1:
         raise ValueError(
             f"decalibration file {path}: has {len(ids)} rows with ids {ids.min()}..{ids.max()}, "
             f"expected ids 0..{n - 1} for a split of {n} records"
