@@ -47,7 +47,7 @@ import numpy as np
 
 from lccnet_jax.data.kitti import EGO_HALF_EXTENT_M, outside_ego_box, read_image_rgb, read_velodyne_bin
 from lccnet_jax.evaluation import report
-from lccnet_jax.evaluation.metrics import MIN_VISIBLE_POINTS
+from lccnet_jax.evaluation.metrics import METRICS, MIN_VISIBLE_POINTS, error_metrics
 from lccnet_jax.evaluation.plots import save_overlay_panel
 from lccnet_jax.geometry import CANVAS_HW, matrix_to_quat, roll_pitch_yaw
 from lccnet_jax.refine import multi_frame_median, refine
@@ -157,9 +157,8 @@ def _rotation_summary(T: np.ndarray) -> dict:
 
 def _deviation(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """Translation difference (cm) and rotation angle (deg) between two extrinsics."""
-    D = T_a @ np.linalg.inv(T_b)
-    c = np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-    return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) * 100.0), float(np.rad2deg(np.arccos(c)))
+    angle_deg = error_metrics(T_a @ np.linalg.inv(T_b))[METRICS.index("ER_deg")]
+    return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) * 100.0), float(angle_deg)
 
 
 def calibrate(
