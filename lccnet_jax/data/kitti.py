@@ -102,16 +102,25 @@ def read_image_rgb(path: PathLike) -> np.ndarray:
       FileNotFoundError: ``path`` does not exist.
       ValueError: the file is empty or cannot be decoded.
     """
+    return read_image_file(path)[1]
+
+
+def read_image_file(path: PathLike) -> tuple[bytes, np.ndarray]:
+    """Reads an image file once: its bytes and, decoded, :func:`read_image_rgb`'s array.
+
+    For writers that store the encoded file as it is (no re-encoding) and
+    still need to check that it decodes.
+    """
     path = pathlib.Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"image not found: {path}")
-    data = np.fromfile(path, dtype=np.uint8)
-    if data.size == 0:
+    data = path.read_bytes()
+    if not data:
         raise ValueError(f"image {path}: file is empty")
-    image_bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    image_bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if image_bgr is None:
         raise ValueError(f"image {path}: cannot be decoded (corrupt, truncated or not an image)")
-    return np.ascontiguousarray(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2RGB))
+    return data, np.ascontiguousarray(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2RGB))
 
 
 def outside_ego_box(points_lidar: np.ndarray, *, half_extent_m: float = EGO_HALF_EXTENT_M) -> np.ndarray:

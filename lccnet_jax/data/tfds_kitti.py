@@ -362,11 +362,10 @@ class KittiOdometryBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuilder
                     _log.warning("kitti_odometry %s: skipping frame %s/%s: %s", split, sequence, frame_id, reason)
                     skipped.append({"sequence": sequence, "frame_id": frame_id, "reason": reason})
                     continue
-                image = kitti.read_image_rgb(image_path)  # decodes: a corrupt image fails here, named
+                png, image = kitti.read_image_file(image_path)  # decodes: a corrupt image fails here, named
                 frame = kitti.make_frame(
                     image, scan, K, T_cam_lidar, sequence=sequence, frame_id=frame_id, source=scan_path
                 )
-                png = image_path.read_bytes()
                 yield f"{sequence}_{frame_id}", frame_to_example(frame, image_png=png if is_rgb8_png(png) else None)
         if skipped:
             _log.warning(
