@@ -26,6 +26,13 @@ KITTI scan from ``../shared/kitti`` when present (``LCCNET_KITTI_DIR``), else a
 random one. Weights are random (timing does not depend on their values) unless
 ``--checkpoint`` names a converted directory or an original ``.tar``.
 
+Next to each time: XLA's FLOP count of the compiled call, the achieved
+GFLOP/s, and the share of the machine's float32 matmul peak, timed on a
+2048^3 matmul before and after the run (``roofline.py``). ``floor ms`` is the
+FLOP count at that peak: no direct-convolution implementation on this device
+can be faster. The torch row uses the JAX forward's FLOP count (the same
+network).
+
 The machine's load average is printed with the results: on a shared machine,
 compare variants from the same run only.
 """
@@ -68,6 +75,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+from roofline import compiled_gflop, matmul_peak_gflops  # noqa: E402
 from lccnet_jax import geometry  # noqa: E402
 from lccnet_jax.models import LCCNet, fold_batchnorm  # noqa: E402
 
@@ -151,7 +160,8 @@ def time_round_robin(jobs: dict, *, runs: int, warmup: int) -> dict:
     for name, (fn, args) in jobs.items():
         t0 = time.perf_counter()
         compiled[name] = fn.lower(*args).compile()
-        rows[name] = {"compile_s": round(time.perf_counter() - t0, 2), "times": []}
+        rows[name] = {"compile_s": round(time.perf_counter() - t0, 2), "gflop": compiled_gflop(compiled[name]),
+                      "times": []}
         for _ in range(warmup):
             jax.block_until_ready(compiled[name](*args))
         rows[name]["cpu"] = []
@@ -200,7 +210,7 @@ def main(args: argparse.Namespace) -> dict:
     result = {"device": str(jax.devices()[0].device_kind), "platform": jax.devices()[0].platform,
               "cpu": cpu_name(), "cpu_count": os.cpu_count(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
               "jax": jax.__version__, "load_avg_start": os.getloadavg(),
-              "rows": []}
+              "matmul_peak_gflops": [matmul_peak_gflops()], "rows": []}
     for batch in args.batch:
         inputs, source = stage_inputs(batch)
         result["cloud"] = source
@@ -218,12 +228,14 @@ def main(args: argparse.Namespace) -> dict:
             print(f"  {name:14s} B={batch}: median {row['median_ms']:8.1f} ms  p90 {row['p90_ms']:8.1f}  "
                   f"min {row['min_ms']:8.1f}  cpu {row['cpu_ms']:8.1f}  compile {row['compile_s']:.1f} s", flush=True)
         if args.torch:
-            row = {"variant": "torch_reference", "batch": batch,
+            same_net = [r["gflop"] for r in result["rows"] if r["batch"] == batch and r["variant"] in ("forward", "fused")]
+            row = {"variant": "torch_reference", "batch": batch, "gflop": same_net[0] if same_net else float("nan"),
                    **time_torch(batch, runs=max(5, args.runs // 3), warmup=2, threads=args.torch_threads)}
             result["rows"].append(row)
             print(f"  {'torch (ref)':14s} B={batch}: median {row['median_ms']:8.1f} ms  p90 {row['p90_ms']:8.1f}  "
                   f"min {row['min_ms']:8.1f}", flush=True)
     result["load_avg_end"] = os.getloadavg()
+    result["matmul_peak_gflops"].append(matmul_peak_gflops())
     return result
 
 
@@ -231,15 +243,24 @@ def print_table(result: dict) -> None:
     print(f"\ndevice {result['device']} ({result['cpu']}, {result['cpu_count']} cores), jax {result['jax']}, "
           f"XLA_FLAGS={result['xla_flags']!r}")
     print(f"cloud: {result['cloud']}; load average {result['load_avg_start'][0]:.1f} -> {result['load_avg_end'][0]:.1f}")
+    peaks = result["matmul_peak_gflops"]
+    peak = max(peaks)
+    print(f"float32 matmul peak (2048^3, jitted): {peaks[0]:.0f} GFLOP/s before, {peaks[-1]:.0f} after; "
+          f"the higher is used below")
     base = {r["batch"]: r["median_ms"] for r in result["rows"] if r["variant"] == "torch_reference"}
     print(f"{'variant':16s}{'batch':>6s}{'median ms':>11s}{'p90 ms':>9s}{'min ms':>9s}{'ms/frame':>10s}"
-          f"{'cpu ms':>9s}{'compile s':>11s}{'torch/this':>12s}")
+          f"{'cpu ms':>9s}{'compile s':>11s}{'torch/this':>12s}{'GFLOP':>8s}{'GFLOP/s':>9s}{'% peak':>8s}"
+          f"{'floor ms':>10s}")
     for r in result["rows"]:
         ratio = base[r["batch"]] / r["median_ms"] if r["batch"] in base else float("nan")
+        gflop = r.get("gflop", float("nan"))
+        rate = gflop / r["median_ms"] * 1e3
         print(f"{r['variant']:16s}{r['batch']:6d}{r['median_ms']:11.1f}{r['p90_ms']:9.1f}{r['min_ms']:9.1f}"
               f"{r['median_ms'] / r['batch']:10.1f}{r.get('cpu_ms', float('nan')):9.1f}"
-              f"{r.get('compile_s', float('nan')):11.1f}{ratio:12.2f}")
+              f"{r.get('compile_s', float('nan')):11.1f}{ratio:12.2f}{gflop:8.1f}{rate:9.0f}"
+              f"{100 * rate / peak:8.0f}{gflop / peak * 1e3:10.1f}")
     print("cpu ms: process CPU time per call, all threads (less sensitive to a shared machine than wall time)")
+    print("floor ms: XLA's FLOP count at the matmul peak, a lower bound for any direct-convolution implementation")
 
 
 if __name__ == "__main__":

@@ -21,7 +21,10 @@ step ``block_until_ready``):
   change of machine load hits both.
 
 Prints one line per (framework, batch size) and the JAX / torch ratio, and
-writes the rows as JSON with ``--json``. The machine's load average is
+writes the rows as JSON with ``--json``. With each JAX row: XLA's FLOP count
+of the compiled step, per sample, and the samples/s that the machine's float32
+matmul peak (a 2048^3 matmul timed in the same run, ``roofline.py``) would
+allow at that count: a ceiling for any direct-convolution implementation. The machine's load average is
 printed with the results: on a shared machine, compare only rows of one run.
 """
 
@@ -43,7 +46,9 @@ sys.path.insert(0, str(REPO))
 
 import jax  # noqa: E402
 
+sys.path.insert(0, str(REPO / "benchmarks"))
 from configs import common  # noqa: E402
+from roofline import compiled_gflop, matmul_peak_gflops  # noqa: E402
 from lccnet_jax.train import distributed, state as state_lib, step as step_lib  # noqa: E402
 from lccnet_jax.train.random_data import random_batch  # noqa: E402
 
@@ -54,7 +59,7 @@ FULL_MODEL = {"input_hw": (256, 512), "width": 1.0, "max_displacement": 4}
 
 
 def jax_runner(batch_size: int, *, num_points: int, compute_dtype: str):
-    """Returns (compile_s, run_once) for the JAX train step."""
+    """Returns (compile_s, gflop_per_step, run_once) for the JAX train step."""
     config = common.get_config()
     model = state_lib.build_model(FULL_MODEL, compute_dtype=compute_dtype)
     tx, _ = state_lib.make_optimizer(config.optim, total_steps=100)
@@ -67,6 +72,9 @@ def jax_runner(batch_size: int, *, num_points: int, compute_dtype: str):
     host = random_batch(np.random.default_rng(0), batch_size=batch_size, num_points=num_points)
     host = {k: host[k] for k in step_lib.TRAIN_KEYS}
     lr = np.float32(3e-4)
+    start = time.perf_counter()
+    step = step.lower(state, distributed.global_batch(host, mesh), lr).compile()
+    compile_s = time.perf_counter() - start
     holder = {"state": state}
 
     def run_once() -> float:
@@ -75,8 +83,7 @@ def jax_runner(batch_size: int, *, num_points: int, compute_dtype: str):
         jax.block_until_ready(metrics)
         return time.perf_counter() - start
 
-    compile_s = run_once()
-    return compile_s, run_once
+    return compile_s, compiled_gflop(step), run_once
 
 
 def torch_runner(batch_size: int):
@@ -142,9 +149,12 @@ def main() -> None:
     args = parser.parse_args()
 
     rows = []
+    peak = matmul_peak_gflops()
+    print(f"float32 matmul peak (2048^3, jitted): {peak:.0f} GFLOP/s", flush=True)
     for batch_size in args.batch_sizes:
         runners = {}
-        compile_s, runners["jax"] = jax_runner(batch_size, num_points=args.num_points, compute_dtype=args.compute_dtype)
+        compile_s, gflop, runners["jax"] = jax_runner(
+            batch_size, num_points=args.num_points, compute_dtype=args.compute_dtype)
         first = {"jax": compile_s}
         if args.torch:
             first["torch"], runners["torch"] = torch_runner(batch_size)
@@ -160,9 +170,13 @@ def main() -> None:
                 "framework": name, "batch_size": batch_size, "median_step_s": median,
                 "samples_per_s": batch_size / median, "first_call_s": first[name],
                 "steps_s": ts, "compute_dtype": args.compute_dtype if name == "jax" else "float32",
+                "gflop_per_step": gflop, "matmul_peak_gflops": peak,
             })
             print(f"{name:5s} batch {batch_size}: {batch_size / median:6.2f} samples/s  (median step {median:.3f} s, "
-                  f"first call {first[name]:.1f} s{' incl. compile' if name == 'jax' else ''})", flush=True)
+                  f"{'compile' if name == 'jax' else 'first call'} {first[name]:.1f} s)", flush=True)
+        print(f"      batch {batch_size}: XLA counts {gflop:.1f} GFLOP per step ({gflop / batch_size:.1f} per sample): "
+              f"{gflop / statistics.median(times['jax']):.0f} GFLOP/s achieved, "
+              f"{peak * batch_size / gflop:.2f} samples/s at the matmul peak", flush=True)
         if args.torch:
             ratio = statistics.median(times["torch"]) / statistics.median(times["jax"])
             print(f"      batch {batch_size}: jax / torch throughput = {ratio:.2f}x", flush=True)
