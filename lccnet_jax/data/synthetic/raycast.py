@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from lccnet_jax.data.synthetic import scene as scene_lib
-from lccnet_jax.data.synthetic.barrier import materialize, take
+from lccnet_jax.data.synthetic.barrier import materialize
 
 NO_HIT = 3.0e30
 # The running minimum is over int32 keys: the bits of the (positive) float
@@ -236,8 +236,8 @@ def gather_rows(table: jax.Array, prim_id: jax.Array) -> list[jax.Array]:
     """
     idx = jnp.maximum(prim_id - 1, 0)
     if table.ndim == 1:
-        return [take(table, idx)]
-    return [take(table[:, c], idx) for c in range(table.shape[1])]
+        return [table[idx]]
+    return [table[:, c][idx] for c in range(table.shape[1])]
 
 
 def surface_normals(scene: scene_lib.Scene, prim_id: jax.Array, points, *, geom_rows=None):
