@@ -60,6 +60,24 @@ def _check_seed(seed) -> int:
     return int(seed)
 
 
+def _render(seed, config, keys=None) -> dict:
+    """Host copies of the renderer's outputs for ``seed`` (only ``keys`` if given)."""
+    seed = _check_seed(seed)
+    if not isinstance(config, SyntheticConfig):
+        raise ValueError(f"synthetic_frame: config must be a SyntheticConfig, got {type(config).__name__}")
+    out = jitted_renderer(config)(np.int32(seed))
+    return jax.device_get(out if keys is None else {k: out[k] for k in keys})
+
+
+def _frame(seed: int, out: dict, config: SyntheticConfig) -> tuple[Frame, np.ndarray, np.ndarray]:
+    """The frame, the rays with a return and the ego-box mask over those rays' points."""
+    hit = out["lidar_hit"]
+    points = out["lidar_points"][hit]
+    scan = np.concatenate([points, out["lidar_reflectance"][hit, None]], axis=1).astype(np.float32)
+    frame = make_frame(out["image"], scan, config.K, config.T_cam_lidar, sequence=SEQUENCE, frame_id=str(seed))
+    return frame, hit, outside_ego_box(points)
+
+
 def synthetic_frame_and_labels(seed: int, *, config: SyntheticConfig = SyntheticConfig()) -> tuple[Frame, SyntheticLabels]:
     """Renders scene ``seed`` and returns the frame and its ground-truth labels.
 
@@ -74,15 +92,8 @@ def synthetic_frame_and_labels(seed: int, *, config: SyntheticConfig = Synthetic
       ValueError: ``seed`` is not an int in range, or ``config`` is not a
         :class:`SyntheticConfig`.
     """
-    seed = _check_seed(seed)
-    if not isinstance(config, SyntheticConfig):
-        raise ValueError(f"synthetic_frame: config must be a SyntheticConfig, got {type(config).__name__}")
-    out = jax.device_get(jitted_renderer(config)(np.int32(seed)))
-    hit = out["lidar_hit"]
-    points = out["lidar_points"][hit]
-    scan = np.concatenate([points, out["lidar_reflectance"][hit, None]], axis=1).astype(np.float32)
-    frame = make_frame(out["image"], scan, config.K, config.T_cam_lidar, sequence=SEQUENCE, frame_id=str(seed))
-    keep = outside_ego_box(points)
+    out = _render(seed, config)
+    frame, hit, keep = _frame(seed, out, config)
     labels = SyntheticLabels(
         pixel_id=out["pixel_id"],
         pixel_category=scene_lib.category_of_id()[out["pixel_id"]],
@@ -95,5 +106,6 @@ def synthetic_frame_and_labels(seed: int, *, config: SyntheticConfig = Synthetic
 
 
 def synthetic_frame(seed: int, *, config: SyntheticConfig = SyntheticConfig()) -> Frame:
-    """Renders scene ``seed`` as a :class:`Frame` (see :func:`synthetic_frame_and_labels`)."""
-    return synthetic_frame_and_labels(seed, config=config)[0]
+    """Renders scene ``seed`` as a :class:`Frame`, without the labels of :func:`synthetic_frame_and_labels`."""
+    out = _render(seed, config, keys=("image", "lidar_hit", "lidar_points", "lidar_reflectance"))
+    return _frame(seed, out, config)[0]
