@@ -2,7 +2,7 @@
 
 Usage:
   python benchmarks/bench_latency.py [--batch 1 8] [--runs 30] [--warmup 3]
-      [--variants forward fused stage] [--checkpoint DIR_OR_TAR] [--torch]
+      [--variants forward fused stage] [--checkpoint DIR_OR_TAR] [--torch [--torch-device cuda]]
       [--xla-flags "..."] [--json PATH]
 
 Variants (each one jitted function, timed with ``block_until_ready``):
@@ -17,7 +17,8 @@ Variants (each one jitted function, timed with ``block_until_ready``):
 - ``stage_unfused``: the same with the plain forward.
 - ``--torch``: the plain-PyTorch reference (``tests/torch_reference.py``,
   2 threads, eval, ``no_grad``) at 256x512, same machine and moment, as the
-  baseline the ratios are taken against.
+  baseline the ratios are taken against; ``--torch-device cuda`` runs it on
+  the GPU (synchronised after each call).
 
 Compile time (lower + compile) is reported separately; then ``--warmup`` calls,
 then ``--runs`` timed rounds in which every variant runs once (round-robin, so
@@ -61,6 +62,7 @@ def _parse() -> argparse.Namespace:
     p.add_argument("--checkpoint", default=None, help="converted orbax dir or original .tar")
     p.add_argument("--torch", action="store_true", help="also time the plain-PyTorch reference")
     p.add_argument("--torch-threads", type=int, default=2)
+    p.add_argument("--torch-device", default="cpu", help="device of the torch reference (cpu, cuda)")
     p.add_argument("--xla-flags", default=None, help="XLA_FLAGS to set before importing jax")
     p.add_argument("--json", default=None, metavar="PATH", help="write the results as JSON")
     return p.parse_args()
@@ -179,25 +181,29 @@ def time_round_robin(jobs: dict, *, runs: int, warmup: int) -> dict:
     return out
 
 
-def time_torch(batch: int, *, runs: int, warmup: int, threads: int) -> dict:
+def time_torch(batch: int, *, runs: int, warmup: int, threads: int, device: str = "cpu") -> dict:
     import torch
 
     sys.path.insert(0, str(REPO / "tests"))
     import torch_reference
 
     torch.set_num_threads(threads)
-    net = torch_reference.LCCNetTorch((256, 512)).eval()
-    rgb, depth = torch.randn(batch, 3, 256, 512), torch.rand(batch, 1, 256, 512)
+    net = torch_reference.LCCNetTorch((256, 512)).eval().to(device)
+    rgb = torch.randn(batch, 3, 256, 512, device=device)
+    depth = torch.rand(batch, 1, 256, 512, device=device)
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     times = []
     with torch.no_grad():
         for _ in range(warmup):
             net(rgb, depth)
+        sync()
         for _ in range(runs):
             t0 = time.perf_counter()
             net(rgb, depth)
+            sync()
             times.append((time.perf_counter() - t0) * 1e3)
     return {"median_ms": float(np.median(times)), "p90_ms": float(np.percentile(times, 90)),
-            "min_ms": float(np.min(times)), "runs": runs, "threads": threads}
+            "min_ms": float(np.min(times)), "runs": runs, "threads": threads, "device": device}
 
 
 def main(args: argparse.Namespace) -> dict:
@@ -230,7 +236,8 @@ def main(args: argparse.Namespace) -> dict:
         if args.torch:
             same_net = [r["gflop"] for r in result["rows"] if r["batch"] == batch and r["variant"] in ("forward", "fused")]
             row = {"variant": "torch_reference", "batch": batch, "gflop": same_net[0] if same_net else float("nan"),
-                   **time_torch(batch, runs=max(5, args.runs // 3), warmup=2, threads=args.torch_threads)}
+                   **time_torch(batch, runs=max(5, args.runs // 3), warmup=2, threads=args.torch_threads,
+                                device=args.torch_device)}
             result["rows"].append(row)
             print(f"  {'torch (ref)':14s} B={batch}: median {row['median_ms']:8.1f} ms  p90 {row['p90_ms']:8.1f}  "
                   f"min {row['min_ms']:8.1f}", flush=True)

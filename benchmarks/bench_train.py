@@ -1,7 +1,7 @@
 """Training throughput: samples/s of the full train step at 256x512, compile time apart.
 
 Usage:
-  python benchmarks/bench_train.py [--batch-sizes 4 8] [--repeats 6] [--torch] [--json PATH]
+  python benchmarks/bench_train.py [--batch-sizes 4 8] [--repeats 6] [--torch [--torch-device cuda]] [--json PATH]
                                    [--compute-dtype float32|bfloat16] [--num-points 131072]
 
 What is timed (median over ``--repeats`` steps after one warm-up step, each
@@ -86,7 +86,7 @@ def jax_runner(batch_size: int, *, num_points: int, compute_dtype: str):
     return compile_s, compiled_gflop(step), run_once
 
 
-def torch_runner(batch_size: int):
+def torch_runner(batch_size: int, device: str = "cpu"):
     """Returns (setup_s, run_once) for the plain-PyTorch step of the same network."""
     import torch
 
@@ -95,13 +95,15 @@ def torch_runner(batch_size: int):
 
     torch.manual_seed(0)
     torch.set_num_threads(os.cpu_count() or 1)
-    model = LCCNetTorch().train()
+    model = LCCNetTorch().train().to(device)
     opt = torch.optim.Adam(model.parameters(), lr=3e-4, weight_decay=5e-6)
     rgb = torch.randn(batch_size, 3, 256, 512)
     depth = torch.rand(batch_size, 1, 256, 512) * (torch.rand(batch_size, 1, 256, 512) < 0.05) * 0.5
     t_gt = torch.rand(batch_size, 3) - 0.5
     q_gt = torch.nn.functional.normalize(torch.randn(batch_size, 4) * 0.1 + torch.tensor([1.0, 0, 0, 0]), dim=1)
     points = torch.randn(batch_size, 4096, 3) * 10
+    rgb, depth, t_gt, q_gt, points = (x.to(device) for x in (rgb, depth, t_gt, q_gt, points))
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
 
     def quat_mat(q):
         w, x, y, z = q.unbind(-1)
@@ -113,7 +115,7 @@ def torch_runner(batch_size: int):
 
     def loss_fn(t, q):
         l_t = torch.nn.functional.smooth_l1_loss(t, t_gt, reduction="none").sum(1).mean()
-        conj = q_gt * torch.tensor([1.0, -1, -1, -1])
+        conj = q_gt * torch.tensor([1.0, -1, -1, -1], device=q_gt.device)
         w1, x1, y1, z1 = q.unbind(-1)
         w2, x2, y2, z2 = conj.unbind(-1)
         d = torch.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
@@ -132,6 +134,7 @@ def torch_runner(batch_size: int):
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        sync()
         return time.perf_counter() - start
 
     setup_s = run_once()
@@ -143,6 +146,7 @@ def main() -> None:
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[4, 8])
     parser.add_argument("--repeats", type=int, default=6)
     parser.add_argument("--torch", action="store_true", help="also time the plain-PyTorch step")
+    parser.add_argument("--torch-device", default="cpu", help="device of the torch step (cpu, cuda)")
     parser.add_argument("--compute-dtype", default="float32", choices=sorted(state_lib.COMPUTE_DTYPES))
     parser.add_argument("--num-points", type=int, default=131072)
     parser.add_argument("--json", type=pathlib.Path)
@@ -157,7 +161,7 @@ def main() -> None:
             batch_size, num_points=args.num_points, compute_dtype=args.compute_dtype)
         first = {"jax": compile_s}
         if args.torch:
-            first["torch"], runners["torch"] = torch_runner(batch_size)
+            first["torch"], runners["torch"] = torch_runner(batch_size, args.torch_device)
         for run in runners.values():  # one warm-up step each
             run()
         times = {name: [] for name in runners}
