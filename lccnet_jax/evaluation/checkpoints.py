@@ -24,44 +24,24 @@ from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from lccnet_jax.models import LCCNet
+from lccnet_jax.models import LCCNet, saved
 from lccnet_jax.refine import num_stages, stack_variables
 
 PathLike = str | os.PathLike
 
 STACKED_FORMAT = "lccnet_jax.stacked_stages"
 STACKED_VERSION = 1
-_CONFIG_KEYS = ("input_hw", "width", "max_displacement", "dense_features", "fc_features", "head_features")
 
 
-def model_config(model: LCCNet) -> dict[str, Any]:
-    """The JSON-able constructor arguments of an ``LCCNet`` (float32 inference)."""
-    cfg = {k: getattr(model, k) for k in _CONFIG_KEYS}
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()}
-
-
-def model_from_config(config: dict[str, Any]) -> LCCNet:
-    """``LCCNet`` from :func:`model_config`'s dict (lists back to tuples)."""
-    unknown = sorted(set(config) - set(_CONFIG_KEYS))
-    if unknown:
-        raise ValueError(f"unknown model config keys {unknown}; known: {list(_CONFIG_KEYS)}")
-    cfg = {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
-    return LCCNet(**cfg)
+model_config = saved.lccnet_config  # LCCNet -> JSON-able constructor arguments
+model_from_config = saved.lccnet_from_config
 
 
 def is_stacked_export(path: PathLike) -> bool:
     """True for a folder written by :func:`save_stacked`."""
-    meta = pathlib.Path(path) / "meta" / "metadata"
-    if not meta.is_file():
-        return False
-    import json
-
-    try:
-        return json.loads(meta.read_text()).get("format") == STACKED_FORMAT
-    except (ValueError, OSError):
-        return False
+    meta = saved.peek_meta(path)
+    return meta is not None and meta.get("format") == STACKED_FORMAT
 
 
 def load_stage(path: PathLike, *, step: int | str | None = None) -> tuple[LCCNet, dict]:
@@ -80,7 +60,7 @@ def load_stage(path: PathLike, *, step: int | str | None = None) -> tuple[LCCNet
 
         model, variables = lccnet_from_checkpoint(path)
         return model, variables
-    if (path / "meta").is_dir() and (path / "variables").is_dir() and not is_stacked_export(path):
+    if saved.is_saved_folder(path) and not is_stacked_export(path):
         from lccnet_jax.models import load_converted_model
 
         model, variables = load_converted_model(path)
@@ -142,36 +122,23 @@ def load_stages(
 def save_stacked(out_dir: PathLike, model: LCCNet, stacked_variables: dict, *, sources: Sequence[str] = (),
                  force: bool = False) -> pathlib.Path:
     """Writes the stacked stage variables and the model config as one orbax folder."""
-    import orbax.checkpoint as ocp
-
-    out_dir = pathlib.Path(out_dir).expanduser().absolute()
-    if out_dir.exists() and not force:
-        raise FileExistsError(f"stacked export exists: {out_dir} (use force=True / --force to overwrite)")
     meta = {"format": STACKED_FORMAT, "version": STACKED_VERSION, "num_stages": num_stages(stacked_variables),
             "model": model_config(model), "sources": [str(s) for s in sources]}
-    tree = jax.tree_util.tree_map(np.asarray, dict(stacked_variables))
-    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
-        ckptr.save(out_dir, args=ocp.args.Composite(variables=ocp.args.StandardSave(tree),
-                                                    meta=ocp.args.JsonSave(meta)), force=force)
-    return out_dir
+    return saved.save_with_meta(out_dir, stacked_variables, meta, force=force)
 
 
 def load_stacked(path: PathLike) -> tuple[LCCNet, dict, list[str]]:
     """Reads :func:`save_stacked`'s folder: ``(model, stacked_variables, sources)``."""
-    import orbax.checkpoint as ocp
-
     path = pathlib.Path(path).expanduser().absolute()
     if not is_stacked_export(path):
         raise FileNotFoundError(f"not a stacked export (no meta/ with format {STACKED_FORMAT!r}): {path}")
-    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
-        meta = ckptr.restore(path, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-        if meta.get("version") != STACKED_VERSION:
-            raise ValueError(f"{path}: unsupported stacked export version {meta.get('version')}")
-        model = model_from_config(meta["model"])
-        h, w = model.input_hw
-        k = int(meta["num_stages"])
-        single = jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros((1, h, w, 3)),
-                                                   jnp.zeros((1, h, w, 1)), train=False))
-        abstract = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((k,) + s.shape, s.dtype), dict(single))
-        restored = ckptr.restore(path, args=ocp.args.Composite(variables=ocp.args.StandardRestore(abstract)))
-    return model, dict(restored["variables"]), list(meta.get("sources", []))
+    meta = saved.peek_meta(path)
+    if meta.get("version") != STACKED_VERSION:
+        raise ValueError(f"{path}: unsupported stacked export version {meta.get('version')}")
+    model = model_from_config(meta["model"])
+    h, w = model.input_hw
+    k = int(meta["num_stages"])
+    single = jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros((1, h, w, 3)),
+                                               jnp.zeros((1, h, w, 1)), train=False))
+    abstract = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((k,) + s.shape, s.dtype), dict(single))
+    return model, saved.restore_variables(path, abstract), list(meta.get("sources", []))

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
+from lccnet_jax.models import saved
 from lccnet_jax.models.lccnet import LCCNet
 from lccnet_jax.models.resnet import ResNet18
 
@@ -421,31 +422,19 @@ def merge_rgb_tower(
 def save_converted(out_dir: str | os.PathLike, variables: Mapping[str, Any], *, kind: str,
                    config: Mapping[str, Any], source: str = "", force: bool = False) -> pathlib.Path:
     """Write converted variables and their model config as one orbax checkpoint (atomic)."""
-    import orbax.checkpoint as ocp
-
     if kind not in ("lccnet", "resnet18"):
         raise ValueError(f"kind must be 'lccnet' or 'resnet18', got {kind!r}")
-    out_dir = pathlib.Path(out_dir).absolute()
-    if out_dir.exists() and not force:
-        raise FileExistsError(f"output directory exists: {out_dir} (use force=True / --force to overwrite)")
     meta = {"format_version": FORMAT_VERSION, "kind": kind, "source": str(source),
             "config": {k: list(v) if isinstance(v, tuple) else v for k, v in config.items()}}
-    tree = jax.tree_util.tree_map(np.asarray, dict(variables))
-    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
-        ckptr.save(out_dir, args=ocp.args.Composite(variables=ocp.args.StandardSave(tree),
-                                                    meta=ocp.args.JsonSave(meta)), force=force)
-    return out_dir
+    return saved.save_with_meta(out_dir, variables, meta, force=force)
 
 
 def _model_from_meta(meta: Mapping[str, Any]):
-    cfg = dict(meta["config"])
     if meta["kind"] == "lccnet":
-        cfg["input_hw"] = tuple(cfg["input_hw"])
-        cfg["dense_features"] = tuple(cfg["dense_features"])
-        model = LCCNet(**cfg)
+        model = saved.lccnet_from_config(meta["config"])
         h, w = model.input_hw
         return model, (jnp.zeros((1, h, w, 3)), jnp.zeros((1, h, w, 1)))
-    return ResNet18(stem="rgb", **cfg), (jnp.zeros((1, 64, 64, 3)),)
+    return ResNet18(stem="rgb", **meta["config"]), (jnp.zeros((1, 64, 64, 3)),)
 
 
 def load_converted_model(path: str | os.PathLike) -> tuple[Any, dict[str, Any]]:
@@ -454,19 +443,14 @@ def load_converted_model(path: str | os.PathLike) -> tuple[Any, dict[str, Any]]:
     The model is ``LCCNet(**config)`` for ``kind="lccnet"`` and
     ``ResNet18(stem="rgb", ...)`` for ``kind="resnet18"``.
     """
-    import orbax.checkpoint as ocp
-
     path = pathlib.Path(path).absolute()
-    if not (path / "meta").is_dir() or not (path / "variables").is_dir():
+    if not saved.is_saved_folder(path):
         raise FileNotFoundError(f"not a converted checkpoint (no meta/ and variables/): {path}")
-    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
-        meta = ckptr.restore(path, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-        if meta.get("format_version") != FORMAT_VERSION or meta.get("kind") not in ("lccnet", "resnet18"):
-            raise CheckpointError(f"{path}: unsupported converted checkpoint metadata {meta}")
-        model, inputs = _model_from_meta(meta)
-        abstract = _template(model, *inputs)
-        restored = ckptr.restore(path, args=ocp.args.Composite(variables=ocp.args.StandardRestore(abstract)))
-    return model, dict(restored["variables"])
+    meta = saved.peek_meta(path)
+    if meta is None or meta.get("format_version") != FORMAT_VERSION or meta.get("kind") not in ("lccnet", "resnet18"):
+        raise CheckpointError(f"{path}: unsupported converted checkpoint metadata {meta}")
+    model, inputs = _model_from_meta(meta)
+    return model, saved.restore_variables(path, _template(model, *inputs))
 
 
 def load_converted(path: str | os.PathLike) -> dict[str, Any]:
