@@ -78,7 +78,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
-from roofline import compiled_gflop, matmul_peak_gflops  # noqa: E402
+from roofline import compiled_gflop, matmul_peak_gflops, peak_label  # noqa: E402
 from lccnet_jax import geometry  # noqa: E402
 from lccnet_jax.models import LCCNet, fold_batchnorm  # noqa: E402
 
@@ -241,6 +241,8 @@ def main(args: argparse.Namespace) -> dict:
             result["rows"].append(row)
             print(f"  {'torch (ref)':14s} B={batch}: median {row['median_ms']:8.1f} ms  p90 {row['p90_ms']:8.1f}  "
                   f"min {row['min_ms']:8.1f}", flush=True)
+        if args.json:  # after every batch size, so a run stopped midway keeps what it measured
+            pathlib.Path(args.json).write_text(json.dumps(result, indent=2))
     result["load_avg_end"] = os.getloadavg()
     result["matmul_peak_gflops"].append(matmul_peak_gflops())
     return result
@@ -252,8 +254,7 @@ def print_table(result: dict) -> None:
     print(f"cloud: {result['cloud']}; load average {result['load_avg_start'][0]:.1f} -> {result['load_avg_end'][0]:.1f}")
     peaks = result["matmul_peak_gflops"]
     peak = max(peaks)
-    print(f"float32 matmul peak (2048^3, jitted): {peaks[0]:.0f} GFLOP/s before, {peaks[-1]:.0f} after; "
-          f"the higher is used below")
+    print(f"{peak_label()}: {peaks[0]:.0f} GFLOP/s before, {peaks[-1]:.0f} after; the higher is used below")
     base = {r["batch"]: r["median_ms"] for r in result["rows"] if r["variant"] == "torch_reference"}
     print(f"{'variant':16s}{'batch':>6s}{'median ms':>11s}{'p90 ms':>9s}{'min ms':>9s}{'ms/frame':>10s}"
           f"{'cpu ms':>9s}{'compile s':>11s}{'torch/this':>12s}{'GFLOP':>8s}{'GFLOP/s':>9s}{'% peak':>8s}"

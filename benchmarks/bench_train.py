@@ -12,7 +12,8 @@ step ``block_until_ready``):
   sampling, moving the cloud, the Z-buffer depth image on the 384x1280
   canvas, input preparation, forward, loss, gradients and the Adam update.
   The batch is a random one with the pipeline's shapes (``--num-points``
-  points per cloud). The first call's time is reported as ``compile_s``.
+  points per cloud), placed on the device once (the input pipeline's cost is
+  ``bench_pipeline.py``'s). Ahead-of-time compilation is timed apart (``first_call_s``).
 - ``torch`` (``--torch``): a plain-PyTorch step of the same network
   (``tests/torch_reference.py``, written from REFERENCE.md) on precomputed
   network inputs: forward, the LCCNet loss, backward, ``torch.optim.Adam(
@@ -22,8 +23,8 @@ step ``block_until_ready``):
 
 Prints one line per (framework, batch size) and the JAX / torch ratio, and
 writes the rows as JSON with ``--json``. With each JAX row: XLA's FLOP count
-of the compiled step, per sample, and the samples/s that the machine's float32
-matmul peak (a 2048^3 matmul timed in the same run, ``roofline.py``) would
+of the compiled step, per sample, and the samples/s that the machine's matmul
+peak in the compute dtype (timed in the same run, ``roofline.py``) would
 allow at that count: a ceiling for any direct-convolution implementation. The machine's load average is
 printed with the results: on a shared machine, compare only rows of one run.
 """
@@ -48,7 +49,7 @@ import jax  # noqa: E402
 
 sys.path.insert(0, str(REPO / "benchmarks"))
 from configs import common  # noqa: E402
-from roofline import compiled_gflop, matmul_peak_gflops  # noqa: E402
+from roofline import compiled_gflop, matmul_peak_gflops, peak_label  # noqa: E402
 from lccnet_jax.train import distributed, state as state_lib, step as step_lib  # noqa: E402
 from lccnet_jax.train.random_data import random_batch  # noqa: E402
 
@@ -72,14 +73,15 @@ def jax_runner(batch_size: int, *, num_points: int, compute_dtype: str):
     host = random_batch(np.random.default_rng(0), batch_size=batch_size, num_points=num_points)
     host = {k: host[k] for k in step_lib.TRAIN_KEYS}
     lr = np.float32(3e-4)
+    batch = distributed.global_batch(host, mesh)  # on the device once, as the torch step's inputs are
     start = time.perf_counter()
-    step = step.lower(state, distributed.global_batch(host, mesh), lr).compile()
+    step = step.lower(state, batch, lr).compile()
     compile_s = time.perf_counter() - start
     holder = {"state": state}
 
     def run_once() -> float:
         start = time.perf_counter()
-        holder["state"], metrics = step(holder["state"], distributed.global_batch(host, mesh), lr)
+        holder["state"], metrics = step(holder["state"], batch, lr)
         jax.block_until_ready(metrics)
         return time.perf_counter() - start
 
@@ -153,8 +155,11 @@ def main() -> None:
     args = parser.parse_args()
 
     rows = []
-    peak = matmul_peak_gflops()
-    print(f"float32 matmul peak (2048^3, jitted): {peak:.0f} GFLOP/s", flush=True)
+    import jax.numpy as jnp
+
+    peak_dtype = jnp.bfloat16 if args.compute_dtype == "bfloat16" else jnp.float32
+    peak = matmul_peak_gflops(dtype=peak_dtype)
+    print(f"{peak_label(peak_dtype)}: {peak:.0f} GFLOP/s", flush=True)
     for batch_size in args.batch_sizes:
         runners = {}
         compile_s, gflop, runners["jax"] = jax_runner(
@@ -184,6 +189,9 @@ def main() -> None:
         if args.torch:
             ratio = statistics.median(times["torch"]) / statistics.median(times["jax"])
             print(f"      batch {batch_size}: jax / torch throughput = {ratio:.2f}x", flush=True)
+        if args.json:  # after every batch size, so a run stopped midway keeps what it measured
+            args.json.write_text(json.dumps({"rows": rows, "load_average": os.getloadavg(),
+                                             "jax": jax.__version__}, indent=2) + "\n")
     load = os.getloadavg()
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
           f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; jax {jax.__version__} on {jax.devices()[0].platform}")

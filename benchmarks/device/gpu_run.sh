@@ -12,8 +12,12 @@
 #   train_bench  benchmarks/bench_train.py, float32 batch 8 / 32 with the torch step on
 #                the GPU, then bfloat16 batch 32                  -> $OUT/train_bench_*.{json,log}
 #   train        python train.py --config configs/gpu.py for 1.5 minutes (the synthetic
-#                records are built first, on the GPU)             -> $OUT/train/ (log, metrics.jsonl,
-#                learning_curve.png, config.json; no checkpoints: they are 0.7 GB each)
+#                records are built first, on the GPU), validating every 100 steps
+#                                                                 -> $OUT/train/ (log, metrics.jsonl,
+#                learning_curve.png, config.json; the checkpoints written at each validation,
+#                0.7 GB each, stay on the device)
+# The benchmarks write their JSON after each batch size, so a stage stopped by its timeout
+# keeps what it measured. Stage timeouts sum to 570 s, under the tool's 600 s per command.
 set -uo pipefail
 OUT=${OUT:-/tmp/lccnet_gpu_out}
 mkdir -p "$OUT"
@@ -39,18 +43,18 @@ for stage in "${STAGES[@]}"; do
   echo "=== $stage $(date -u +%T)"
   case $stage in
     latency)
-      timeout 110 python3 benchmarks/bench_latency.py --batch 1 8 --runs 30 --torch --torch-device cuda \
+      timeout 140 python3 benchmarks/bench_latency.py --batch 1 8 --runs 30 --torch --torch-device cuda \
         --json "$OUT/latency.json" 2>&1 | tee "$OUT/latency.log" | tail -12 ;;
     train_bench)
-      timeout 100 python3 benchmarks/bench_train.py --batch-sizes 8 32 --repeats 10 --torch --torch-device cuda \
+      timeout 130 python3 benchmarks/bench_train.py --batch-sizes 8 32 --repeats 10 --torch --torch-device cuda \
         --json "$OUT/train_bench_f32.json" 2>&1 | tee "$OUT/train_bench_f32.log" | tail -8
-      timeout 50 python3 benchmarks/bench_train.py --batch-sizes 32 --repeats 10 --compute-dtype bfloat16 \
+      timeout 70 python3 benchmarks/bench_train.py --batch-sizes 32 --repeats 10 --compute-dtype bfloat16 \
         --json "$OUT/train_bench_bf16.json" 2>&1 | tee "$OUT/train_bench_bf16.log" | tail -4 ;;
     train)
       rm -rf /tmp/gpu_train
-      timeout 210 python3 train.py --config configs/gpu.py --config.workdir=/tmp/gpu_train \
+      timeout 230 python3 train.py --config configs/gpu.py --config.workdir=/tmp/gpu_train \
         --config.data.data_dir=/tmp/tfds --config.train.time_limit_min=1.5 --config.train.progress_bar=False \
-        --config.val.every=50 --config.train.checkpoint_every=0 --config.compilation_cache_dir= \
+        --config.val.every=100 --config.train.checkpoint_every=0 --config.compilation_cache_dir= \
         2>&1 | tee /tmp/gpu_train.log | grep -v Warning | tail -20
       mkdir -p "$OUT/train"
       cp /tmp/gpu_train.log "$OUT/train/log.txt"

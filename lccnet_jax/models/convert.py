@@ -431,7 +431,10 @@ def save_converted(out_dir: str | os.PathLike, variables: Mapping[str, Any], *, 
 
 def _model_from_meta(meta: Mapping[str, Any]):
     if meta["kind"] == "lccnet":
-        model = saved.lccnet_from_config(meta["config"])
+        try:
+            model = saved.lccnet_from_config(meta["config"])
+        except (TypeError, ValueError) as err:
+            raise CheckpointError(f"converted checkpoint: bad model config {meta['config']}: {err}") from None
         h, w = model.input_hw
         return model, (jnp.zeros((1, h, w, 3)), jnp.zeros((1, h, w, 1)))
     return ResNet18(stem="rgb", **meta["config"]), (jnp.zeros((1, 64, 64, 3)),)
