@@ -301,10 +301,20 @@ def evaluate(
                    "skipped_indices": indices[~ok].tolist(), "min_visible_points": M.MIN_VISIBLE_POINTS},
         "num_stages": k,
         "single_frame": M.stage_table(errors[:, ok]),
+        "correction_slopes": _slopes_table(residuals[:, ok], k),
         "multi_frame": _multi_frame_summary(mf, G_trials, frames=multi_frame_frames),
         "timing": timing,
     }
     return EvalRun(indices, visible, residuals, errors, T_hat, summary, overlays)
+
+
+def _slopes_table(residuals: np.ndarray, num_stages: int) -> list[dict]:
+    """Rows of :func:`metrics.correction_slopes` (empty with fewer than two frames)."""
+    if residuals.shape[1] < 2:
+        return []
+    slopes = M.correction_slopes(residuals)
+    return [{"stage": k, "name": name, "slopes": dict(zip(M.AXES, map(float, slopes[k])))}
+            for k, name in enumerate(M.stage_names(num_stages))]
 
 
 def _multi_frame_summary(mf: list[dict], G_trials: np.ndarray, *, frames: int) -> dict:

@@ -83,6 +83,31 @@ def test_residual_from_extrinsics_equals_chain_residual():
     np.testing.assert_allclose(M.residual_from_extrinsics(T_true, T_hat), np.linalg.inv(G) @ G_hat, atol=1e-12)
 
 
+def test_correction_slopes_against_scipy_linregress():
+    from scipy import stats
+
+    rng = np.random.default_rng(5)
+    n = 40
+    t0 = rng.uniform(-1.5, 1.5, (n, 3))
+    r0 = rng.uniform(-0.3, 0.3, (n, 3))
+    # Stage 1 keeps half of x, none of y, all of z (plus noise and a bias); rotation: 0.2 / 1 / 0.
+    t1 = t0 * [0.5, 0.0, 1.0] + rng.normal(0, 0.01, (n, 3)) + [0.1, -0.05, 0.0]
+    r1 = r0 * [0.2, 1.0, 0.0] + rng.normal(0, 1e-3, (n, 3))
+    E = np.zeros((2, n, 4, 4))
+    E[..., 3, 3] = 1
+    for k, (t, r) in enumerate(((t0, r0), (t1, r1))):
+        E[k, :, :3, :3] = Rotation.from_rotvec(r).as_matrix()
+        E[k, :, :3, 3] = t
+    slopes = M.correction_slopes(E)
+    np.testing.assert_allclose(slopes[0], 1.0, atol=1e-5)
+    c0, c1 = np.concatenate([t0, r0], 1), np.concatenate([t1, r1], 1)
+    want = [stats.linregress(c0[:, a], c1[:, a]).slope for a in range(6)]
+    np.testing.assert_allclose(slopes[1], want, atol=2e-4)  # rotation vectors via float32 so3_log
+    np.testing.assert_allclose(slopes[1], [0.5, 0, 1, 0.2, 1, 0], atol=0.02)
+    with pytest.raises(ValueError, match="N >= 2"):
+        M.correction_slopes(E[:, :1])
+
+
 def test_markdown_and_csv_tables(tmp_path):
     rng = np.random.default_rng(3)
     table = M.stage_table(rng.uniform(0, 5, (2, 4, 8)))
@@ -179,6 +204,11 @@ def test_evaluate_counts_skips_and_tables(tiny_eval):
         assert row["metrics"]["Et_cm"]["mean"] == pytest.approx(et.mean(), rel=1e-5)
         assert row["metrics"]["ER_deg"]["median"] == pytest.approx(np.median(er), abs=1e-4)
         assert row["metrics"]["Z_cm"]["std"] == pytest.approx(np.std(np.abs(E[:, 2, 3]) * 100), abs=1e-4)
+    # Correction slopes from the same residuals of the evaluated frames.
+    slopes = M.correction_slopes(run.residuals[:, ok])
+    assert [row["name"] for row in s["correction_slopes"]] == ["initial", "stage 1", "stage 2"]
+    for k, row in enumerate(s["correction_slopes"]):
+        np.testing.assert_allclose([row["slopes"][a] for a in M.AXES], slopes[k], rtol=1e-12)
     # Stage k's residual and estimated extrinsic agree: E = T_true @ inv(T_hat).
     T_true = np.stack([f.T_cam_lidar for f in frames])
     np.testing.assert_allclose(run.residuals[1:], T_true @ np.linalg.inv(run.T_cam_lidar_hat), atol=1e-4)
@@ -216,6 +246,7 @@ def test_write_outputs(tiny_eval, tmp_path):
         assert summary["single_frame"][k]["metrics"]["ER_deg"]["mean"] == pytest.approx(vals.mean(), rel=1e-9)
     md = (tmp_path / "table.md").read_text()
     assert "4 frames evaluated, 1 skipped" in md and "Multi-frame median" in md and "| stage 2 |" in md
+    assert "Correction per axis" in md
     assert summary["config"] == {"note": "test"}
     assert set(paths) >= {"table_md", "summary_json", "per_frame_json", "tables_csv", "errors_png"}
 

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lccnet_jax.geometry import matrix_to_quat, roll_pitch_yaw
+from lccnet_jax.geometry import matrix_to_quat, roll_pitch_yaw, so3_log
 
 METRICS = ("Et_cm", "X_cm", "Y_cm", "Z_cm", "ER_deg", "roll_deg", "pitch_deg", "yaw_deg")
 METRIC_LABELS = {
@@ -32,6 +32,8 @@ METRIC_LABELS = {
     "ER_deg": "ER (deg)", "roll_deg": "roll (deg)", "pitch_deg": "pitch (deg)", "yaw_deg": "yaw (deg)",
 }
 STATISTICS = ("mean", "median", "std")
+# Signed residual components of the per-axis correction slopes: translation (m), rotation vector (rad).
+AXES = ("tx", "ty", "tz", "rx", "ry", "rz")
 MIN_VISIBLE_POINTS = 10  # frames with this many initially visible points or fewer are skipped
 
 
@@ -107,6 +109,40 @@ def stage_table(per_stage_errors: np.ndarray, *, names: Sequence[str] | None = N
         {"stage": k, "name": names[k], "num_frames": int(per_stage_errors.shape[1]), "metrics": summarize(e)}
         for k, e in enumerate(per_stage_errors)
     ]
+
+
+def residual_components(E: np.ndarray) -> np.ndarray:
+    """Signed ``(..., 6)``: the translation ``E[:3, 3]`` (m) and the rotation vector of ``E[:3, :3]`` (rad)."""
+    E = np.asarray(E, np.float64)
+    rotvec = np.asarray(jax.jit(so3_log)(jnp.asarray(E[..., :3, :3], jnp.float32)), np.float64)
+    return np.concatenate([E[..., :3, 3], rotvec], axis=-1)
+
+
+def correction_slopes(residuals: np.ndarray) -> np.ndarray:
+    """How much of each axis's initial error every stage leaves, as a regression slope.
+
+    For each stage and each of :data:`AXES`, the least-squares slope (with an
+    intercept) of the signed residual component over the frames against the
+    initial one: 1 = that axis is left as it was, 0 = fully corrected, and
+    in between the share that remains. Row 0 (the initial error against
+    itself) is 1. A single number per axis that the error tables, which
+    mix the axes (Et, ER) or drop the sign (|X|), do not give.
+
+    Args:
+      residuals: ``(K + 1, N, 4, 4)`` error transforms: the initial one, then after each stage; N >= 2.
+
+    Returns:
+      ``(K + 1, 6)``; NaN for an axis whose initial component does not vary over the frames.
+    """
+    residuals = np.asarray(residuals, np.float64)
+    if residuals.ndim != 4 or residuals.shape[-2:] != (4, 4) or residuals.shape[1] < 2:
+        raise ValueError(f"residuals must be (K + 1, N >= 2, 4, 4), got {residuals.shape}")
+    comps = residual_components(residuals)  # (K + 1, N, 6)
+    x = comps[0] - comps[0].mean(axis=0)
+    y = comps - comps.mean(axis=1, keepdims=True)
+    var = np.sum(x * x, axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(var > 0, np.sum(x[None] * y, axis=1) / var, np.nan)
 
 
 def residual_from_extrinsics(T_cam_lidar_true: np.ndarray, T_cam_lidar_hat: np.ndarray) -> np.ndarray:

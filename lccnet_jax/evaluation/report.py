@@ -20,7 +20,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from lccnet_jax.evaluation.metrics import METRIC_LABELS, METRICS, STATISTICS
+from lccnet_jax.evaluation.metrics import AXES, METRIC_LABELS, METRICS, STATISTICS
 
 PathLike = str | os.PathLike
 
@@ -60,6 +60,14 @@ def markdown_report(summary: Mapping[str, Any]) -> str:
     ]
     for stat in STATISTICS:
         parts.append(markdown_table(summary["single_frame"], statistic=stat))
+    slopes = summary.get("correction_slopes")
+    if slopes:
+        lines = ["## Correction per axis (slope of the signed residual against the initial error over the frames; "
+                 "1 = left as it was, 0 = fully corrected)", "",
+                 "| | " + " | ".join(AXES) + " |", "|---|" + "---:|" * len(AXES)]
+        for row in slopes[1:]:
+            lines.append(f"| {row['name']} | " + " | ".join(_fmt(row["slopes"][a]) for a in AXES) + " |")
+        parts.append("\n".join(lines))
     mf = summary.get("multi_frame")
     if mf and mf.get("table"):
         parts.append(
