@@ -155,10 +155,10 @@ def _rotation_summary(T: np.ndarray) -> dict:
             "roll_pitch_yaw_deg": rpy.tolist()}
 
 
-def _deviation(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
-    """Translation difference (cm) and rotation angle (deg) between two extrinsics."""
-    angle_deg = error_metrics(T_a @ np.linalg.inv(T_b))[METRICS.index("ER_deg")]
-    return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) * 100.0), float(angle_deg)
+def _deviation(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+    """``(..., 2)``: translation difference (cm) and rotation angle (deg) between extrinsics (axes broadcast)."""
+    angle_deg = error_metrics(T_a @ np.linalg.inv(T_b))[..., METRICS.index("ER_deg")]
+    return np.stack([np.linalg.norm(T_a[..., :3, 3] - T_b[..., :3, 3], axis=-1) * 100.0, angle_deg], axis=-1)
 
 
 def calibrate(
@@ -246,7 +246,7 @@ def calibrate(
     T_hat = np.concatenate(T_hat, axis=1)  # (K, F, 4, 4)
     per_stage = np.asarray(multi_frame_median(jnp.asarray(T_hat, jnp.float32)), np.float64)
     final = per_stage[-1]  # the last stage's multi-frame median
-    dev = np.array([_deviation(T, final) for T in T_hat[-1]])  # (F, 2)
+    dev = _deviation(T_hat[-1], final)  # (F, 2)
     frames = [
         {"frame": name, "visible_points": vis, **_rotation_summary(T_hat[-1, i]),
          "deviation_from_median_cm": dev[i, 0], "deviation_from_median_deg": dev[i, 1]}
@@ -258,7 +258,7 @@ def calibrate(
         "deviation_cm": {"mean": float(dev[:, 0].mean()), "median": float(np.median(dev[:, 0])), "max": float(dev[:, 0].max())},
         "deviation_deg": {"mean": float(dev[:, 1].mean()), "median": float(np.median(dev[:, 1])), "max": float(dev[:, 1].max())},
     }
-    change_cm, change_deg = _deviation(final, T_init)
+    change_cm, change_deg = map(float, _deviation(final, T_init))
     return {
         "calibrated": _rotation_summary(final),
         "initial": _rotation_summary(T_init),

@@ -23,7 +23,6 @@ import pathlib
 from typing import Any, Sequence
 
 import jax
-import jax.numpy as jnp
 
 from lccnet_jax.models import LCCNet, saved
 from lccnet_jax.refine import num_stages, stack_variables
@@ -136,9 +135,7 @@ def load_stacked(path: PathLike) -> tuple[LCCNet, dict, list[str]]:
     if meta.get("version") != STACKED_VERSION:
         raise ValueError(f"{path}: unsupported stacked export version {meta.get('version')}")
     model = model_from_config(meta["model"])
-    h, w = model.input_hw
     k = int(meta["num_stages"])
-    single = jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros((1, h, w, 3)),
-                                               jnp.zeros((1, h, w, 1)), train=False))
-    abstract = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((k,) + s.shape, s.dtype), dict(single))
+    abstract = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((k,) + s.shape, s.dtype),
+                                      saved.lccnet_abstract_variables(model))
     return model, saved.restore_variables(path, abstract), list(meta.get("sources", []))

@@ -42,6 +42,9 @@ def _rotation_terms(E):
     return matrix_to_quat(E[..., :3, :3]), roll_pitch_yaw(E)
 
 
+_rotation_vector = jax.jit(so3_log)
+
+
 def error_metrics(E: np.ndarray) -> np.ndarray:
     """Per-transform errors in the order of :data:`METRICS`.
 
@@ -114,7 +117,7 @@ def stage_table(per_stage_errors: np.ndarray, *, names: Sequence[str] | None = N
 def residual_components(E: np.ndarray) -> np.ndarray:
     """Signed ``(..., 6)``: the translation ``E[:3, 3]`` (m) and the rotation vector of ``E[:3, :3]`` (rad)."""
     E = np.asarray(E, np.float64)
-    rotvec = np.asarray(jax.jit(so3_log)(jnp.asarray(E[..., :3, :3], jnp.float32)), np.float64)
+    rotvec = np.asarray(_rotation_vector(jnp.asarray(E[..., :3, :3], jnp.float32)), np.float64)
     return np.concatenate([E[..., :3, 3], rotvec], axis=-1)
 
 

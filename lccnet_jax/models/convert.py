@@ -255,9 +255,6 @@ def _convert(
     return traverse_util.unflatten_dict(filled)
 
 
-def _template(model, *inputs) -> dict[str, Any]:
-    shapes = jax.eval_shape(lambda: model.init(jax.random.key(0), *inputs, train=False))
-    return {k: v for k, v in shapes.items()}
 
 
 def _require(state: Mapping[str, np.ndarray], key: str, source: str, ndim: int) -> np.ndarray:
@@ -322,8 +319,7 @@ def convert_lccnet_state_dict(
     """
     config = lccnet_config_from_state_dict(state, input_hw=input_hw, source=source)
     model = LCCNet(**config)
-    h, w = model.input_hw
-    template = _template(model, jnp.zeros((1, h, w, 3)), jnp.zeros((1, h, w, 1)))
+    template = saved.lccnet_abstract_variables(model)
     variables = _convert(state, template, _lccnet_target, _lccnet_torch_key, LCCNET_UNUSED_PREFIXES,
                          source=source, feature_hw=model.feature_hw)
     return config, variables
@@ -370,7 +366,7 @@ def convert_resnet18_state_dict(
     if conv1.shape[1] != 3:
         raise CheckpointError(f"{source}: conv1.weight has shape {conv1.shape}, expected 3 input channels")
     config = {"width": conv1.shape[0] / 64.0}
-    template = _template(ResNet18(stem="rgb", **config), jnp.zeros((1, 64, 64, 3)))
+    template = saved.abstract_variables(ResNet18(stem="rgb", **config), jnp.zeros((1, 64, 64, 3)))
     variables = _convert(state, template, lambda k: _tower_target(k, ()), lambda p: _tower_torch_key(p[1:]),
                          RESNET_UNUSED_PREFIXES, source=source)
     return config, variables
@@ -430,14 +426,15 @@ def save_converted(out_dir: str | os.PathLike, variables: Mapping[str, Any], *, 
 
 
 def _model_from_meta(meta: Mapping[str, Any]):
+    """``(model, abstract variables)`` named by a converted checkpoint's metadata."""
     if meta["kind"] == "lccnet":
         try:
             model = saved.lccnet_from_config(meta["config"])
         except (TypeError, ValueError) as err:
             raise CheckpointError(f"converted checkpoint: bad model config {meta['config']}: {err}") from None
-        h, w = model.input_hw
-        return model, (jnp.zeros((1, h, w, 3)), jnp.zeros((1, h, w, 1)))
-    return ResNet18(stem="rgb", **meta["config"]), (jnp.zeros((1, 64, 64, 3)),)
+        return model, saved.lccnet_abstract_variables(model)
+    model = ResNet18(stem="rgb", **meta["config"])
+    return model, saved.abstract_variables(model, jnp.zeros((1, 64, 64, 3)))
 
 
 def load_converted_model(path: str | os.PathLike) -> tuple[Any, dict[str, Any]]:
@@ -452,8 +449,8 @@ def load_converted_model(path: str | os.PathLike) -> tuple[Any, dict[str, Any]]:
     meta = saved.peek_meta(path)
     if meta is None or meta.get("format_version") != FORMAT_VERSION or meta.get("kind") not in ("lccnet", "resnet18"):
         raise CheckpointError(f"{path}: unsupported converted checkpoint metadata {meta}")
-    model, inputs = _model_from_meta(meta)
-    return model, saved.restore_variables(path, _template(model, *inputs))
+    model, abstract = _model_from_meta(meta)
+    return model, saved.restore_variables(path, abstract)
 
 
 def load_converted(path: str | os.PathLike) -> dict[str, Any]:

@@ -16,6 +16,7 @@ import pathlib
 from typing import Any, Mapping
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from lccnet_jax.models.lccnet import LCCNet
@@ -42,6 +43,17 @@ def lccnet_from_config(config: Mapping[str, Any]) -> LCCNet:
     if unknown:
         raise ValueError(f"unknown model config keys {unknown}; known: {list(LCCNET_CONFIG_KEYS)}")
     return LCCNet(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items()})
+
+
+def abstract_variables(model, *inputs) -> dict[str, Any]:
+    """Shapes and dtypes of ``model.init(key, *inputs, train=False)``, without computing it."""
+    return dict(jax.eval_shape(lambda: model.init(jax.random.key(0), *inputs, train=False)))
+
+
+def lccnet_abstract_variables(model: LCCNet) -> dict[str, Any]:
+    """:func:`abstract_variables` of an LCCNet at its own input size."""
+    h, w = model.input_hw
+    return abstract_variables(model, jnp.zeros((1, h, w, 3)), jnp.zeros((1, h, w, 1)))
 
 
 def save_with_meta(out_dir: PathLike, variables: Mapping[str, Any], meta: Mapping[str, Any], *,
