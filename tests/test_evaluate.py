@@ -204,11 +204,12 @@ def test_evaluate_counts_skips_and_tables(tiny_eval):
         assert row["metrics"]["Et_cm"]["mean"] == pytest.approx(et.mean(), rel=1e-5)
         assert row["metrics"]["ER_deg"]["median"] == pytest.approx(np.median(er), abs=1e-4)
         assert row["metrics"]["Z_cm"]["std"] == pytest.approx(np.std(np.abs(E[:, 2, 3]) * 100), abs=1e-4)
-    # Correction slopes from the same residuals of the evaluated frames.
-    slopes = M.correction_slopes(run.residuals[:, ok])
+    # Correction slopes of the evaluated frames: translation axes against numpy's least-squares line fit.
     assert [row["name"] for row in s["correction_slopes"]] == ["initial", "stage 1", "stage 2"]
+    t = run.residuals[:, ok][..., :3, 3]  # (stages, frames, 3)
     for k, row in enumerate(s["correction_slopes"]):
-        np.testing.assert_allclose([row["slopes"][a] for a in M.AXES], slopes[k], rtol=1e-12)
+        want = [np.polyfit(t[0, :, a], t[k, :, a], 1)[0] for a in range(3)]
+        np.testing.assert_allclose([row["slopes"][a] for a in ("tx", "ty", "tz")], want, rtol=1e-6, atol=1e-9)
     # Stage k's residual and estimated extrinsic agree: E = T_true @ inv(T_hat).
     T_true = np.stack([f.T_cam_lidar for f in frames])
     np.testing.assert_allclose(run.residuals[1:], T_true @ np.linalg.inv(run.T_cam_lidar_hat), atol=1e-4)
