@@ -28,6 +28,8 @@ _CONFIG = config_flags.DEFINE_config_file("config", str(_DEFAULT), "training con
 def main(argv: list[str]) -> int:
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
+    from lccnet_jax.interruption import LockTimeoutError
+    from lccnet_jax.train.checkpoint import CheckpointWriteError
     from lccnet_jax.train.loop import NonFiniteLossError, enable_compilation_cache, train_and_evaluate
 
     logging.set_verbosity(logging.WARNING)  # orbax logs every file it writes at INFO
@@ -35,7 +37,7 @@ def main(argv: list[str]) -> int:
     enable_compilation_cache(config.compilation_cache_dir)
     try:
         summary = train_and_evaluate(config)
-    except (ValueError, FileNotFoundError, NonFiniteLossError) as err:
+    except (ValueError, FileNotFoundError, NonFiniteLossError, CheckpointWriteError, LockTimeoutError) as err:
         print(f"train.py: error: {err}", file=sys.stderr)
         return 1
     if summary:

@@ -139,9 +139,10 @@ def open_source(name: str, *, data_dir: PathLike, config=None, split: str, manua
     """
     import tensorflow_datasets as tfds
 
-    builder = get_builder(name, data_dir=data_dir, config=config)
+    from lccnet_jax.data.tfds_writer import prepare_once
+
     download_config = tfds.download.DownloadConfig(manual_dir=os.fspath(manual_dir)) if manual_dir is not None else None
-    builder.download_and_prepare(download_config=download_config)
+    builder = prepare_once(lambda: get_builder(name, data_dir=data_dir, config=config), download_config=download_config)
     check_built_config(builder)
     splits = sorted(builder.info.splits.keys())
     if split.split("[")[0] not in splits:

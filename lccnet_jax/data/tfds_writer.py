@@ -18,19 +18,57 @@ complete, so an interrupted build never leaves a readable partial split (and
 TFDS itself writes into an ``incomplete`` folder that it renames at the end).
 The result is read by ``builder.as_data_source`` / ``tfds.data_source`` like
 any TFDS array_record dataset.
+
+A build killed part-way leaves only TFDS's ``incomplete.<random>_<version>``
+folder; :func:`prepare_once` builds under a lock (one builder per dataset
+version at a time, on this host) and removes such leftovers before it starts
+again from scratch.
 """
 
 from __future__ import annotations
 
 import itertools
+import logging
 import os
+import pathlib
 
 import tensorflow_datasets as tfds
 from array_record.python import array_record_module
 from tensorflow_datasets.core import example_serializer, file_adapters
 from tensorflow_datasets.core import splits as splits_lib
 
+from lccnet_jax.interruption import FileLock, remove_tree
+
 SHARD_BYTES = 512 << 20  # target size of one shard (serialized bytes)
+
+_log = logging.getLogger(__name__)
+
+
+def prepare_once(make_builder, *, download_config=None):
+    """Builds the dataset of ``make_builder()`` unless it is complete on disk; returns a builder of it.
+
+    ``make_builder``: a function returning a new TFDS builder (called again
+    after waiting, so that its info is read from the finished build). While
+    one process builds (lock file ``.<version>.build.lock`` next to the
+    version folder), others wait for it and then reuse its records. Before
+    building, leftovers of killed builds (``incomplete.*_<version>``) are
+    removed; TFDS cannot resume them.
+    """
+    builder = make_builder()
+    if not builder.data_path.exists():
+        version_dir = pathlib.Path(os.fspath(builder.data_path))
+        lock = version_dir.parent / f".{version_dir.name}.build.lock"
+        with FileLock(lock, timeout_s=None, purpose=f"the build of {builder.name} in {version_dir.parent}",
+                      on_wait=_log.warning):
+            builder = make_builder()  # another process may have finished the build meanwhile
+            if not builder.data_path.exists():
+                for stale in sorted(version_dir.parent.glob(f"incomplete.*_{version_dir.name}")):
+                    _log.warning("removing %s, the leftover of an interrupted build", stale)
+                    remove_tree(stale)
+                builder.download_and_prepare(download_config=download_config)
+                return builder
+    builder.download_and_prepare(download_config=download_config)  # reuses the records
+    return builder
 
 
 class StreamingSplitsMixin:

@@ -9,19 +9,32 @@ Layout of a workdir::
         config/  the config (JSON), so a checkpoint folder is self-describing
         meta/    {"step", "val_score", validation metrics}  (JSON)
 
-Saves are atomic: orbax writes ``<step>.orbax-checkpoint-tmp-*`` and renames it
-when complete, so a run killed mid-save leaves the previous checkpoint
-intact (leftover temporary folders are ignored and removed on the next
-start). Kept: the last ``keep`` checkpoints plus the one with the lowest
-validation score (``val_score``, see :mod:`lccnet_jax.train.loop`).
+Saves are atomic and synchronous: orbax writes ``<step>.orbax-checkpoint-tmp``
+and renames it to ``<step>`` when complete, so a run killed mid-save leaves
+the previous checkpoint intact; old checkpoints are first renamed into
+``checkpoints/.deleted/`` and then removed, so a kill during a removal never
+leaves a half-deleted step that looks complete. What a killed run left behind
+(temporary folders at the top level and inside step folders, step folders
+without orbax's ``commit_success.txt``, ``.deleted/``) is removed when the
+next run opens the folder, before anything is saved; ``workdir/train.lock``
+(a kernel lock, gone with its process) makes that run first wait for the
+killed one to have exited. A save that cannot be written (disk full, no
+permission) raises :class:`CheckpointWriteError` naming the folder; the
+checkpoints already complete are kept. Kept: the last ``keep`` checkpoints
+plus the one with the lowest validation score (``val_score``, see
+:mod:`lccnet_jax.train.loop`).
 """
 
 from __future__ import annotations
 
+import gc
+import itertools
 import json
 import logging
 import os
 import pathlib
+import re
+import sys
 from typing import Any
 
 import jax
@@ -29,10 +42,22 @@ import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
+from lccnet_jax.interruption import FileLock, remove_tree
+
 PathLike = str | os.PathLike
 
 CHECKPOINTS = "checkpoints"
 CONFIG_JSON = "config.json"
+LOCK = "train.lock"
+DELETED = ".deleted"  # old steps are renamed in here, then removed
+TMP_SUFFIX = ".orbax-checkpoint-tmp"  # orbax's unfinished-save marker
+COMMIT_FILE = "commit_success.txt"  # written by orbax just before the final rename
+_OPENED = itertools.count()  # unique barrier names, the same sequence on every process
+LOCK_TIMEOUT_S = 120.0  # how long a new run waits for a previous one on the same workdir to exit
+
+
+class CheckpointWriteError(OSError):
+    """A checkpoint could not be written; the complete checkpoints saved before it are kept."""
 
 
 class _QuietOrbax(logging.Filter):
@@ -46,6 +71,7 @@ class _QuietOrbax(logging.Filter):
 
 
 logging.getLogger("absl").addFilter(_QuietOrbax())
+_DROP_ALL = logging.Filter("\0")  # passes no logger's records
 
 
 def _score(metrics: dict) -> float:
@@ -62,7 +88,12 @@ def _manager(directory: PathLike, *, keep: int = 3, read_only: bool = False) -> 
         best_mode="min",
         create=not read_only,
         read_only=read_only,
-        cleanup_tmp_directories=not read_only,
+        # Leftovers are removed synchronously by remove_unfinished() before the manager opens; orbax's own
+        # clean-up runs in a background thread that a save only waits for at its start.
+        cleanup_tmp_directories=False,
+        # Synchronous saves: a failed write is reported at its step, and nothing is written after save() returns.
+        enable_async_checkpointing=False,
+        todelete_subdir=DELETED,
     )
     handlers = {
         "state": ocp.StandardCheckpointHandler(),
@@ -71,42 +102,157 @@ def _manager(directory: PathLike, *, keep: int = 3, read_only: bool = False) -> 
     return ocp.CheckpointManager(os.fspath(directory), options=options, item_handlers=handlers)
 
 
+def _write_failure(err: BaseException) -> str:
+    """A one-line reason for a failed save: the OS error if tensorstore names one, else the first line."""
+    text = str(err)
+    code = re.search(r"os_error_code='?(\d+)", text)
+    if code:
+        return os.strerror(int(code.group(1)))
+    if isinstance(err, OSError) and err.strerror:
+        return err.strerror
+    first = text.strip().splitlines()[0] if text.strip() else type(err).__name__
+    return first.split(" [tensorstore_spec")[0][:300]
+
+
+def remove_unfinished(checkpoints_dir: PathLike, *, log=None) -> list[pathlib.Path]:
+    """Removes what interrupted saves and removals left in ``checkpoints_dir``; returns the removed paths.
+
+    Removed: ``*.orbax-checkpoint-tmp*`` folders (an unfinished save) at the
+    top level and inside step folders, step folders without orbax's
+    ``commit_success.txt`` (orbax writes it just before the rename that makes
+    a step), and everything in ``.deleted/`` (old steps being removed).
+    Call it on one process only, with no save running on this folder.
+    """
+    root = pathlib.Path(checkpoints_dir)
+    if not root.is_dir():
+        return []
+    doomed = []
+    for entry in sorted(root.iterdir()):
+        if TMP_SUFFIX in entry.name:
+            doomed.append(entry)
+        elif entry.name == DELETED:
+            doomed.extend(sorted(entry.iterdir()) if entry.is_dir() else [entry])
+        elif entry.name.isdigit() and entry.is_dir():
+            if not (entry / COMMIT_FILE).exists():
+                doomed.append(entry)
+            else:
+                doomed.extend(sorted(e for e in entry.iterdir() if TMP_SUFFIX in e.name))
+    for path in doomed:
+        remove_tree(path)
+    if doomed and log is not None:
+        log(f"removed {len(doomed)} unfinished checkpoint folder(s) in {root}: {', '.join(p.name for p in doomed[:6])}")
+    return doomed
+
+
+def complete_steps(checkpoints_dir: PathLike) -> list[int]:
+    """The steps in ``checkpoints_dir`` whose save completed (a step folder with ``commit_success.txt``)."""
+    root = pathlib.Path(checkpoints_dir)
+    if not root.is_dir():
+        return []
+    return sorted(int(e.name) for e in root.iterdir() if e.name.isdigit() and (e / COMMIT_FILE).exists())
+
+
 class Checkpointer:
     """Saves and restores the training state of one workdir.
+
+    Opening takes ``workdir/train.lock`` (process 0; waits up to
+    :data:`LOCK_TIMEOUT_S` for a previous run on the workdir to exit) and
+    removes what an interrupted run left (:func:`remove_unfinished`).
 
     Args:
       workdir: the run's folder.
       keep: how many of the latest checkpoints to keep (the best is kept too).
       config: the run's config as a JSON-able dict (saved in every checkpoint).
+      log: where to report a wait for the lock or removed leftovers (None: silent).
+
+    Raises:
+      LockTimeoutError: another process still trains in ``workdir``.
+      CheckpointWriteError: ``workdir/checkpoints`` cannot be created.
     """
 
-    def __init__(self, workdir: PathLike, *, keep: int, config: dict):
+    def __init__(self, workdir: PathLike, *, keep: int, config: dict, log=None):
         self.workdir = pathlib.Path(workdir).expanduser().resolve()  # orbax wants absolute paths
+        self.directory = self.workdir / CHECKPOINTS
         self.config = config
-        self.manager = _manager(self.workdir / CHECKPOINTS, keep=keep)
+        self._lock = None
+        self._failed = False
+        if jax.process_index() == 0:
+            try:
+                self.workdir.mkdir(parents=True, exist_ok=True)
+            except OSError as err:
+                raise CheckpointWriteError(err.errno, f"cannot create the training workdir {self.workdir}: {err}") from err
+            self._lock = FileLock(self.workdir / LOCK, timeout_s=LOCK_TIMEOUT_S,
+                                  purpose=f"training workdir {self.workdir}", on_wait=log)
+        try:
+            if jax.process_index() == 0:
+                remove_unfinished(self.directory, log=log)
+            if jax.process_count() > 1:  # the others list the steps only once the leftovers are gone
+                ocp.multihost.sync_global_processes(f"lccnet_checkpointer_open_{next(_OPENED)}")
+            self.manager = _manager(self.directory, keep=keep)
+        except OSError as err:
+            self._release()
+            raise CheckpointWriteError(err.errno, f"cannot prepare the checkpoint folder {self.directory}: {err}") from err
+        except BaseException:
+            self._release()
+            raise
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
 
     def save(self, step: int, state: Any, *, data_state: bytes | None, metrics: dict | None = None) -> None:
-        """Saves ``state`` (and where the data iterator is) as checkpoint ``step``.
+        """Saves ``state`` (and where the data iterator is) as checkpoint ``step``; returns when it is on disk.
 
         ``metrics`` (with ``val_score``) marks a validated checkpoint, a candidate
         for the best one.
+
+        Raises:
+          CheckpointWriteError: the checkpoint could not be written (the
+            message names the folder and the last complete checkpoint, which
+            stays loadable); the partial save is removed.
         """
         meta = {"step": int(step), **({k: float(v) for k, v in metrics.items()} if metrics else {})}
         iterator = data_state.decode("utf-8") if isinstance(data_state, bytes) else data_state
-        self.manager.save(
-            int(step),
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state),
-                data=ocp.args.JsonSave({"iterator": iterator}),
-                config=ocp.args.JsonSave(self.config),
-                meta=ocp.args.JsonSave(meta),
-            ),
-            metrics=meta if metrics else None,
-            force=True,
-        )
+        # When a write fails, asyncio logs each of orbax's failed array writes with its traceback ("Task
+        # exception was never retrieved"); the one CheckpointWriteError below reports them instead.
+        asyncio_log = logging.getLogger("asyncio")
+        asyncio_log.addFilter(_DROP_ALL)
+        try:
+            self.manager.save(
+                int(step),
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardSave(state),
+                    data=ocp.args.JsonSave({"iterator": iterator}),
+                    config=ocp.args.JsonSave(self.config),
+                    meta=ocp.args.JsonSave(meta),
+                ),
+                metrics=meta if metrics else None,
+                force=True,
+            )
+            if jax.process_index() == 0 and (self.directory / DELETED).exists():
+                for old in sorted((self.directory / DELETED).iterdir()):
+                    remove_tree(old)
+        except (OSError, ValueError, RuntimeError) as err:
+            self._failed = True
+            # Finalise orbax's abandoned write coroutines now, quietly, not as noise at interpreter exit.
+            hook, sys.unraisablehook = sys.unraisablehook, lambda unraisable: None
+            try:
+                gc.collect()
+            finally:
+                sys.unraisablehook = hook
+            if jax.process_index() == 0:
+                for partial in self.directory.glob(f"{int(step)}{TMP_SUFFIX}*"):
+                    try:
+                        remove_tree(partial)
+                    except OSError:
+                        pass  # the next run removes it
+            done = complete_steps(self.directory)
+            last = f"{self.directory / str(done[-1])}" if done else "none"
+            raise CheckpointWriteError(
+                f"could not write checkpoint step {int(step)} in {self.directory}: {_write_failure(err)}. "
+                f"Training stopped; the last complete checkpoint is {last}"
+            ) from err
+        finally:
+            asyncio_log.removeFilter(_DROP_ALL)
 
     def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, bytes | None, int]:
         """Restores checkpoint ``step`` (default the latest) onto ``abstract_state``'s shapes and shardings.
@@ -120,8 +266,8 @@ class Checkpointer:
         """
         step = self.latest_step() if step is None else int(step)
         if step is None:
-            raise FileNotFoundError(f"no checkpoint in {self.workdir / CHECKPOINTS}")
-        where = self.workdir / CHECKPOINTS / str(step)
+            raise FileNotFoundError(f"no checkpoint in {self.directory}")
+        where = self.directory / str(step)
         check_compatible(self.manager, step, abstract_state, where=where)
         try:
             restored = self.manager.restore(
@@ -134,8 +280,20 @@ class Checkpointer:
         return restored["state"], (iterator.encode("utf-8") if isinstance(iterator, str) else iterator), step
 
     def close(self) -> None:
-        self.manager.wait_until_finished()
-        self.manager.close()
+        """Waits for orbax, closes the manager and releases the workdir lock (after a failed save: quietly)."""
+        try:
+            self.manager.wait_until_finished()
+            self.manager.close()
+        except Exception:
+            if not self._failed:  # a failed save has already been reported; do not mask it with a second error
+                raise
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
 
 def check_compatible(manager: ocp.CheckpointManager, step: int, abstract_state: Any, *, where: PathLike) -> None:

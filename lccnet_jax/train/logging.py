@@ -43,6 +43,16 @@ def _summary_writer_class():
     return SummaryWriter
 
 
+def _drop_partial_line(path: pathlib.Path) -> None:
+    """Cuts a last line without its newline (a run killed mid-write) so that appended rows stay parseable."""
+    if not path.exists() or path.stat().st_size == 0:
+        return
+    data = path.read_bytes()
+    if not data.endswith(b"\n"):
+        with open(path, "r+b") as f:
+            f.truncate(data.rfind(b"\n") + 1)
+
+
 class MetricWriter:
     """Scalars and images to TensorBoard and ``metrics.jsonl`` (process 0 only)."""
 
@@ -53,6 +63,7 @@ class MetricWriter:
         self._jsonl = None
         if self.active:
             self.workdir.mkdir(parents=True, exist_ok=True)
+            _drop_partial_line(self.workdir / "metrics.jsonl")
             self._jsonl = open(self.workdir / "metrics.jsonl", "a", buffering=1)
             if tensorboard:
                 self._tb = _summary_writer_class()(os.fspath(self.workdir), flush_secs=30)

@@ -271,7 +271,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     config_dict = json.loads(config.to_json())
     if jax.process_index() == 0:
         workdir.mkdir(parents=True, exist_ok=True)
-        (workdir / CONFIG_JSON).write_text(json.dumps(config_dict, indent=2) + "\n")
+        tmp = workdir / (CONFIG_JSON + ".tmp")  # replaced in one step: a kill never leaves half a file
+        tmp.write_text(json.dumps(config_dict, indent=2) + "\n")
+        tmp.replace(workdir / CONFIG_JSON)
 
     # Data first: a missing or bad dataset is reported before any compilation.
     train_source, val_source = open_sources(config)
@@ -290,8 +292,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     tx, schedule = make_optimizer(config.optim, total_steps=config.train.steps)
     key = jax.random.PRNGKey(config.seed)
     abstract = jax.eval_shape(lambda: create_train_state(key, model, tx))
-    checkpointer = Checkpointer(workdir, keep=config.train.keep_checkpoints, config=config_dict)
-    state, data_state = _initial_state(config, model, tx, mesh, abstract, key, checkpointer, log)
+    checkpointer = Checkpointer(workdir, keep=config.train.keep_checkpoints, config=config_dict, log=log)
+    try:
+        state, data_state = _initial_state(config, model, tx, mesh, abstract, key, checkpointer, log)
+    except BaseException:
+        checkpointer.close()  # releases the workdir lock
+        writer.close()
+        progress.close()
+        raise
     start = int(jax.device_get(state.step))
 
     # Input iterator at its saved position, compiled steps.
