@@ -1,12 +1,18 @@
-"""Checkpoints, resume, NaN stop and config errors of ``train.py`` (smoke config, subprocesses).
+"""Checkpoints, resume, NaN stop, failed writes and config errors of ``train.py`` (smoke config, subprocesses).
 
-- Kill and resume: a run killed with SIGKILL after a checkpoint and started
-  again ends bit-identical (every array of the saved state: parameters,
-  Adam moments, BatchNorm statistics, step, RNG key) to an uninterrupted run
-  of the same length, and logs the same losses after the resume point.
+- Kills and resume: a run killed with SIGKILL three times (inside the save
+  of step 6, found by watching for orbax's temporary folder; while compiling
+  after a resume; inside the save of step 9) and started again after each
+  kill ends bit-identical (every array of the saved state: parameters, Adam
+  moments, BatchNorm statistics, step, RNG key; and the data iterator state)
+  to an uninterrupted run of the same length, and logs the same losses.
   Reference: the uninterrupted run; tolerance: exact equality.
 - A save interrupted mid-way (a partial ``<step>.orbax-checkpoint-tmp`` folder)
   is ignored: loading and resuming use the previous complete step.
+- A checkpoint that cannot be written (files limited to 1 MiB by
+  ``RLIMIT_FSIZE``: the kernel fails the write with EFBIG, as a full disk
+  fails it with ENOSPC) stops the run with one error naming the folder; the
+  previous checkpoint stays loadable and equal to what was saved.
 - A learning rate blown up to 3e30 after step 4 stops the run with a message
   naming the step; the last checkpoint kept (step 4) holds finite,
   unexploded parameters.
@@ -20,11 +26,13 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import resource
 import shutil
 import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 
 import numpy as np
@@ -80,34 +88,72 @@ def uninterrupted(tmp_path_factory, cache_dir):
     return workdir
 
 
-def test_sigkill_then_resume_is_bit_identical(tmp_path, cache_dir, uninterrupted):
-    workdir = tmp_path / "killed"
-    child = subprocess.Popen(command(workdir, cache_dir), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                             text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    seen = []
+def run_and_kill(workdir, cache_dir, moment, *, timeout=600):
+    """Starts the training command and SIGKILLs it once ``moment(lines, workdir)`` is true.
+
+    ``lines``: its stdout lines so far. Returns ``(returncode, lines, what moment saw)``.
+    """
+    child = subprocess.Popen(command(workdir, cache_dir), cwd=REPO, stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: [lines.append(line) for line in child.stdout], daemon=True)
+    reader.start()
+    seen, deadline = None, time.monotonic() + timeout
     try:
-        for line in child.stdout:
-            seen.append(line)
-            if "step 6: checkpoint saved" in line:
+        while child.poll() is None and time.monotonic() < deadline:
+            seen = moment(lines, workdir)
+            if seen:
                 child.send_signal(signal.SIGKILL)
                 break
+            time.sleep(0.01)
     finally:
+        if child.poll() is None and not seen:
+            child.kill()
         child.wait(timeout=60)
-    assert child.returncode == -signal.SIGKILL, "".join(seen[-30:])
-    killed_at = max(train_losses(workdir))
-    assert killed_at < STEPS
+        reader.join(timeout=60)
+    return child.returncode, lines, seen
 
+
+def in_save_of(step):
+    """A moment: orbax's temporary folder of checkpoint ``step`` exists (the save is under way)."""
+    def moment(lines, workdir):
+        tmp = list((workdir / "checkpoints").glob(f"{step}.orbax-checkpoint-tmp*"))
+        return [p.name for p in tmp] if tmp else None
+    return moment
+
+
+def after_line(text):
+    def moment(lines, workdir):
+        return text if any(text in line for line in lines) else None
+    return moment
+
+
+def test_sigkill_at_three_moments_then_resume_is_bit_identical(tmp_path, cache_dir, uninterrupted):
+    """Kills inside the save of step 6, while compiling after the resume, inside the save of step 9."""
+    workdir = tmp_path / "killed"
+    kills = [(in_save_of(6), None), (after_line("resumed from"), 3), (in_save_of(9), 3)]
+    for moment, resumed_from in kills:
+        code, lines, seen = run_and_kill(workdir, cache_dir, moment)
+        assert code == -signal.SIGKILL and seen, "".join(lines[-30:])
+        if resumed_from is not None:
+            assert any(f"resumed from {workdir / 'checkpoints' / str(resumed_from)}" in line for line in lines), lines
+    # The last kill left step 9's unfinished save behind; the restart removes it and saves 9 again.
+    assert list((workdir / "checkpoints").glob("9.orbax-checkpoint-tmp*"))
     proc = run(workdir, cache_dir)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert "resumed from" in proc.stdout
+    assert f"resumed from {workdir / 'checkpoints' / '6'}" in proc.stdout
     want = restore_all(uninterrupted / "checkpoints" / str(STEPS))
     got = restore_all(workdir / "checkpoints" / str(STEPS))
     assert set(got) == set(want) and len(want) > 100
     for name in want:
         np.testing.assert_array_equal(got[name], want[name], err_msg=name)
-    # The steps after the resume logged exactly the losses of the uninterrupted run.
+    # Data position: the iterator state saved with the last step equals the uninterrupted run's.
+    data = lambda w: json.loads((w / "checkpoints" / str(STEPS) / "data" / "metadata").read_text())
+    assert data(workdir) == data(uninterrupted)
+    # Every step logged exactly the loss of the uninterrupted run (the last row of a repeated step wins).
     full, resumed = train_losses(uninterrupted), train_losses(workdir)
     assert all(resumed[s] == full[s] for s in range(1, STEPS + 1)), (resumed, full)
+    assert not list((workdir / "checkpoints").glob("*orbax-checkpoint-tmp*"))
 
 
 def test_partial_save_is_ignored(tmp_path, uninterrupted):
@@ -127,15 +173,47 @@ def test_partial_save_is_ignored(tmp_path, uninterrupted):
     assert model_config["width"] == 0.25 and tuple(model_config["input_hw"]) == (64, 128)
     want = restore_all(uninterrupted / "checkpoints" / str(STEPS))
     np.testing.assert_array_equal(variables["params"]["fc1"]["kernel"], want["['params']['fc1']['kernel']"])
-    # What a resumed run opens: the last complete step; the partial folder is removed.
+    # What a resumed run opens: the last complete step; the partial folder is removed on opening.
     checkpointer = Checkpointer(workdir, keep=2, config={})
     assert checkpointer.latest_step() == STEPS
-    for _ in range(100):  # orbax removes leftover temporary folders in the background
-        if not partial.exists():
-            break
-        time.sleep(0.1)
-    checkpointer.close()
     assert not partial.exists()
+    checkpointer.close()
+
+
+def _limit_file_size():
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails with EFBIG
+    resource.setrlimit(resource.RLIMIT_FSIZE, (1 << 20, 1 << 20))
+
+
+def test_failed_write_stops_with_one_error_and_keeps_the_last_checkpoint(tmp_path, cache_dir, uninterrupted):
+    workdir = tmp_path / "full"
+    shutil.copytree(uninterrupted, workdir)
+    ckpts = workdir / "checkpoints"
+    proc = subprocess.run(command(workdir, cache_dir, f"--config.train.steps={STEPS + 3}"), cwd=REPO,
+                          capture_output=True, text=True, timeout=600, preexec_fn=_limit_file_size)
+    assert proc.returncode == 1, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "resumed from" in proc.stdout
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("train.py: error:")]
+    assert len(errors) == 1, proc.stderr[-3000:]
+    assert f"checkpoint step {STEPS + 3} in {ckpts}: File too large" in errors[0]
+    assert f"last complete checkpoint is {ckpts / str(STEPS)}" in errors[0]
+    assert "CheckpointWriteError" not in proc.stderr  # reported, not a traceback
+    assert not list(ckpts.glob("*orbax-checkpoint-tmp*"))  # the partial save is removed
+    assert resolve_step(workdir, "latest").name == str(STEPS)
+    variables, _ = load_variables(workdir, step="latest")
+    want = restore_all(uninterrupted / "checkpoints" / str(STEPS))
+    np.testing.assert_array_equal(variables["params"]["fc1"]["kernel"], want["['params']['fc1']['kernel']"])
+
+
+def test_checkpoint_folder_that_is_a_file_is_reported(tmp_path):
+    from lccnet_jax.train.checkpoint import Checkpointer, CheckpointWriteError
+
+    (tmp_path / "checkpoints").write_text("not a folder")
+    with pytest.raises(CheckpointWriteError, match=f"checkpoint folder {tmp_path / 'checkpoints'}"):
+        Checkpointer(tmp_path, keep=2, config={})
+    Checkpointer(tmp_path / "other", keep=2, config={}).close()  # the lock of the failed one was released
+    (tmp_path / "checkpoints").unlink()
+    Checkpointer(tmp_path, keep=2, config={}).close()
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, cache_dir):

@@ -180,18 +180,20 @@ class Checkpointer:
             try:
                 self.workdir.mkdir(parents=True, exist_ok=True)
             except OSError as err:
-                raise CheckpointWriteError(err.errno, f"cannot create the training workdir {self.workdir}: {err}") from err
+                raise CheckpointWriteError(f"cannot create the training workdir {self.workdir}: {err.strerror or err}") from err
             self._lock = FileLock(self.workdir / LOCK, timeout_s=LOCK_TIMEOUT_S,
                                   purpose=f"training workdir {self.workdir}", on_wait=log)
         try:
             if jax.process_index() == 0:
+                if self.directory.exists() and not self.directory.is_dir():
+                    raise NotADirectoryError(20, "it is not a folder")
                 remove_unfinished(self.directory, log=log)
             if jax.process_count() > 1:  # the others list the steps only once the leftovers are gone
                 ocp.multihost.sync_global_processes(f"lccnet_checkpointer_open_{next(_OPENED)}")
             self.manager = _manager(self.directory, keep=keep)
         except OSError as err:
             self._release()
-            raise CheckpointWriteError(err.errno, f"cannot prepare the checkpoint folder {self.directory}: {err}") from err
+            raise CheckpointWriteError(f"cannot prepare the checkpoint folder {self.directory}: {err.strerror or err}") from err
         except BaseException:
             self._release()
             raise
