@@ -280,6 +280,44 @@ def test_synthetic_records_equal_the_generator(synthetic_builder):
     assert len(set(all_seeds)) == len(all_seeds)  # disjoint splits
 
 
+_BUILD_SCRIPT = """
+import pathlib, sys
+from lccnet_jax.data import pipeline
+pipeline.open_source("lccnet_synthetic", data_dir=pathlib.Path(sys.argv[1]), config="tiny", split="train")
+"""
+
+
+def test_kill_during_the_build_then_open_source_rebuilds(tmp_path, synthetic_builder):
+    """SIGKILL while the train split is half written; the next open removes the leftover and builds it all."""
+    import signal
+    import subprocess
+    import time
+
+    from lccnet_jax.data.synthetic import synthetic_frame
+
+    data_dir = tmp_path / "tfds"
+    child = subprocess.Popen([sys.executable, "-c", _BUILD_SCRIPT, str(data_dir)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    partial = []
+    try:
+        deadline = time.monotonic() + 600
+        while child.poll() is None and time.monotonic() < deadline and not partial:
+            partial = list(data_dir.glob("lccnet_synthetic/tiny/incomplete.*/.lccnet_synthetic-train.shard0.tmp"))
+            time.sleep(0.01)
+    finally:
+        child.kill()
+        child.wait(timeout=60)
+    assert partial and child.returncode == -signal.SIGKILL, "the build was not caught half-way"
+    assert not (data_dir / "lccnet_synthetic" / "tiny" / str(synthetic_builder.version)).exists()
+
+    source = pipeline.open_source("lccnet_synthetic", data_dir=data_dir, config="tiny", split="train")
+    assert len(source) == 8
+    generator_config = synthetic_builder.builder_config.synthetic_config()
+    for i in (0, 7):
+        _assert_frames_equal(example_to_frame(source[i]), synthetic_frame(i, config=generator_config))
+    assert not list(data_dir.glob("lccnet_synthetic/tiny/incomplete.*"))  # the killed build's folder is gone
+
+
 def test_synthetic_configs():
     from lccnet_jax.data.tfds_synthetic import LccnetSyntheticBuilder, SyntheticBuilderConfig
 

@@ -1,0 +1,252 @@
+"""Fault injection: SIGKILL the real ``train.py`` at random moments, restart it, compare with an uninterrupted run.
+
+    python benchmarks/fault_injection.py                      # 24 kills, seed 0
+    python benchmarks/fault_injection.py --kills=40 --seed=3 --out=/tmp/fi
+
+Two chains of runs, each against its own uninterrupted reference run of the
+same command:
+
+- ``random``: ``configs/smoke.py`` (noise frames), a checkpoint and a
+  validation every 4 steps, 2 checkpoints kept (so old steps are removed
+  during saves). Kills drawn from ``save`` (a new
+  ``<step>.orbax-checkpoint-tmp`` folder appeared: the save is under way),
+  ``validation`` (the train row of a validation step was logged: the
+  validation pass is running), ``start`` (0-6 s after launch: imports,
+  restore, compile) and ``anywhere`` (0-3 s after the first step).
+- ``build``: ``configs/smoke.py:synthetic`` with a fresh private TFDS
+  ``data_dir``: kills while the ``tiny`` dataset is built on first use (TFDS's
+  ``incomplete.*`` folder exists), then the run completes.
+
+The moments are drawn with a seeded ``random.Random`` (weights: save 0.35,
+validation 0.2, build 0.15, start 0.15, anywhere 0.15). After each kill the
+same command runs again. At the end every array of the saved train state
+(parameters, Adam moments, BatchNorm statistics, step, RNG key) and the data
+iterator position of the last checkpoint must equal the reference bit for
+bit. Prints each kill's moment and what the next start did, and a summary;
+exits 1 when a restart crashed or a final state differs. No timing is
+asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+WEIGHTS = {"save": 0.35, "validation": 0.2, "build": 0.15, "start": 0.15, "anywhere": 0.15}
+EVERY = 4  # checkpoint and validation interval of both chains
+
+
+def train_command(workdir: pathlib.Path, *, chain: str, steps: int, cache_dir: pathlib.Path,
+                  data_dir: pathlib.Path | None = None) -> list[str]:
+    config = "configs/smoke.py" if chain == "random" else "configs/smoke.py:synthetic"
+    cmd = [
+        sys.executable, str(REPO / "train.py"), "--config", str(REPO / config),
+        f"--config.workdir={workdir}", f"--config.compilation_cache_dir={cache_dir}",
+        f"--config.train.steps={steps}", f"--config.train.checkpoint_every={EVERY}", f"--config.val.every={EVERY}",
+        "--config.train.keep_checkpoints=2", "--config.train.progress_bar=False",
+    ]
+    if data_dir is not None:
+        cmd.append(f"--config.data.data_dir={data_dir}")
+    return cmd
+
+
+class Watch:
+    """What one launch has done so far: its stdout, new orbax temporary folders, new metric rows."""
+
+    def __init__(self, workdir: pathlib.Path, data_dir: pathlib.Path | None):
+        self.workdir, self.data_dir = workdir, data_dir
+        self.t0 = time.monotonic()
+        self.stale = set(self._tmp_names())
+        self.rows_at_start = len(self._rows())
+
+    def _tmp_names(self) -> list[str]:
+        ckpts = self.workdir / "checkpoints"
+        return [p.name for p in ckpts.glob("*.orbax-checkpoint-tmp*")] if ckpts.is_dir() else []
+
+    def _rows(self) -> list[dict]:
+        path = self.workdir / "metrics.jsonl"
+        if not path.exists():
+            return []
+        rows = []
+        for line in path.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                pass
+        return rows
+
+    def new_tmp(self) -> str | None:
+        names = set(self._tmp_names())
+        self.stale &= names  # a leftover that was removed and then written again counts as new
+        fresh = sorted(names - self.stale)
+        return fresh[0] if fresh else None
+
+    def new_rows(self) -> list[dict]:
+        return self._rows()[self.rows_at_start:]
+
+    def building(self) -> bool:
+        return self.data_dir is not None and any(self.data_dir.glob("lccnet_synthetic/*/incomplete.*"))
+
+    def elapsed(self) -> float:
+        return time.monotonic() - self.t0
+
+
+def trigger(kind: str, rng: random.Random):
+    """A function of a :class:`Watch` that returns a description once it is time to kill, else None."""
+    delay = {"save": rng.uniform(0.0, 0.4), "validation": rng.uniform(0.0, 0.5), "build": rng.uniform(0.0, 3.0),
+             "start": rng.uniform(0.0, 6.0), "anywhere": rng.uniform(0.0, 3.0)}[kind]
+    armed: dict = {}
+
+    def ready(w: Watch) -> str | None:
+        if "at" not in armed:
+            if kind == "save" and (name := w.new_tmp()):
+                armed.update(at=w.elapsed(), what=f"{name} appeared")
+            elif kind == "validation":
+                rows = [r for r in w.new_rows() if r["kind"] == "train" and r["step"] % EVERY == 0]
+                if rows:
+                    armed.update(at=w.elapsed(), what=f"validation of step {rows[-1]['step']} started")
+            elif kind == "build" and w.building():
+                armed.update(at=w.elapsed(), what="TFDS incomplete folder appeared")
+            elif kind == "start":
+                armed.update(at=0.0, what="launch")
+            elif kind == "anywhere" and any(r["kind"] == "train" for r in w.new_rows()):
+                armed.update(at=w.elapsed(), what="first step of this launch")
+        if "at" in armed and w.elapsed() >= armed["at"] + delay:
+            return f"{armed['what']} + {delay:.2f} s"
+        return None
+
+    return ready
+
+
+def launch(cmd, *, workdir, data_dir, kill_when=None, timeout=900):
+    """Runs ``cmd``; SIGKILLs it once ``kill_when(watch)`` returns a description. Returns a result dict."""
+    watch = Watch(workdir, data_dir)
+    child = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: [lines.append(x) for x in child.stdout], daemon=True)
+    reader.start()
+    killed = None
+    while child.poll() is None and watch.elapsed() < timeout:
+        if kill_when is not None and (killed := kill_when(watch)):
+            child.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.01)
+    if child.poll() is None and not killed:
+        child.kill()
+    child.wait()
+    reader.join(timeout=60)
+    resumed = next((x.split("resumed from ")[1].strip() for x in lines if "resumed from " in x), None)
+    return {"code": child.returncode, "killed": killed, "at_s": watch.elapsed(), "lines": lines,
+            "resumed": pathlib.Path(resumed).name if resumed else None,
+            "tmp_left": sorted(watch._tmp_names()), "building": watch.building()}
+
+
+def saved_state(step_dir: pathlib.Path) -> dict[str, np.ndarray]:
+    """Every array of a saved train state (read with orbax directly) and the data iterator state."""
+    import jax
+    import orbax.checkpoint as ocp
+
+    tree = ocp.PyTreeCheckpointer().restore(step_dir / "state")
+    out = {jax.tree_util.keystr(p): np.asarray(v) for p, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
+    out["data iterator"] = np.frombuffer((step_dir / "data" / "metadata").read_bytes(), np.uint8)
+    return out
+
+
+def compare(got_dir: pathlib.Path, want_dir: pathlib.Path) -> list[str]:
+    if not (got_dir / "commit_success.txt").exists():
+        return [f"{got_dir} missing"]
+    got, want = saved_state(got_dir), saved_state(want_dir)
+    if set(got) != set(want):
+        return [f"different arrays: {sorted(set(got) ^ set(want))[:5]}"]
+    return [k for k in want if got[k].shape != want[k].shape or not np.array_equal(got[k], want[k])]
+
+
+def run_chain(chain: str, kinds: list[str], rng: random.Random, *, out: pathlib.Path, steps: int,
+              cache_dir: pathlib.Path) -> dict:
+    fresh_data = (lambda name: out / name) if chain == "build" else (lambda name: None)
+    ref_dir, work = out / f"{chain}_reference", out / f"{chain}_killed"
+    ref_cmd = train_command(ref_dir, chain=chain, steps=steps, cache_dir=cache_dir, data_dir=fresh_data("tfds_reference"))
+    ref = launch(ref_cmd, workdir=ref_dir, data_dir=fresh_data("tfds_reference"))
+    if ref["code"] != 0:
+        raise SystemExit(f"{chain}: the uninterrupted run failed:\n{''.join(ref['lines'][-40:])}")
+    print(f"[{chain}] uninterrupted reference: {steps} steps", flush=True)
+    data_dir = fresh_data("tfds_killed")
+    cmd = train_command(work, chain=chain, steps=steps, cache_dir=cache_dir, data_dir=data_dir)
+    records, crashes, pending = [], 0, None
+    for i, kind in enumerate(kinds):
+        r = launch(cmd, workdir=work, data_dir=data_dir, kill_when=trigger(kind, rng))
+        if pending is not None:
+            pending["next start"] = f"resumed from step {r['resumed']}" if r["resumed"] else "started fresh"
+        if r["code"] not in (0, -signal.SIGKILL):
+            crashes += 1
+            print(f"[{chain}] CRASH (exit {r['code']}) on the start after a kill:\n{''.join(r['lines'][-25:])}", flush=True)
+        if r["killed"] is None:
+            print(f"[{chain}] kill {i + 1} ({kind}): the run finished first (exit {r['code']})", flush=True)
+            pending = None
+            break
+        where = (f"; left {', '.join(r['tmp_left'])}" if r["tmp_left"] else "") + ("; build unfinished" if r["building"] else "")
+        pending = {"chain": chain, "kind": kind, "moment": r["killed"], "at_s": r["at_s"], "left": where}
+        records.append(pending)
+    final = launch(cmd, workdir=work, data_dir=data_dir)
+    if pending is not None:
+        pending["next start"] = f"resumed from step {final['resumed']}" if final["resumed"] else "started fresh"
+    for rec in records:
+        print(f"[{chain}] kill ({rec['kind']:10s}) at {rec['at_s']:5.1f} s: {rec['moment']}{rec['left']} "
+              f"-> next start {rec['next start']}", flush=True)
+    if final["code"] != 0:
+        crashes += 1
+        print(f"[{chain}] CRASH of the final run (exit {final['code']}):\n{''.join(final['lines'][-25:])}", flush=True)
+    diff = compare(work / "checkpoints" / str(steps), ref_dir / "checkpoints" / str(steps))
+    leftovers = sorted(p.name for p in (work / "checkpoints").glob("*orbax-checkpoint-tmp*"))
+    if data_dir is not None:
+        leftovers += sorted(p.name for p in data_dir.glob("lccnet_synthetic/*/incomplete.*"))
+    print(f"[{chain}] {len(records)} kills, {crashes} crashed starts, final state vs uninterrupted: "
+          + ("bit-identical" if not diff else f"DIFFERS in {diff[:5]}")
+          + (f", leftovers {leftovers}" if leftovers else ", no leftovers"), flush=True)
+    return {"records": records, "crashes": crashes, "identical": not diff, "leftovers": leftovers}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--kills", type=int, default=24)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, default=24, help="steps of the random chain (the build chain: 8)")
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("/tmp/lccnet_fault_injection"))
+    parser.add_argument("--cache_dir", type=pathlib.Path, default=pathlib.Path("/tmp/lccnet_fault_injection_xla"))
+    args = parser.parse_args()
+    rng = random.Random(args.seed)
+    kinds = rng.choices(list(WEIGHTS), weights=list(WEIGHTS.values()), k=args.kills)
+    shutil.rmtree(args.out, ignore_errors=True)
+    args.out.mkdir(parents=True)
+    t0 = time.monotonic()
+    results = [
+        run_chain("random", [k for k in kinds if k != "build"], rng, out=args.out, steps=args.steps, cache_dir=args.cache_dir),
+        run_chain("build", [k for k in kinds if k == "build"], rng, out=args.out, steps=8, cache_dir=args.cache_dir),
+    ]
+    records = [rec for r in results for rec in r["records"]]
+    by_kind = {k: sum(rec["kind"] == k for rec in records) for k in WEIGHTS}
+    inside_save = sum(rec["kind"] == "save" and ".orbax-checkpoint-tmp" in rec["left"] for rec in records)
+    crashes = sum(r["crashes"] for r in results)
+    identical = all(r["identical"] for r in results)
+    print(f"\nsummary (seed {args.seed}): {len(records)} kills ({', '.join(f'{k} {n}' for k, n in by_kind.items())}); "
+          f"{inside_save} left an unfinished save behind; {crashes} crashed starts; final states "
+          f"{'bit-identical to the uninterrupted runs' if identical else 'DIFFER'}; "
+          f"{time.monotonic() - t0:.0f} s in all")
+    return 0 if identical and not crashes else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
