@@ -281,8 +281,10 @@ def test_synthetic_records_equal_the_generator(synthetic_builder):
 
 
 _BUILD_SCRIPT = """
-import pathlib, sys
+import pathlib, sys, tempfile
+from lccnet_jax.train.loop import enable_compilation_cache
 from lccnet_jax.data import pipeline
+enable_compilation_cache(str(pathlib.Path(tempfile.gettempdir()) / "lccnet_jax_test_xla_cache"))  # the renderer
 pipeline.open_source("lccnet_synthetic", data_dir=pathlib.Path(sys.argv[1]), config="tiny", split="train")
 """
 
