@@ -6,13 +6,14 @@
 Two chains of runs, each against its own uninterrupted reference run of the
 same command:
 
-- ``random``: ``configs/smoke.py`` (noise frames), a checkpoint and a
-  validation every 4 steps, 2 checkpoints kept (so old steps are removed
-  during saves). Kills drawn from ``save`` (a new
-  ``<step>.orbax-checkpoint-tmp`` folder appeared: the save is under way),
-  ``validation`` (the train row of a validation step was logged: the
+- ``random``: ``configs/smoke.py`` (noise frames), 40 steps, a checkpoint
+  every 2 steps and a validation every 4, 2 checkpoints kept (so old steps
+  are removed during saves). Kills drawn from ``save`` (0-0.4 s after the
+  1st, 2nd or 3rd new ``<step>.orbax-checkpoint-tmp`` folder of the launch
+  appeared: the save is under way), ``validation`` (0-0.5 s after the train
+  row of the 1st or 2nd validation step of the launch was logged: the
   validation pass is running), ``start`` (0-6 s after launch: imports,
-  restore, compile) and ``anywhere`` (0-3 s after the first step).
+  restore, compile) and ``anywhere`` (0-6 s after the first step).
 - ``build``: ``configs/smoke.py:synthetic`` with a fresh private TFDS
   ``data_dir``: kills while the ``tiny`` dataset is built on first use (TFDS's
   ``incomplete.*`` folder exists), then the run completes.
@@ -45,7 +46,7 @@ import numpy as np
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 WEIGHTS = {"save": 0.35, "validation": 0.2, "build": 0.15, "start": 0.15, "anywhere": 0.15}
-EVERY = 4  # checkpoint and validation interval of both chains
+CHECKPOINT_EVERY, VAL_EVERY = 2, 4  # of both chains (a validation step is saved too)
 
 
 def train_command(workdir: pathlib.Path, *, chain: str, steps: int, cache_dir: pathlib.Path,
@@ -54,7 +55,7 @@ def train_command(workdir: pathlib.Path, *, chain: str, steps: int, cache_dir: p
     cmd = [
         sys.executable, str(REPO / "train.py"), "--config", str(REPO / config),
         f"--config.workdir={workdir}", f"--config.compilation_cache_dir={cache_dir}",
-        f"--config.train.steps={steps}", f"--config.train.checkpoint_every={EVERY}", f"--config.val.every={EVERY}",
+        f"--config.train.steps={steps}", f"--config.train.checkpoint_every={CHECKPOINT_EVERY}", f"--config.val.every={VAL_EVERY}",
         "--config.train.keep_checkpoints=2", "--config.train.progress_bar=False",
     ]
     if data_dir is not None:
@@ -104,19 +105,26 @@ class Watch:
 
 
 def trigger(kind: str, rng: random.Random):
-    """A function of a :class:`Watch` that returns a description once it is time to kill, else None."""
+    """A function of a :class:`Watch` that returns a description once it is time to kill, else None.
+
+    ``save`` and ``validation`` target the 1st to 3rd (1st or 2nd) one of the launch, so that
+    the chain also gets past its checkpoints.
+    """
     delay = {"save": rng.uniform(0.0, 0.4), "validation": rng.uniform(0.0, 0.5), "build": rng.uniform(0.0, 3.0),
-             "start": rng.uniform(0.0, 6.0), "anywhere": rng.uniform(0.0, 3.0)}[kind]
-    armed: dict = {}
+             "start": rng.uniform(0.0, 6.0), "anywhere": rng.uniform(0.0, 6.0)}[kind]
+    nth = {"save": rng.randint(1, 3), "validation": rng.randint(1, 2)}.get(kind, 1)
+    armed: dict = {"saves": []}
 
     def ready(w: Watch) -> str | None:
         if "at" not in armed:
-            if kind == "save" and (name := w.new_tmp()):
-                armed.update(at=w.elapsed(), what=f"{name} appeared")
+            if kind == "save" and (name := w.new_tmp()) and name not in armed["saves"]:
+                armed["saves"].append(name)
+                if len(armed["saves"]) == nth:
+                    armed.update(at=w.elapsed(), what=f"save {nth} of the launch: {name} appeared")
             elif kind == "validation":
-                rows = [r for r in w.new_rows() if r["kind"] == "train" and r["step"] % EVERY == 0]
-                if rows:
-                    armed.update(at=w.elapsed(), what=f"validation of step {rows[-1]['step']} started")
+                rows = [r for r in w.new_rows() if r["kind"] == "train" and r["step"] % VAL_EVERY == 0]
+                if len(rows) >= nth:
+                    armed.update(at=w.elapsed(), what=f"validation of step {rows[nth - 1]['step']} started")
             elif kind == "build" and w.building():
                 armed.update(at=w.elapsed(), what="TFDS incomplete folder appeared")
             elif kind == "start":
@@ -223,7 +231,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--kills", type=int, default=24)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--steps", type=int, default=24, help="steps of the random chain (the build chain: 8)")
+    parser.add_argument("--steps", type=int, default=40, help="steps of the random chain (the build chain: 8)")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("/tmp/lccnet_fault_injection"))
     parser.add_argument("--cache_dir", type=pathlib.Path, default=pathlib.Path("/tmp/lccnet_fault_injection_xla"))
     args = parser.parse_args()
