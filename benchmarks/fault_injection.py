@@ -146,10 +146,11 @@ def launch(cmd, *, workdir, data_dir, kill_when=None, timeout=900):
     lines: list[str] = []
     reader = threading.Thread(target=lambda: [lines.append(x) for x in child.stdout], daemon=True)
     reader.start()
-    killed = None
+    killed, in_save = None, None
     while child.poll() is None and watch.elapsed() < timeout:
         if kill_when is not None and (killed := kill_when(watch)):
             child.send_signal(signal.SIGKILL)
+            in_save = watch.new_tmp()  # a save of this launch under way when the signal went out
             break
         time.sleep(0.01)
     if child.poll() is None and not killed:
@@ -157,8 +158,14 @@ def launch(cmd, *, workdir, data_dir, kill_when=None, timeout=900):
     child.wait()
     reader.join(timeout=60)
     resumed = next((x.split("resumed from ")[1].strip() for x in lines if "resumed from " in x), None)
+    if resumed:
+        start = f"resumed from step {pathlib.Path(resumed).name}"
+    elif any("compile + first step" in x for x in lines):
+        start = "started from scratch"
+    else:
+        start = "was killed before restoring"
     return {"code": child.returncode, "killed": killed, "at_s": watch.elapsed(), "lines": lines,
-            "resumed": pathlib.Path(resumed).name if resumed else None,
+            "start": start, "in_save": in_save,
             "tmp_left": sorted(watch._tmp_names()), "building": watch.building()}
 
 
@@ -197,7 +204,7 @@ def run_chain(chain: str, kinds: list[str], rng: random.Random, *, out: pathlib.
     for i, kind in enumerate(kinds):
         r = launch(cmd, workdir=work, data_dir=data_dir, kill_when=trigger(kind, rng))
         if pending is not None:
-            pending["next start"] = f"resumed from step {r['resumed']}" if r["resumed"] else "started fresh"
+            pending["next start"] = r["start"]
         if r["code"] not in (0, -signal.SIGKILL):
             crashes += 1
             print(f"[{chain}] CRASH (exit {r['code']}) on the start after a kill:\n{''.join(r['lines'][-25:])}", flush=True)
@@ -206,14 +213,16 @@ def run_chain(chain: str, kinds: list[str], rng: random.Random, *, out: pathlib.
             pending = None
             break
         where = (f"; left {', '.join(r['tmp_left'])}" if r["tmp_left"] else "") + ("; build unfinished" if r["building"] else "")
-        pending = {"chain": chain, "kind": kind, "moment": r["killed"], "at_s": r["at_s"], "left": where}
+        pending = {"chain": chain, "kind": kind, "moment": r["killed"], "at_s": r["at_s"], "left": where,
+                   "in_save": r["in_save"]}
         records.append(pending)
     final = launch(cmd, workdir=work, data_dir=data_dir)
     if pending is not None:
-        pending["next start"] = f"resumed from step {final['resumed']}" if final["resumed"] else "started fresh"
+        pending["next start"] = final["start"]
     for rec in records:
-        print(f"[{chain}] kill ({rec['kind']:10s}) at {rec['at_s']:5.1f} s: {rec['moment']}{rec['left']} "
-              f"-> next start {rec['next start']}", flush=True)
+        print(f"[{chain}] kill ({rec['kind']:10s}) at {rec['at_s']:5.1f} s: {rec['moment']}"
+              f"{'; inside the save of ' + rec['in_save'] if rec['in_save'] else ''}{rec['left']} "
+              f"-> the next start {rec['next start']}", flush=True)
     if final["code"] != 0:
         crashes += 1
         print(f"[{chain}] CRASH of the final run (exit {final['code']}):\n{''.join(final['lines'][-25:])}", flush=True)
@@ -246,11 +255,11 @@ def main() -> int:
     ]
     records = [rec for r in results for rec in r["records"]]
     by_kind = {k: sum(rec["kind"] == k for rec in records) for k in WEIGHTS}
-    inside_save = sum(rec["kind"] == "save" and ".orbax-checkpoint-tmp" in rec["left"] for rec in records)
+    inside_save = sum(bool(rec["in_save"]) for rec in records)
     crashes = sum(r["crashes"] for r in results)
     identical = all(r["identical"] for r in results)
     print(f"\nsummary (seed {args.seed}): {len(records)} kills ({', '.join(f'{k} {n}' for k, n in by_kind.items())}); "
-          f"{inside_save} left an unfinished save behind; {crashes} crashed starts; final states "
+          f"{inside_save} inside a save of their launch; {crashes} crashed starts; final states "
           f"{'bit-identical to the uninterrupted runs' if identical else 'DIFFER'}; "
           f"{time.monotonic() - t0:.0f} s in all")
     return 0 if identical and not crashes else 1

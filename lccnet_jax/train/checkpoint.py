@@ -179,10 +179,11 @@ class Checkpointer:
         if jax.process_index() == 0:
             try:
                 self.workdir.mkdir(parents=True, exist_ok=True)
+                self._lock = FileLock(self.workdir / LOCK, timeout_s=LOCK_TIMEOUT_S,
+                                      purpose=f"training workdir {self.workdir}", on_wait=log)
             except OSError as err:
-                raise CheckpointWriteError(f"cannot create the training workdir {self.workdir}: {err.strerror or err}") from err
-            self._lock = FileLock(self.workdir / LOCK, timeout_s=LOCK_TIMEOUT_S,
-                                  purpose=f"training workdir {self.workdir}", on_wait=log)
+                raise CheckpointWriteError(f"cannot create or lock the training workdir {self.workdir}: "
+                                           f"{err.strerror or err}") from err
         try:
             if jax.process_index() == 0:
                 if self.directory.exists() and not self.directory.is_dir():
