@@ -23,6 +23,7 @@ import numpy as np
 
 from lccnet_jax import geometry
 from lccnet_jax.data import KittiObject
+from lccnet_jax.geometry import NEAR_PLANE_M
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -30,7 +31,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 def numpy_depth_image(points_cam, K, hw):
     H, W = hw
     z = points_cam[:, 2]
-    front = z > 1e-6
+    front = z > NEAR_PLANE_M
     p = points_cam[front] @ K.T
     u = np.floor(p[:, 0] / p[:, 2])
     v = np.floor(p[:, 1] / p[:, 2])

@@ -49,7 +49,7 @@ from lccnet_jax.data.kitti import EGO_HALF_EXTENT_M, outside_ego_box, read_image
 from lccnet_jax.evaluation import report
 from lccnet_jax.evaluation.metrics import METRICS, MIN_VISIBLE_POINTS, error_metrics
 from lccnet_jax.evaluation.plots import save_overlay_panel
-from lccnet_jax.geometry import CANVAS_HW, matrix_to_quat, roll_pitch_yaw
+from lccnet_jax.geometry import CANVAS_HW, NEAR_PLANE_M, matrix_to_quat, project_points, roll_pitch_yaw, visible_mask
 from lccnet_jax.refine import multi_frame_median, refine
 
 PathLike = str | os.PathLike
@@ -213,14 +213,11 @@ def calibrate(
         pts = np.asarray(scan, np.float64)[:, :3]
         pts = pts[outside_ego_box(pts)]
         cam = pts @ T_init[:3, :3].T + T_init[:3, 3]
-        if cam.shape[0] == 0 or not (cam[:, 2] > 0).any():
+        if cam.shape[0] == 0 or not (cam[:, 2] > NEAR_PLANE_M).any():
             raise ValueError(f"frame {name}: all {cam.shape[0]} points (outside the {EGO_HALF_EXTENT_M} m ego box) are "
                              "behind the camera under the initial extrinsic; check T_cam_lidar's direction "
                              "(LiDAR -> camera) and units")
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = cam @ K.T
-            u, v = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
-        visible = int(np.sum((cam[:, 2] > 0) & (u >= 0) & (u < image.shape[1]) & (v >= 0) & (v < image.shape[0])))
+        visible = int(visible_mask(*project_points(cam, K), image_hw=image.shape[:2]).sum())
         if visible <= MIN_VISIBLE_POINTS:
             skipped.append({"frame": name, "visible_points": visible})
             warnings.warn(f"frame {name}: only {visible} points project into the image under the initial extrinsic; skipped")

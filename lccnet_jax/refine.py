@@ -49,6 +49,7 @@ from lccnet_jax.geometry import (
     so3_exp,
     so3_log,
     transform_points,
+    visible_mask,
 )
 
 Array = jax.Array
@@ -148,14 +149,12 @@ def visible_point_count(points_cam: Array, K: Array, *, image_hw: Array, valid: 
       valid: optional ``(B, N)`` bool mask of real (non-padding) points.
 
     Returns:
-      ``(B,)`` int32 counts, the same rule as ``depth_image`` (``z > 0``,
-      pixel ``(floor(u), floor(v))`` inside the image).
+      ``(B,)`` int32 counts of :func:`lccnet_jax.geometry.visible_mask`
+      (the rule ``depth_image`` draws with).
     """
     uv, z = project_points(points_cam, K)
     hw = jnp.broadcast_to(jnp.asarray(image_hw), points_cam.shape[:-2] + (2,))
-    u, v = jnp.floor(uv[..., 0]), jnp.floor(uv[..., 1])
-    keep = (z > 1e-6) & (u >= 0) & (v >= 0)
-    keep &= (u < hw[..., 1:2]) & (v < hw[..., 0:1])
+    keep = visible_mask(uv, z, image_hw=hw)
     if valid is not None:
         keep &= valid
     return jnp.sum(keep, axis=-1, dtype=jnp.int32)

@@ -3,9 +3,9 @@
 Contract: images are ``(H, W, 3)`` uint8 in RGB order; depths are metres;
 points are in the camera frame (x right, y down, z forward) and land on pixel
 ``(floor(u), floor(v))`` with ``(u, v, 1) ~ K p``, the same rule as
-:func:`lccnet_jax.geometry.depth_image`. Colours come from OpenCV's turbo
-colormap: near points are red, far points blue, depths at or beyond
-``max_depth_m`` take the farthest colour. Only :func:`save_png` touches files.
+:func:`lccnet_jax.geometry.depth_image` (:func:`lccnet_jax.geometry.visible_mask`).
+Colours come from OpenCV's turbo colormap: near points are red, far points
+blue, depths at or beyond ``max_depth_m`` take the farthest colour. Only :func:`save_png` touches files.
 """
 
 from __future__ import annotations
@@ -15,6 +15,8 @@ import pathlib
 
 import cv2
 import numpy as np
+
+from lccnet_jax.geometry.projection import project_points, visible_mask
 
 _COLORMAP = cv2.COLORMAP_TURBO
 
@@ -81,7 +83,8 @@ def splat_depth(
 
     Args:
       points_cam: ``(N, 3)`` camera-frame points, metres; non-finite points and
-        points with ``z <= 0`` are ignored.
+        points at or before the near plane are ignored (the visibility rule of
+        :func:`lccnet_jax.geometry.visible_mask`, on the image grown by ``radius``).
       K: ``(3, 3)`` intrinsics, pixels.
       image_hw: ``(H, W)`` output size.
       radius: disk radius in pixels (0 = one pixel per point).
@@ -98,20 +101,14 @@ def splat_depth(
     if int(radius) != radius or radius < 0:
         raise ValueError(f"radius must be a non-negative integer number of pixels, got {radius}")
     H, W = int(image_hw[0]), int(image_hw[1])
-    front = np.isfinite(points_cam).all(axis=1) & (points_cam[:, 2] > 0)
-    points_front = points_cam[front]
-    proj = points_front @ K.T
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        u = np.floor(proj[:, 0] / proj[:, 2])
-        v = np.floor(proj[:, 1] / proj[:, 2])
-    near = (
-        np.isfinite(u) & np.isfinite(v)
-        & (u >= -radius) & (u < W + radius) & (v >= -radius) & (v < H + radius)
-    )
-    u, v = u[near].astype(np.int64), v[near].astype(np.int64)
-    z = points_front[near, 2]
+    radius = int(radius)
+    uv, z = project_points(points_cam, K)
+    # Visible on the image grown by the disk radius: a disk centred just outside still paints inside.
+    seen = visible_mask(uv + radius, z, image_hw=(H + 2 * radius, W + 2 * radius))
+    u, v = np.floor(uv[seen]).astype(np.int64).T
+    z = z[seen]
     buf = np.full(H * W, np.inf)
-    for dv, du in _disk_offsets(int(radius)):
+    for dv, du in _disk_offsets(radius):
         uu, vv = u + du, v + dv
         inside = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
         np.minimum.at(buf, vv[inside] * W + uu[inside], z[inside])
@@ -129,8 +126,9 @@ def overlay_points(
 ) -> np.ndarray:
     """Draws camera-frame points on an image, coloured by depth.
 
-    Each point with ``z > 0`` paints a disk of ``radius`` pixels around its
-    pixel ``(floor(u), floor(v))``; where disks overlap the nearest point wins.
+    Each point in front of the camera paints a disk of ``radius`` pixels
+    around its pixel ``(floor(u), floor(v))`` (:func:`splat_depth`); where
+    disks overlap the nearest point wins.
 
     Args:
       image_rgb: ``(H, W, 3)`` uint8 RGB.

@@ -147,3 +147,40 @@ def test_depth_image_rejects_bad_shapes():
         g.depth_image(jnp.zeros((10, 3)), jnp.eye(3), image_hw=(4, 4), valid=jnp.ones(9, bool))
     with pytest.raises(ValueError, match="image_hw"):
         g.depth_image(jnp.zeros((10, 3)), jnp.eye(3), image_hw=(0, 4))
+
+
+def _loop_visible(pts, K, hw):
+    """The visibility rule spelled out per point: z beyond 1e-6 m, floored pixel inside (math.floor, float64)."""
+    import math
+
+    H, W = hw
+    out = []
+    for x, y, z in pts:
+        if not (np.isfinite([x, y, z]).all() and z > 1e-6):
+            out.append(False)
+            continue
+        u = math.floor((K[0, 0] * x + K[0, 1] * y + K[0, 2] * z) / z)
+        v = math.floor((K[1, 1] * y + K[1, 2] * z) / z)
+        out.append(0 <= u < W and 0 <= v < H)
+    return np.array(out)
+
+
+def test_visible_mask_matches_a_per_point_loop_in_numpy_and_jax():
+    """numpy float64 in -> numpy out, exact vs the loop; jax float32 (jit, batched sizes) exact off pixel borders."""
+    pts = _cloud(4000, 5)
+    pts[:6] = [[0, 0, 1e-7], [0, 0, 2e-6], [0, 0, 0.0], [np.nan, 0, 5], [0, np.inf, 5], [0, 0, np.inf]]
+    expected = _loop_visible(pts, K, HW)
+    assert expected.sum() > 300 and (~expected).sum() > 300
+    assert expected[1] and not expected[0] and not expected[2:6].any()  # near plane, non-finite
+    uv, z = g.project_points(pts, K)
+    got = g.visible_mask(uv, z, image_hw=HW)
+    assert isinstance(got, np.ndarray) and uv.dtype == np.float64
+    np.testing.assert_array_equal(got, expected)
+    # Device path: per-image sizes (B, 2) broadcast; the second image is cropped to 40x100.
+    with np.errstate(invalid="ignore"):
+        safe = _border_safe(pts, K) & np.isfinite(pts).all(axis=1)
+    sizes = np.array([HW, (40, 100)], np.int32)
+    fn = jax.jit(lambda p, k, hw: g.visible_mask(*g.project_points(p, k), image_hw=hw))
+    got = np.asarray(fn(jnp.asarray(np.stack([pts, pts]), jnp.float32), jnp.asarray(K, jnp.float32), sizes))
+    for b, hw in enumerate(sizes):
+        np.testing.assert_array_equal(got[b][safe], _loop_visible(pts, K, tuple(hw))[safe])

@@ -26,6 +26,7 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from lccnet_jax.data import alignment
+from lccnet_jax.geometry import NEAR_PLANE_M
 from lccnet_jax.data.synthetic import (
     CATEGORY_NAMES,
     KITTI_K,
@@ -368,7 +369,7 @@ def _reference_score(image, points, K, T):
     mag = np.hypot(ndimage.sobel(grey, axis=1, mode="mirror"), ndimage.sobel(grey, axis=0, mode="mirror"))
     mag = ndimage.maximum_filter(mag, size=3, mode="nearest")
     q = p[edge] @ T[:3, :3].T + T[:3, 3]
-    q = q[q[:, 2] > 0.1]
+    q = q[q[:, 2] > NEAR_PLANE_M]
     u = np.floor(K[0, 0] * q[:, 0] / q[:, 2] + K[0, 2]).astype(int)
     v = np.floor(K[1, 1] * q[:, 1] / q[:, 2] + K[1, 2]).astype(int)
     ok = (u >= 0) & (u < image.shape[1]) & (v >= 0) & (v < image.shape[0])

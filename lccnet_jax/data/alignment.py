@@ -19,14 +19,17 @@ Definitions (what the functions compute, exactly):
   (border reflected without repeating the edge pixel, OpenCV's default);
   magnitude ``sqrt(gx^2 + gy^2)``; then a 3x3 maximum filter (border
   replicated) so that a point one pixel off an edge still counts.
-- Projection: ``p_cam = R p + t``, points with ``z > 0.1 m``, pixel
-  ``(floor(u), floor(v))`` inside the image (the project's pixel rule).
+- Projection: ``p_cam = R p + t``, then the project's visibility rule
+  (:func:`lccnet_jax.geometry.visible_mask`: beyond the near plane, pixel
+  ``(floor(u), floor(v))`` inside the image).
 """
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+
+from lccnet_jax.geometry.projection import project_points, visible_mask
 
 
 def scanline_edges(
@@ -132,15 +135,13 @@ def edge_alignment_score(
     grad = gradient_magnitude(image_rgb)
     H, W = grad.shape
     p = points[edges, :3] @ T[:3, :3].T + T[:3, 3]
-    p = p[p[:, 2] > 0.1]
-    uvw = p @ K.T
-    u = np.floor(uvw[:, 0] / uvw[:, 2])
-    v = np.floor(uvw[:, 1] / uvw[:, 2])
-    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    uv, z = project_points(p, K)
+    inside = visible_mask(uv, z, image_hw=(H, W))
     if not inside.any():
         raise ValueError(
             f"edge_alignment_score: none of the {int(edges.sum())} discontinuity points projects into the "
             f"{H}x{W} image"
         )
-    sampled = grad[v[inside].astype(np.int64), u[inside].astype(np.int64)]
+    u, v = np.floor(uv[inside]).astype(np.int64).T
+    sampled = grad[v, u]
     return float(sampled.mean() / max(float(grad.mean()), 1e-12))

@@ -23,7 +23,7 @@ from lccnet_jax.geometry.preprocess import (
     prepare_rgb,
     resize_bilinear,
 )
-from lccnet_jax.geometry.projection import depth_image, project_points
+from lccnet_jax.geometry.projection import NEAR_PLANE_M, depth_image, project_points, visible_mask
 from lccnet_jax.geometry.quaternion import (
     matrix_to_quat,
     quat_angle,
@@ -47,11 +47,11 @@ from lccnet_jax.geometry.se3 import (
 )
 
 __all__ = [
-    "CANVAS_HW", "DEPTH_SCALE_M", "IMAGENET_MEAN", "IMAGENET_STD", "NETWORK_HW",
+    "CANVAS_HW", "DEPTH_SCALE_M", "IMAGENET_MEAN", "IMAGENET_STD", "NEAR_PLANE_M", "NETWORK_HW",
     "decalibration_from_params", "depth_image", "euler_xyz_to_matrix", "init_from_params",
     "matrix_to_quat", "native_mask", "normalize_image", "pad_to_canvas", "prepare_depth",
     "prepare_rgb", "project_points", "quat_angle", "quat_conjugate", "quat_multiply",
     "quat_normalize", "quat_to_matrix", "resize_bilinear", "roll_pitch_yaw",
     "sample_decalibration", "sample_decalibration_params", "se3_compose", "se3_from_euler",
-    "se3_from_rt", "se3_from_tq", "se3_inverse", "se3_to_tq", "so3_exp", "so3_log", "transform_points",
+    "se3_from_rt", "se3_from_tq", "se3_inverse", "se3_to_tq", "so3_exp", "so3_log", "transform_points", "visible_mask",
 ]

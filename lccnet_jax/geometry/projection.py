@@ -9,16 +9,30 @@ The depth image is built on device with a scatter-min: every pixel keeps the
 nearest point that lands on it (the Z-buffer of LCCNet's paper; the public
 code let the last write win instead). Gradients reach the depth value of the
 winning point, so a pose that moves ``z`` receives a gradient.
+
+The visibility rule lives here and only here (:func:`visible_mask`): a point
+is seen when it lies beyond the near plane (``z > NEAR_PLANE_M``) and its pixel
+``(floor(u), floor(v))`` is inside the image. :func:`project_points` and
+:func:`visible_mask` take numpy or jax arrays and return the same kind (numpy
+inputs stay numpy, float64 stays float64), so host-side code (overlays, the
+calibration CLI, the edge-alignment score) and the jitted depth image share
+one rule.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Array = jnp.ndarray
 
-_MIN_Z = 1e-6  # metres; points at or behind this depth are dropped.
+NEAR_PLANE_M = 1e-6  # metres; points at or nearer than this depth are not seen.
+
+
+def _namespace(*arrays):
+    """numpy when every input is a numpy array (host code), jax.numpy otherwise (traced / device)."""
+    return np if all(isinstance(a, np.ndarray) for a in arrays) else jnp
 
 
 def project_points(points_cam: Array, K: Array) -> tuple[Array, Array]:
@@ -30,28 +44,58 @@ def project_points(points_cam: Array, K: Array) -> tuple[Array, Array]:
 
     Returns:
       ``uv``: ``(..., N, 2)`` pixel coordinates ``(u, v)`` (column, row);
-      meaningless where ``z <= 0``.
+      meaningless where ``z <= NEAR_PLANE_M``.
       ``z``: ``(..., N)`` depth along the optical axis, metres.
+      numpy arrays (input dtype) when both inputs are numpy arrays, jax
+      arrays otherwise.
     """
+    xp = _namespace(points_cam, K)
     # Written out per coefficient: XLA's CPU dot for (N, 3) x (3, 3) is several
     # times slower than these fused elementwise ops (benchmarks/bench_depth.py).
     x, y, z = points_cam[..., 0], points_cam[..., 1], points_cam[..., 2]
     k = lambda i, j: K[..., i, j, None]  # noqa: E731
-    pz = k(2, 0) * x + k(2, 1) * y + k(2, 2) * z
-    inv_z = 1.0 / jnp.where(pz > _MIN_Z, pz, 1.0)
-    u = (k(0, 0) * x + k(0, 1) * y + k(0, 2) * z) * inv_z
-    v = (k(1, 0) * x + k(1, 1) * y + k(1, 2) * z) * inv_z
-    return jnp.stack([u, v], axis=-1), z
+    with np.errstate(invalid="ignore", over="ignore"):  # numpy only: non-finite points give NaN
+        pz = k(2, 0) * x + k(2, 1) * y + k(2, 2) * z
+        inv_z = 1.0 / xp.where(pz > NEAR_PLANE_M, pz, 1.0)
+        u = (k(0, 0) * x + k(0, 1) * y + k(0, 2) * z) * inv_z
+        v = (k(1, 0) * x + k(1, 1) * y + k(1, 2) * z) * inv_z
+    return xp.stack([u, v], axis=-1), z
+
+
+def visible_mask(uv: Array, z: Array, *, image_hw) -> Array:
+    """The visibility rule: beyond the near plane and on a pixel of the image.
+
+    A point is visible when ``z > NEAR_PLANE_M`` and its pixel ``(floor(u),
+    floor(v))`` lies in ``[0, W) x [0, H)``; non-finite coordinates are not
+    visible. Comparisons only, so numpy inputs give a numpy mask.
+
+    Args:
+      uv: ``(..., N, 2)`` continuous pixel coordinates from
+        :func:`project_points`.
+      z: ``(..., N)`` depths, metres.
+      image_hw: ``(height, width)`` in pixels, or a ``(..., 2)`` array of
+        per-image sizes broadcast against the leading axes.
+
+    Returns:
+      ``(..., N)`` bool.
+    """
+    if isinstance(image_hw, (tuple, list)):
+        H, W = image_hw
+    else:
+        H, W = image_hw[..., 0:1], image_hw[..., 1:2]
+    u, v = uv[..., 0], uv[..., 1]
+    # floor(u) >= 0 <=> u >= 0 and floor(u) < W <=> u < W for an integer W.
+    return (z > NEAR_PLANE_M) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
 
 
 def _depth_image_single(points_cam, K, valid, image_hw):
     H, W = image_hw
     uv, z = project_points(points_cam, K)
+    keep = valid & visible_mask(uv, z, image_hw=(H, W))
     # Clamp before the integer cast so that far-off points cannot overflow.
     uv = jnp.clip(jnp.floor(uv), -1.0, float(max(H, W)) + 1.0)
     u = uv[..., 0].astype(jnp.int32)
     v = uv[..., 1].astype(jnp.int32)
-    keep = valid & (z > _MIN_Z) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
     flat = jnp.where(keep, v * W + u, H * W)  # out of range: dropped by the scatter
     dtype = jnp.promote_types(points_cam.dtype, jnp.float32)
     z_keep = jnp.where(keep, z, jnp.inf).astype(dtype)
@@ -79,8 +123,7 @@ def depth_image(
 
     Returns:
       ``(..., H, W)`` depth in metres (float32; float64 for float64 points); 0 where no point lands. Points
-      with ``z <= 0`` or whose pixel ``(floor(u), floor(v))`` falls outside
-      the image are dropped.
+      that are not visible (:func:`visible_mask`) are dropped.
     """
     points_cam = jnp.asarray(points_cam)
     if not jnp.issubdtype(points_cam.dtype, jnp.floating):
