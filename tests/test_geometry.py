@@ -104,6 +104,19 @@ def test_quat_angle_matches_scipy_magnitude(x64):
     np.testing.assert_allclose(got_neg, ref, atol=1e-7)
 
 
+def test_quat_rotation_angle_matches_scipy_magnitude(x64):
+    """One quaternion and one rotation matrix each, against Rotation.magnitude (float64, 1e-10 rad)."""
+    r = _all_rotations()
+    ref = r.magnitude()
+    q = _wxyz(r)
+    np.testing.assert_allclose(np.asarray(g.quat_rotation_angle(jnp.asarray(q))), ref, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(g.quat_rotation_angle(-jnp.asarray(q))), ref, rtol=0, atol=1e-10)
+    from_matrix = g.quat_rotation_angle(g.matrix_to_quat(jnp.asarray(r.as_matrix())))
+    np.testing.assert_allclose(np.asarray(from_matrix), ref, rtol=0, atol=1e-10)
+    grad = jax.grad(lambda a: g.quat_rotation_angle(a))(jnp.asarray([1.0, 0, 0, 0]))
+    assert np.all(np.isfinite(np.asarray(grad)))
+
+
 def test_quat_angle_gradients(x64):
     q1 = jnp.asarray(_wxyz(Rotation.random(1, random_state=7)))[0]
     q2 = jnp.asarray(_wxyz(Rotation.random(1, random_state=8)))[0]

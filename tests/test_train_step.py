@@ -228,3 +228,25 @@ def test_bfloat16_compute_keeps_float32_params(tiny):
     np.testing.assert_allclose(float(m16["loss"]), float(m32["loss"]), rtol=5e-2)
     with pytest.raises(ValueError, match="compute_dtype"):
         state_lib.build_model({"input_hw": INPUT_HW}, compute_dtype="float16")
+
+
+def test_calibration_errors_match_scipy():
+    """Validation errors of E = inv(G) @ T(t, q): ||t_E|| vs numpy, angle vs Rotation.magnitude (float32, 1e-5)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(4)
+    r_g, r_p = Rotation.random(6, random_state=1), Rotation.random(6, random_state=2)
+    G = np.tile(np.eye(4), (6, 1, 1))
+    G[:, :3, :3], G[:, :3, 3] = r_g.as_matrix(), rng.uniform(-1, 1, (6, 3))
+    t_pred = rng.uniform(-1, 1, (6, 3))
+    q_pred = r_p.as_quat()[:, [3, 0, 1, 2]]  # scipy is (x, y, z, w)
+    q_pred[::2] *= -1.0  # either sign is the same rotation
+    q_pred[1] = [1.0, 0.0, 0.0, 0.0]
+    G[1, :3, :3] = np.eye(3)  # a zero rotation error
+    trans, rot = step_lib.calibration_errors(*(jnp.asarray(x, jnp.float32) for x in (G, t_pred, q_pred)))
+    T_pred = np.tile(np.eye(4), (6, 1, 1))
+    T_pred[:, :3, :3] = Rotation.from_quat(q_pred[:, [1, 2, 3, 0]]).as_matrix()
+    T_pred[:, :3, 3] = t_pred
+    E = np.linalg.inv(G) @ T_pred
+    np.testing.assert_allclose(np.asarray(trans), np.linalg.norm(E[:, :3, 3], axis=-1), rtol=0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(rot), Rotation.from_matrix(E[:, :3, :3]).magnitude(), rtol=0, atol=1e-5)

@@ -4,7 +4,8 @@ For a residual error transform ``E`` (identity = perfectly calibrated):
 
 - ``Et_cm``: translation error ``||E[:3, 3]||`` in centimetres;
 - ``X_cm``, ``Y_cm``, ``Z_cm``: ``|E[0, 3]|``, ``|E[1, 3]|``, ``|E[2, 3]|``, cm;
-- ``ER_deg``: rotation angle of ``E`` (the quaternion angle), degrees;
+- ``ER_deg``: rotation angle of ``E`` (the quaternion angle,
+  :func:`lccnet_jax.geometry.quat_rotation_angle`), degrees;
 - ``roll_deg``, ``pitch_deg``, ``yaw_deg``: absolute values of
   ``atan2(-E12, E22)``, ``asin(E02)``, ``atan2(-E01, E00)``, degrees
   (:func:`lccnet_jax.geometry.roll_pitch_yaw`).
@@ -24,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lccnet_jax.geometry import matrix_to_quat, roll_pitch_yaw, so3_log
+from lccnet_jax.geometry import matrix_to_quat, quat_rotation_angle, roll_pitch_yaw, so3_log
 
 METRICS = ("Et_cm", "X_cm", "Y_cm", "Z_cm", "ER_deg", "roll_deg", "pitch_deg", "yaw_deg")
 METRIC_LABELS = {
@@ -39,7 +40,7 @@ MIN_VISIBLE_POINTS = 10  # frames with this many initially visible points or few
 
 @jax.jit
 def _rotation_terms(E):
-    return matrix_to_quat(E[..., :3, :3]), roll_pitch_yaw(E)
+    return quat_rotation_angle(matrix_to_quat(E[..., :3, :3])), roll_pitch_yaw(E)
 
 
 _rotation_vector = jax.jit(so3_log)
@@ -58,9 +59,7 @@ def error_metrics(E: np.ndarray) -> np.ndarray:
     if E.shape[-2:] != (4, 4):
         raise ValueError(f"error_metrics expects (..., 4, 4) transforms, got {E.shape}")
     t = E[..., :3, 3].astype(np.float64)
-    q, rpy = (np.asarray(x, np.float64) for x in _rotation_terms(jnp.asarray(E, jnp.float32)))
-    # Angle from the vector part: accurate for small errors (w = cos(angle / 2) is not).
-    angle = 2.0 * np.arctan2(np.linalg.norm(q[..., 1:], axis=-1), np.abs(q[..., 0]))
+    angle, rpy = (np.asarray(x, np.float64) for x in _rotation_terms(jnp.asarray(E, jnp.float32)))
     rpy = np.abs(rpy)
     return np.concatenate(
         [np.linalg.norm(t, axis=-1, keepdims=True) * 100.0, np.abs(t) * 100.0,

@@ -30,6 +30,7 @@ from lccnet_jax.geometry.quaternion import (
     quat_conjugate,
     quat_multiply,
     quat_normalize,
+    quat_rotation_angle,
     quat_to_matrix,
 )
 from lccnet_jax.geometry.se3 import (
@@ -51,7 +52,7 @@ __all__ = [
     "decalibration_from_params", "depth_image", "euler_xyz_to_matrix", "init_from_params",
     "matrix_to_quat", "native_mask", "normalize_image", "pad_to_canvas", "prepare_depth",
     "prepare_rgb", "project_points", "quat_angle", "quat_conjugate", "quat_multiply",
-    "quat_normalize", "quat_to_matrix", "resize_bilinear", "roll_pitch_yaw",
+    "quat_normalize", "quat_rotation_angle", "quat_to_matrix", "resize_bilinear", "roll_pitch_yaw",
     "sample_decalibration", "sample_decalibration_params", "se3_compose", "se3_from_euler",
     "se3_from_rt", "se3_from_tq", "se3_inverse", "se3_to_tq", "so3_exp", "so3_log", "transform_points", "visible_mask",
 ]

@@ -116,13 +116,30 @@ def matrix_to_quat(R: Array) -> Array:
     return jnp.where(q[..., :1] < 0.0, -q, q)
 
 
+def quat_rotation_angle(q: Array) -> Array:
+    """Rotation angle of a unit quaternion, in radians: the one angle rule.
+
+    ``2 * atan2(|vec(q)|, |w(q)|)``: sign-invariant (``q`` and ``-q`` give the
+    same angle), in ``[0, pi]``, accurate for small angles (``w = cos(angle /
+    2)`` is not), with a finite gradient (zero) at the identity. The angle of
+    a rotation matrix ``R`` is ``quat_rotation_angle(matrix_to_quat(R))``.
+
+    Args:
+      q: ``(..., 4)`` unit quaternion(s) ``(w, x, y, z)``.
+
+    Returns:
+      ``(...)`` angles in radians.
+    """
+    return 2.0 * jnp.arctan2(safe_norm(q[..., 1:]), jnp.abs(q[..., 0]))
+
+
 def quat_angle(q1: Array, q2: Array) -> Array:
     """Rotation angle between two unit quaternions, in radians.
 
-    ``2 * atan2(|vec(q1 * conj(q2))|, |w(q1 * conj(q2))|)``: sign-invariant
-    (``q`` and ``-q`` give 0), in ``[0, pi]``, with a finite gradient (zero)
-    when the two rotations are equal. This is the rotation loss of LCCNet
-    (Lv et al., CVPR Workshops 2021, Eq. 6).
+    :func:`quat_rotation_angle` of ``q1 * conj(q2)``: sign-invariant, in
+    ``[0, pi]``, with a finite gradient (zero) when the two rotations are
+    equal. This is the rotation loss of LCCNet (Lv et al., CVPR Workshops
+    2021, Eq. 6).
 
     Args:
       q1: ``(..., 4)`` unit quaternion(s).
@@ -131,5 +148,4 @@ def quat_angle(q1: Array, q2: Array) -> Array:
     Returns:
       ``(...)`` angles in radians.
     """
-    d = quat_multiply(q1, quat_conjugate(q2))
-    return 2.0 * jnp.arctan2(safe_norm(d[..., 1:]), jnp.abs(d[..., 0]))
+    return quat_rotation_angle(quat_multiply(q1, quat_conjugate(q2)))

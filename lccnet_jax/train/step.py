@@ -39,6 +39,7 @@ from lccnet_jax.geometry import (
     matrix_to_quat,
     prepare_depth,
     prepare_rgb,
+    quat_rotation_angle,
     sample_decalibration,
     se3_from_tq,
     se3_inverse,
@@ -86,8 +87,7 @@ def calibration_errors(G: jax.Array, t_pred: jax.Array, q_pred: jax.Array) -> tu
       ``(translation_m (B,), rotation_rad (B,))`` of ``E = inv(G) @ G_pred``.
     """
     E = jnp.matmul(se3_inverse(G), se3_from_tq(t_pred, q_pred))
-    q = matrix_to_quat(E[..., :3, :3])
-    rot = 2.0 * jnp.arctan2(jnp.linalg.norm(q[..., 1:], axis=-1), jnp.abs(q[..., 0]))
+    rot = quat_rotation_angle(matrix_to_quat(E[..., :3, :3]))
     return jnp.linalg.norm(E[..., :3, 3], axis=-1), rot
 
 
