@@ -48,9 +48,9 @@ import numpy as np
 from lccnet_jax.data.kitti import EGO_HALF_EXTENT_M, outside_ego_box, read_image_rgb, read_velodyne_bin
 from lccnet_jax.evaluation import report
 from lccnet_jax.evaluation.metrics import METRICS, MIN_VISIBLE_POINTS, error_metrics
-from lccnet_jax.evaluation.plots import save_overlay_panel
 from lccnet_jax.geometry import CANVAS_HW, NEAR_PLANE_M, matrix_to_quat, project_points, roll_pitch_yaw, visible_mask
 from lccnet_jax.refine import multi_frame_median, refine
+from lccnet_jax.visualize import save_overlay_panel
 
 PathLike = str | os.PathLike
 

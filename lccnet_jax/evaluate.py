@@ -42,6 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lccnet_jax import visualize
 from lccnet_jax.data.pipeline import fit_points, place_on_canvas
 from lccnet_jax.data.record import Frame
 from lccnet_jax.evaluation import metrics as M
@@ -378,7 +379,7 @@ def write_outputs(out_dir: PathLike, run: EvalRun, *, config: dict | None = None
     }
     paths["table_md"].write_text(report.markdown_report(summary), encoding="utf-8")
     for index, image, K, clouds, labels in run.overlays:
-        paths[f"overlay_{index}"] = plots.save_overlay_panel(out_dir / "overlays" / f"frame_{index:06d}.png",
+        paths[f"overlay_{index}"] = visualize.save_overlay_panel(out_dir / "overlays" / f"frame_{index:06d}.png",
                                                              image, K, clouds, labels)
     return paths
 

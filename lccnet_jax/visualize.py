@@ -5,13 +5,16 @@ points are in the camera frame (x right, y down, z forward) and land on pixel
 ``(floor(u), floor(v))`` with ``(u, v, 1) ~ K p``, the same rule as
 :func:`lccnet_jax.geometry.depth_image` (:func:`lccnet_jax.geometry.visible_mask`).
 Colours come from OpenCV's turbo colormap: near points are red, far points
-blue, depths at or beyond ``max_depth_m`` take the farthest colour. Only :func:`save_png` touches files.
+blue, depths at or beyond ``max_depth_m`` take the farthest colour.
+:func:`overlay_panel` stacks several clouds on one image with captions. Only
+the ``save_*`` functions touch files.
 """
 
 from __future__ import annotations
 
 import os
 import pathlib
+from typing import Sequence
 
 import cv2
 import numpy as np
@@ -149,6 +152,58 @@ def overlay_points(
     filled = depth > 0
     out[filled] = depth_colors(depth[filled], max_depth_m=max_depth_m)
     return out
+
+
+def _label(image: np.ndarray, text: str) -> np.ndarray:
+    """White text on a black box in the top-left corner (a new array)."""
+    out = image.copy()
+    scale = max(0.4, image.shape[1] / 1600.0)
+    thickness = max(1, int(round(2 * scale)))
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thickness)
+    org = (6, h + 6)
+    cv2.rectangle(out, (0, 0), (w + 12, h + base + 10), (0, 0, 0), thickness=-1)
+    cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), thickness, cv2.LINE_AA)
+    return out
+
+
+def overlay_panel(
+    image_rgb: np.ndarray,
+    K: np.ndarray,
+    clouds: Sequence[np.ndarray],
+    labels: Sequence[str],
+    *,
+    max_depth_m: float = 80.0,
+    radius: int = 1,
+) -> np.ndarray:
+    """The same image with different clouds drawn on it, stacked vertically, one caption each.
+
+    The one way clouds are compared on an image: under the initial, the
+    estimated and the true extrinsic (evaluation, calibration), or as
+    decalibrated and corrected (training's validation images).
+
+    Args:
+      image_rgb: ``(H, W, 3)`` uint8 RGB at native size.
+      K: ``(3, 3)`` intrinsics.
+      clouds: camera-frame clouds ``(N_i, 3)`` (e.g. under the initial,
+        estimated and true extrinsics).
+      labels: one caption per cloud.
+      max_depth_m, radius: as :func:`overlay_points`.
+
+    Returns:
+      ``(len(clouds) * H, W, 3)`` uint8.
+    """
+    if len(clouds) != len(labels) or not clouds:
+        raise ValueError(f"overlay_panel: need one label per cloud, got {len(clouds)} clouds and {len(labels)} labels")
+    rows = [
+        _label(overlay_points(image_rgb, np.asarray(c), np.asarray(K), max_depth_m=max_depth_m, radius=radius), text)
+        for c, text in zip(clouds, labels)
+    ]
+    return np.concatenate(rows, axis=0)
+
+
+def save_overlay_panel(path: str | os.PathLike, *args, **kwargs) -> pathlib.Path:
+    """:func:`overlay_panel` written as a PNG."""
+    return save_png(path, overlay_panel(*args, **kwargs))
 
 
 def save_png(path: str | os.PathLike, image_rgb: np.ndarray) -> pathlib.Path:

@@ -128,19 +128,12 @@ def test_markdown_and_csv_tables(tmp_path):
         report.markdown_table(table, statistic="max")
 
 
-def test_plots_and_overlay_panel(tmp_path):
+def test_error_distribution_plot_is_written(tmp_path):
     rng = np.random.default_rng(4)
     path = plots.plot_error_distributions(tmp_path / "e.png", rng.uniform(0.01, 50, (3, 10, 8)),
                                           stage_labels=M.stage_names(2))
     img = cv2.imread(str(path))
     assert img is not None and img.shape[0] > 100
-    image = np.full((40, 60, 3), 128, np.uint8)
-    cloud = np.array([[0.0, 0.0, 10.0]])
-    panel = plots.overlay_panel(image, K_NATIVE * 0.25 + np.diag([0, 0, 0.75]), [cloud, cloud + [5.0, 0, 0]],
-                                ["a", "b"], radius=0)
-    assert panel.shape == (80, 60, 3)
-    with pytest.raises(ValueError, match="one label per cloud"):
-        plots.overlay_panel(image, K_NATIVE, [cloud], ["a", "b"])
 
 
 # ----------------------------------------------------------------------------- the driver

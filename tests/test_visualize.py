@@ -16,7 +16,15 @@ import pytest
 from PIL import Image
 
 from lccnet_jax.data import KittiObject
-from lccnet_jax.visualize import depth_colors, depth_to_color, overlay_points, save_png, splat_depth
+from lccnet_jax.visualize import (
+    depth_colors,
+    depth_to_color,
+    overlay_panel,
+    overlay_points,
+    save_overlay_panel,
+    save_png,
+    splat_depth,
+)
 
 # Powers of two, so that the synthetic points below project to exact pixel values.
 K = np.array([[64.0, 0.0, 32.0], [0.0, 32.0, 24.0], [0.0, 0.0, 1.0]])
@@ -160,6 +168,31 @@ def test_overlay_pixels_match_cv2_project_points(kitti_dir):
     pixel = (v[inside].astype(int), u[inside].astype(int))
     np.minimum.at(nearest, pixel, frame.points_cam[inside, 2].astype(np.float64))
     np.testing.assert_allclose(depth[drawn], nearest[drawn], rtol=0, atol=1e-6)
+
+
+def test_overlay_panel_rows_are_the_loop_overlays_under_a_caption(tmp_path):
+    """Each row equals the loop reference's overlay of its cloud outside the caption box (top-left, black
+    with white text); inside the box only black and grey-to-white pixels."""
+    rng = np.random.default_rng(8)
+    image = rng.integers(0, 256, size=HW + (3,), dtype=np.uint8)
+    clouds = [np.array([_point_at(u, v, z) for u, v, z in rng.uniform([0, 0, 1], [64, 48, 90], (40, 3))])
+              for _ in range(3)]
+    panel = overlay_panel(image, K, clouds, ["initial", "estimated", "true"], radius=1)
+    assert panel.shape == (3 * HW[0], HW[1], 3) and panel.dtype == np.uint8
+    for row, cloud in zip(panel.reshape(3, *HW, 3), clouds):
+        expected = _loop_reference(cloud, image, 1)
+        differs = (row != expected).any(axis=2)
+        rows, cols = np.nonzero(differs)
+        assert differs.sum() > 20 and rows.min() == 0 and cols.min() == 0  # the caption, at the top left
+        box = row[: rows.max() + 1, : cols.max() + 1]
+        np.testing.assert_array_equal(row[rows.max() + 1:], expected[rows.max() + 1:])
+        np.testing.assert_array_equal(row[:, cols.max() + 1:], expected[:, cols.max() + 1:])
+        grey = (box[..., 0] == box[..., 1]) & (box[..., 1] == box[..., 2])
+        assert grey.all() and (box == 0).any() and (box > 200).any()
+    written = save_overlay_panel(tmp_path / "p.png", image, K, clouds, ["initial", "estimated", "true"], radius=1)
+    np.testing.assert_array_equal(np.asarray(Image.open(written).convert("RGB")), panel)
+    with pytest.raises(ValueError, match="one label per cloud"):
+        overlay_panel(image, K, clouds[:1], ["a", "b"])
 
 
 def test_save_png_round_trip(tmp_path):

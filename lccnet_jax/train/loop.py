@@ -180,7 +180,7 @@ class Validator:
 def _overlays(local, mask, got, *, limit: int) -> dict[str, np.ndarray]:
     """Points on the image: top = as decalibrated (``G @ P``), bottom = corrected (``inv(G_pred) @ G @ P``)."""
     try:
-        from lccnet_jax.visualize import overlay_points
+        from lccnet_jax.visualize import overlay_panel
     except ImportError:  # pragma: no cover - visualize is optional
         return {}
     images = {}
@@ -196,7 +196,7 @@ def _overlays(local, mask, got, *, limit: int) -> dict[str, np.ndarray]:
         seen = points @ G[:3, :3].T + G[:3, 3]
         fixed = (seen - G_pred[:3, 3]) @ G_pred[:3, :3]  # inv(G_pred) @ seen
         K = local["K"][row]
-        images[f"overlay/{index}"] = np.concatenate([overlay_points(image, seen, K), overlay_points(image, fixed, K)], 0)
+        images[f"overlay/{index}"] = overlay_panel(image, K, [seen, fixed], ["decalibrated", "corrected"])
     return images
 
 
