@@ -51,7 +51,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 from configs import common  # noqa: E402
 from roofline import compiled_gflop, matmul_peak_gflops, peak_label  # noqa: E402
 from lccnet_jax.train import distributed, state as state_lib, step as step_lib  # noqa: E402
-from lccnet_jax.train.random_data import random_batch  # noqa: E402
+from lccnet_jax.data.random_data import random_batch  # noqa: E402
 
 
 # The paper's network: full-width ResNet-18 towers at a 256x512 input (the CPU default of

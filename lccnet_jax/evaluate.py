@@ -108,7 +108,7 @@ def open_batches(
     """``(number of records, batch iterator)`` of an evaluation source, in record order.
 
     Sources: a KITTI odometry folder read directly (``kitti_root`` + ``sequence``),
-    ``dataset="random"`` (noise frames of :mod:`lccnet_jax.train.random_data`,
+    ``dataset="random"`` (noise frames of :mod:`lccnet_jax.data.random_data`,
     ``num_frames`` of them, default 16; for smoke tests), or a TFDS builder
     (``lccnet_synthetic``, ``kitti_odometry``) through the evaluation pipeline.
     """
@@ -121,7 +121,7 @@ def open_batches(
     from lccnet_jax.data.pipeline import make_dataset, open_source
 
     if dataset == "random":
-        from lccnet_jax.train.random_data import RandomFrames
+        from lccnet_jax.data.random_data import RandomFrames
 
         source = RandomFrames(num_frames or 16, image_hw=canvas_hw, num_points=num_points, seed=seed,
                               name=f"random/{split}")

@@ -47,7 +47,7 @@ def _load_eval_entry():
 
 def _write_rig_frames(folder, n=2):
     """Two frames of the random source as files (PNG + KITTI .bin), seen by a made-up rig."""
-    from lccnet_jax.train.random_data import RandomFrames
+    from lccnet_jax.data.random_data import RandomFrames
 
     T_rig = np.eye(4)
     T_rig[:3, :3] = Rotation.from_euler("xyz", [-90, 0, -90], degrees=True).as_matrix()

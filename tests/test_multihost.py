@@ -34,7 +34,7 @@ def _child(process_id: int, num_processes: int, port: int, out_path: str) -> Non
     import ml_collections
 
     from lccnet_jax.train import distributed, state as state_lib, step as step_lib
-    from lccnet_jax.train.random_data import random_batch
+    from lccnet_jax.data.random_data import random_batch
 
     if num_processes > 1:
         assert distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=num_processes,

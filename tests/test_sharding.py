@@ -33,7 +33,7 @@ def _child(out_path: str) -> None:
     import ml_collections
 
     from lccnet_jax.train import distributed, state as state_lib, step as step_lib
-    from lccnet_jax.train.random_data import random_batch
+    from lccnet_jax.data.random_data import random_batch
 
     assert jax.device_count() == 4, jax.devices()
     canvas = (96, 320)

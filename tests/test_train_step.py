@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from lccnet_jax.geometry import IMAGENET_MEAN, IMAGENET_STD, sample_decalibration
 from lccnet_jax.losses import lccnet_loss
 from lccnet_jax.train import distributed, state as state_lib, step as step_lib
-from lccnet_jax.train.random_data import random_batch
+from lccnet_jax.data.random_data import random_batch
 
 CANVAS = (96, 320)
 IMAGE_HW = (90, 300)

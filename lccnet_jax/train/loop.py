@@ -65,7 +65,7 @@ RANDOM_RECORDS = {"train": 64, "validation": 16}
 def open_sources(config) -> tuple[Any, Any]:
     """The train and validation sources of ``config.data`` (TFDS, built on first use, or random frames)."""
     if config.data.dataset == "random":
-        from lccnet_jax.train.random_data import RandomFrames
+        from lccnet_jax.data.random_data import RandomFrames
 
         hw, p = tuple(config.data.canvas_hw), config.data.num_points
         return tuple(

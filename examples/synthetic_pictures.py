@@ -1,7 +1,7 @@
 """Example pictures of synthetic frames: the camera image with the LiDAR points drawn on it.
 
 Usage:
-  python -m lccnet_jax.data.synthetic.examples [OUT_DIR] [--seeds 0 3 6 ...]
+  python examples/synthetic_pictures.py [OUT_DIR] [--seeds 0 3 6 ...]
 
 Writes ``OUT_DIR/synthetic_seed{N}.png`` (default ``docs/images``) for each
 seed at the full 375x1242 size: the camera image with the frame's LiDAR
@@ -18,8 +18,7 @@ import pathlib
 
 from PIL import Image
 
-from lccnet_jax.data.synthetic.config import SyntheticConfig
-from lccnet_jax.data.synthetic.frame import synthetic_frame
+from lccnet_jax.data.synthetic import SyntheticConfig, synthetic_frame
 from lccnet_jax.visualize import overlay_points
 
 DEFAULT_SEEDS = (0, 3, 6, 11)
