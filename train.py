@@ -3,7 +3,7 @@
     python train.py                                     # synthetic scenes, range 1, CPU-sized (configs/common.py)
     python train.py --config configs/range_2.py:synthetic
     python train.py --config configs/kitti.py:1 --config.data.manual_dir=/data/kitti/odometry
-    python train.py --config configs/smoke.py --config.workdir=/tmp/smoke --config.train.steps=20
+    python train.py --config configs/smoke.py --config.workdir=runs/smoke --config.train.steps=20
 
 Any config field can be overridden with ``--config.<section>.<field>=value``;
 an unknown field is an error. Re-running with the same workdir resumes from

@@ -11,7 +11,7 @@ Demand: the reference PyTorch train step runs 4.4 samples/s at batch 4; the
 goal for ours is >= 6.5 samples/s, so the pipeline must deliver more than
 2 batches/s of 4 (8 samples/s, a margin over the goal).
 
-    python benchmarks/bench_pipeline.py --workers 0 1 2 --batches 40 --json /tmp/bench_pipeline.json
+    python benchmarks/bench_pipeline.py --workers 0 1 2 --batches 40 --json bench_pipeline.json
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The paper's network on one accelerator, synthetic scenes, range 1, a short run::
 
     python train.py --config configs/gpu.py
-    python train.py --config configs/gpu.py --config.train.time_limit_min=4 --config.workdir=/tmp/gpu_run
+    python train.py --config configs/gpu.py --config.train.time_limit_min=4 --config.workdir=runs/gpu_run
 
 Full-width ResNet-18 towers at the paper's 256x512 input, batch 32, bfloat16
 compute (float32 parameters), 131,072 points per cloud, on the ``cpu`` config

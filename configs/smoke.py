@@ -1,7 +1,7 @@
 """Tiny shapes for tests and a first end-to-end check (seconds per step on a CPU)::
 
-    python train.py --config configs/smoke.py --config.workdir=/tmp/smoke
-    python train.py --config configs/smoke.py:synthetic --config.workdir=/tmp/smoke_synth
+    python train.py --config configs/smoke.py --config.workdir=runs/smoke
+    python train.py --config configs/smoke.py:synthetic --config.workdir=runs/smoke_synth
 
 Default: random noise frames fed through the real pipeline (nothing to build,
 nothing to learn). ``:synthetic`` reads the ``tiny`` config of the

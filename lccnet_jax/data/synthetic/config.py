@@ -2,10 +2,11 @@
 
 The camera and the LiDAR copy KITTI: the intrinsics and the LiDAR -> cam2
 extrinsic are the real 2011_09_26 calibration, embedded as numbers so that the
-generator needs no file. Source of the numbers:
-``/work/shared/kitti/odometry/sequences/90/calib.txt`` (rows ``P2`` and ``Tr``),
-which equal the official KITTI odometry calibration of sequence 03 and the
-object-benchmark calibration of the 2011_09_26 drives. As in the KITTI readers,
+generator needs no file. Source of the numbers: rows ``P2`` and ``Tr`` of the
+KITTI odometry ``calib.txt`` of sequence 03 (the official odometry
+calibration), which equal the object-benchmark calibration of the 2011_09_26
+drives (the tests' KITTI sample, ``kitti/odometry/sequences/90/calib.txt``,
+carries the same rows). As in the KITTI readers,
 ``T_cam2_velo = T2 @ Tr`` with ``T2`` a pure x-translation of
 ``P2[0, 3] / P2[0, 0]`` metres, and ``K = P2[:3, :3]``.
 
