@@ -1,14 +1,16 @@
-"""Times the correlation formulations, forward and forward+backward, under jit.
+"""Times the public correlation against the plain reference, forward and forward+backward, under jit.
 
 Usage:
   python benchmarks/bench_correlation.py [--repeats 30] [--json PATH] [--formulations NAME ...]
 
-For every formulation in ``lccnet_jax.ops.correlation`` and every shape
-(LCCNet's 8x16x512 decoder input at batch 1 and 8, and a larger 2x32x64x256
-map) it prints the median wall time in milliseconds over ``--repeats`` calls
+For ``lccnet_jax.ops.correlation`` and ``correlation_reference`` (the shift
+loop) and every shape (LCCNet's 8x16x512 decoder input at batch 1 and 8, and
+a larger 2x32x64x256 map) it prints the median wall time in milliseconds over ``--repeats`` calls
 after warm-up (``block_until_ready`` on every call, calls interleaved across
 formulations), the ratio to the public ``correlation``, and writes the same
 rows as JSON when ``--json`` is given. ``--formulations`` times a subset.
+Other formulations (a windowed einsum, one-row tiles, other tile sizes) were
+timed when the tiles were chosen and lost; they are not kept.
 """
 
 from __future__ import annotations
@@ -24,17 +26,11 @@ import time
 import jax
 import jax.numpy as jnp
 
-# Runnable from a checkout without installing the package.
-from lccnet_jax import ops  # noqa: E402
+from lccnet_jax import ops
 
 FORMULATIONS = {
-    "shifts": ops.correlation_shifts,
-    "patches": ops.correlation_patches,
-    "rows": ops.correlation_rows,
-    "matmul": ops.correlation_matmul,
-    "tiled 8x8": functools.partial(ops.correlation_tiled, tile_hw=(8, 8)),
-    "tiled 16x16": functools.partial(ops.correlation_tiled, tile_hw=(16, 16)),
-    "correlation (public)": ops.correlation,  # tiled, 8x16 tiles
+    "reference (shift loop)": ops.correlation_reference,
+    "correlation (public)": ops.correlation,  # blocked matmuls, 8x16 tiles
 }
 PUBLIC = "correlation (public)"
 SHAPES = [(1, 8, 16, 512), (8, 8, 16, 512), (2, 32, 64, 256)]
@@ -106,13 +102,13 @@ def main() -> None:
         f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
         f"d={MAX_DISPLACEMENT}, median of {args.repeats} interleaved calls, ms"
     )
-    header = f"{'formulation':<22}{'shape (B,H,W,C)':<20}{'fwd ms':>10}{'x public':>10}{'fwd+bwd ms':>13}{'x public':>10}"
+    header = f"{'formulation':<24}{'shape (B,H,W,C)':<20}{'fwd ms':>10}{'x public':>10}{'fwd+bwd ms':>13}{'x public':>10}"
     print(header)
     print("-" * len(header))
     for r in rows:
         ref = public[tuple(r["shape"])]
         print(
-            f"{r['formulation']:<22}{str(tuple(r['shape'])):<20}{r['fwd_ms']:>10.3f}"
+            f"{r['formulation']:<24}{str(tuple(r['shape'])):<20}{r['fwd_ms']:>10.3f}"
             f"{r['fwd_ms'] / ref['fwd_ms']:>10.2f}{r['fwd_bwd_ms']:>13.3f}{r['fwd_bwd_ms'] / ref['fwd_bwd_ms']:>10.2f}"
         )
     if args.json:

@@ -1,12 +1,14 @@
 """Tests for lccnet_jax.ops.correlation.
 
-Every formulation is compared with an independent float64 numpy loop that
-spells out the flownet2 formula (REFERENCE.md: pad d, kernel 1, strides 1,
+The public ``correlation`` and the plain ``correlation_reference`` are each
+compared with an independent float64 numpy loop that spells out the flownet2
+formula (REFERENCE.md: pad d, kernel 1, strides 1,
 normalised by C):
 
     cv[b, y, x, (dy+d)*(2d+1) + (dx+d)] = (1/C) sum_c f1[b,y,x,c] f2[b,y+dy,x+dx,c]
 
-with f2 zero outside the map. Tolerances: float32 inputs, ``rtol=1e-5`` plus
+with f2 zero outside the map, and the public one with a plain-torch
+``F.unfold`` transcription. Tolerances: float32 inputs, ``rtol=1e-5`` plus
 ``atol=1e-6`` (values are O(1)); float64 gradients against finite differences
 with ``jax.test_util.check_grads`` defaults; float64 analytic gradients
 against a numpy loop at ``1e-10``.
@@ -24,17 +26,7 @@ from jax.test_util import check_grads
 
 from lccnet_jax import ops
 
-FORMULATIONS = {
-    "shifts": ops.correlation_shifts,
-    "patches": ops.correlation_patches,
-    "rows": ops.correlation_rows,
-    "matmul": ops.correlation_matmul,
-    # Tiles smaller than 2d exercise windows spanning several blocks.
-    "tiled_1x1": functools.partial(ops.correlation_tiled, tile_hw=(1, 1)),
-    "tiled_2x3": functools.partial(ops.correlation_tiled, tile_hw=(2, 3)),
-    "tiled_4x2": functools.partial(ops.correlation_tiled, tile_hw=(4, 2)),
-    "public": ops.correlation,
-}
+FORMULATIONS = {"public": ops.correlation, "reference": ops.correlation_reference}
 # (shape (B, H, W, C), max_displacement): non-square maps, batch 1 and 3, a
 # displacement larger than the map (H=3, d=4), d=0, a single pixel.
 CASES = [
@@ -104,7 +96,7 @@ def test_matches_numpy_loop(name, shape, d):
     np.testing.assert_allclose(np.asarray(out), numpy_correlation(f1, f2, d), rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("name", ["shifts", "patches", "tiled_2x3", "public"])
+@pytest.mark.parametrize("name", FORMULATIONS)
 def test_eager_matches_jit_and_numpy(name):
     shape, d = (3, 5, 6, 4), 2
     f1, f2 = _inputs(shape, seed=7)
@@ -113,7 +105,7 @@ def test_eager_matches_jit_and_numpy(name):
     np.testing.assert_allclose(eager, np.asarray(_jitted(name, d)(f1, f2)), rtol=1e-6, atol=1e-7)
 
 
-@pytest.mark.parametrize("name", ["matmul", "public"])
+@pytest.mark.parametrize("name", FORMULATIONS)
 def test_lccnet_size_matches_numpy_loop(name):
     """LCCNet's decoder input: 8x16 maps of 512 channels, d=4."""
     shape, d = (1, 8, 16, 512), 4
@@ -122,9 +114,9 @@ def test_lccnet_size_matches_numpy_loop(name):
     np.testing.assert_allclose(np.asarray(out), numpy_correlation(f1, f2, d), rtol=1e-5, atol=1e-6)
 
 
-def test_public_on_a_map_larger_than_one_tile():
-    """Several 8x16 tiles, the last ones partial."""
-    shape, d = (1, 20, 37, 3), 4
+@pytest.mark.parametrize("shape,d", [((1, 20, 37, 3), 4), ((1, 18, 34, 2), 9)])
+def test_public_on_a_map_larger_than_one_tile(shape, d):
+    """Several 8x16 tiles, the last ones partial; with d=9 each key window spans 3-4 tiles."""
     f1, f2 = _inputs(shape, seed=11)
     out = jax.jit(functools.partial(ops.correlation, max_displacement=d))(f1, f2)
     np.testing.assert_allclose(np.asarray(out), numpy_correlation(f1, f2, d), rtol=1e-5, atol=1e-6)
@@ -150,7 +142,7 @@ def test_channel_ordering_single_hot_feature(name):
     np.testing.assert_array_equal(np.asarray(_jitted(name, d)(f1, f2)), expected)
 
 
-@pytest.mark.parametrize("name", ["shifts", "patches", "tiled_2x3", "public"])
+@pytest.mark.parametrize("name", FORMULATIONS)
 def test_gradients_finite_differences(name):
     with jax.enable_x64(True):
         f1, f2 = _inputs((2, 3, 4, 2), seed=5, dtype=np.float64)
@@ -218,10 +210,8 @@ def test_bad_input_raises(name, f1_shape, f2_shape, dtype, d, match):
         FORMULATIONS[name](f1, f2, max_displacement=d)
 
 
-def test_mixed_dtypes_and_bad_tiles_raise():
+def test_mixed_dtypes_raise():
     f32 = np.zeros((1, 4, 4, 3), np.float32)
-    with pytest.raises(ValueError, match="same dtype"):
-        ops.correlation(f32, f32.astype(np.float16))
-    for tile in [(0, 4), (4,), "44", (2.5, 4)]:
-        with pytest.raises(ValueError, match="tile_hw"):
-            ops.correlation_tiled(f32, f32, max_displacement=1, tile_hw=tile)
+    for fn in FORMULATIONS.values():
+        with pytest.raises(ValueError, match="same dtype"):
+            fn(f32, f32.astype(np.float16))

@@ -12,20 +12,16 @@ kernel as LCCNet configures it (pad ``d``, kernel size 1, strides 1,
 normalised by ``kernel_size**2 * C``), written in plain jnp so that it jits,
 differentiates and runs on any backend.
 
-Several formulations compute the same numbers; ``benchmarks/
-bench_correlation.py`` times them and :func:`correlation` is the winner
-(:func:`correlation_tiled` with 8x16 tiles):
+Two functions compute these numbers:
 
-- :func:`correlation_shifts`: pad ``f2``, one static slice and channel
-  reduction per displacement, stacked.
-- :func:`correlation_patches`: the ``(2d+1)**2`` shifted copies of ``f2`` as
-  one windowed tensor, contracted with ``f1`` by one einsum.
-- :func:`correlation_tiled`: the map cut into query tiles; one batched matmul
-  of each tile against every ``f2`` pixel of its window (the tile grown by
-  ``d``), then the ``|dy|, |dx| <= d`` band is cut out with a pad/reshape skew
-  (no gather). Its presets: :func:`correlation_matmul` (one tile: all position
-  pairs, best at LCCNet's 8x16 maps) and :func:`correlation_rows` (one-row
-  tiles).
+- :func:`correlation`, the one the model uses: the map is cut into 8x16 query
+  tiles (``PUBLIC_TILE_HW``; LCCNet's 8x16 map is a single tile); one batched
+  matmul of each tile against every ``f2`` pixel of its window (the tile
+  grown by ``d``), then the ``|dy|, |dx| <= d`` band is cut out with a
+  pad/reshape skew (no gather).
+- :func:`correlation_reference`: the formula as written, one static slice and
+  channel mean per displacement. Plain and slow; the baseline of
+  ``benchmarks/bench_correlation.py`` and a readable statement of the layer.
 
 Low-precision inputs (bfloat16, float16) accumulate in float32 and the result
 is cast back to the input dtype.
@@ -39,25 +35,17 @@ References:
 from __future__ import annotations
 
 import operator
-from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 
-__all__ = [
-    "correlation",
-    "correlation_matmul",
-    "correlation_patches",
-    "correlation_rows",
-    "correlation_shifts",
-    "correlation_tiled",
-]
+__all__ = ["correlation", "correlation_reference"]
 
 
-# Query tile of the public :func:`correlation`. LCCNet's 8x16 map is one tile,
-# i.e. :func:`correlation_matmul` (10-40x faster than the shift loop on CPU);
-# larger maps are tiled, where 8x16 tiles do 4.7x the band's multiply-adds
-# against 7.1x for 16x16. Chosen with ``benchmarks/bench_correlation.py``.
+# Query tile of :func:`correlation`. LCCNet's 8x16 map is one tile: all
+# position pairs in one batched matmul (10-40x faster than the shift loop on
+# CPU); larger maps are tiled, where 8x16 tiles do 4.7x the band's
+# multiply-adds against 7.1x for 16x16.
 PUBLIC_TILE_HW = (8, 16)
 
 
@@ -179,8 +167,11 @@ def _correlation_tiled(f1: jax.Array, f2: jax.Array, d: int, tile_hw: tuple[int,
     return (out[:, :h, :w] * (1.0 / c)).astype(f1.dtype)
 
 
-def correlation_shifts(f1: jax.Array, f2: jax.Array, *, max_displacement: int = 4) -> jax.Array:
-    """Cost volume by one static slice and channel mean per displacement.
+def correlation_reference(f1: jax.Array, f2: jax.Array, *, max_displacement: int = 4) -> jax.Array:
+    """Cost volume by one static slice and channel mean per displacement (the plain formula).
+
+    Same numbers as :func:`correlation` (to float32 rounding), several times
+    slower; kept as the readable reference and the benchmark's baseline.
 
     Args:
       f1: ``(B, H, W, C)`` features read at ``(y, x)`` (LCCNet: the RGB tower).
@@ -204,66 +195,6 @@ def correlation_shifts(f1: jax.Array, f2: jax.Array, *, max_displacement: int = 
     return out.astype(f1.dtype)
 
 
-def correlation_patches(f1: jax.Array, f2: jax.Array, *, max_displacement: int = 4) -> jax.Array:
-    """Cost volume by one einsum over a windowed copy of ``f2``.
-
-    Builds ``(B, H, W, (2d+1)**2, C)`` shifted copies of the padded ``f2`` and
-    contracts the channel axis with ``f1``. Same arguments and result as
-    :func:`correlation_shifts`.
-    """
-    f1, f2, d = _check_inputs(f1, f2, max_displacement)
-    _, h, w, c = f1.shape
-    f2p = _pad_hw(f2, d, d)
-    windows = jnp.stack(
-        [f2p[:, dy : dy + h, dx : dx + w, :] for dy in range(2 * d + 1) for dx in range(2 * d + 1)],
-        axis=3,
-    )
-    out = jnp.einsum("bhwc,bhwkc->bhwk", f1, windows, preferred_element_type=_acc_dtype(f1.dtype))
-    return (out * (1.0 / c)).astype(f1.dtype)
-
-
-def correlation_tiled(
-    f1: jax.Array, f2: jax.Array, *, max_displacement: int = 4, tile_hw: Sequence[int] = PUBLIC_TILE_HW
-) -> jax.Array:
-    """Cost volume by blocked matmuls over query tiles and their key windows.
-
-    The map is cut into ``tile_hw`` query tiles (zero-padded at the far edges);
-    each tile's ``Ty*Tx`` pixels are multiplied, in one batched matmul, with
-    every ``f2`` pixel of its window (the tile grown by ``d`` on each side, or
-    the whole axis when one tile covers it), then :func:`_band` keeps
-    ``|dy|, |dx| <= d``. Extra work over the band is
-    ``window_y * window_x / (2d+1)**2``; in exchange it runs as matmuls.
-
-    Args:
-      f1, f2, max_displacement: as :func:`correlation_shifts`.
-      tile_hw: query tile ``(Ty, Tx)`` in pixels, each >= 1; clipped to the map.
-
-    Returns:
-      As :func:`correlation_shifts`.
-    """
-    f1, f2, d = _check_inputs(f1, f2, max_displacement)
-    if isinstance(tile_hw, str) or not isinstance(tile_hw, Sequence) or len(tile_hw) != 2:
-        raise ValueError(f"tile_hw must be two ints (Ty, Tx), got {tile_hw!r}")
-    tile_hw = tuple(_as_int(t, "tile_hw entries", minimum=1) for t in tile_hw)
-    return _correlation_tiled(f1, f2, d, tile_hw)
-
-
-def correlation_rows(f1: jax.Array, f2: jax.Array, *, max_displacement: int = 4) -> jax.Array:
-    """:func:`correlation_tiled` with one-row tiles: each ``f1`` row against the
-    ``2d + 1`` ``f2`` rows it can reach, all columns. Same arguments and
-    result as :func:`correlation_shifts`."""
-    f1, f2, d = _check_inputs(f1, f2, max_displacement)
-    return _correlation_tiled(f1, f2, d, (1, f1.shape[2]))
-
-
-def correlation_matmul(f1: jax.Array, f2: jax.Array, *, max_displacement: int = 4) -> jax.Array:
-    """:func:`correlation_tiled` with one tile: all ``(H*W)**2`` position pairs
-    in one batched matmul, then the band. Cheapest for LCCNet's 8x16 maps.
-    Same arguments and result as :func:`correlation_shifts`."""
-    f1, f2, d = _check_inputs(f1, f2, max_displacement)
-    return _correlation_tiled(f1, f2, d, f1.shape[1:3])
-
-
 def correlation(f1: jax.Array, f2: jax.Array, *, max_displacement: int = 4) -> jax.Array:
     """Cost volume between two NHWC feature maps (flownet2 correlation).
 
@@ -279,7 +210,7 @@ def correlation(f1: jax.Array, f2: jax.Array, *, max_displacement: int = 4) -> j
       ``(B, H, W, (2d+1)**2)`` in the input dtype; channel
       ``(dy + d) * (2d + 1) + (dx + d)`` is
       ``(1/C) * sum_c f1[b, y, x, c] * f2[b, y + dy, x + dx, c]``.
-      Computed as :func:`correlation_tiled` with ``PUBLIC_TILE_HW``.
+      Computed with blocked matmuls over ``PUBLIC_TILE_HW`` query tiles.
 
     Raises:
       ValueError: if the inputs are not rank 4, differ in shape or dtype, are
