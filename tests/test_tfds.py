@@ -9,7 +9,6 @@ the offending path in the message.
 
 from __future__ import annotations
 
-import importlib.util
 import shutil
 import sys
 
@@ -17,7 +16,7 @@ import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
-from lccnet_jax.data import pipeline, tfds_kitti
+from lccnet_jax.data import pipeline, tfds_kitti, tfds_synthetic  # noqa: F401  (registers the builders)
 from lccnet_jax.data.kitti import KittiOdometry
 from lccnet_jax.data.tfds_kitti import KittiOdometryBuilder, KittiOdometryConfig, check_odometry_root, example_to_frame
 
@@ -27,7 +26,9 @@ SAMPLE_CONFIG = KittiOdometryConfig(
 
 
 def _build(data_dir, config, manual_dir):
-    builder = KittiOdometryBuilder(data_dir=str(data_dir), config=config, file_format="array_record")
+    """As a user would: ``tfds.builder`` by name with its defaults (array_record), the manual dir in DownloadConfig."""
+    builder = tfds.builder("kitti_odometry", data_dir=str(data_dir), config=config)
+    assert isinstance(builder, KittiOdometryBuilder)
     builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=str(manual_dir)))
     return builder
 
@@ -51,10 +52,6 @@ def _assert_frames_equal(got, want):
     np.testing.assert_array_equal(got.T_cam_lidar, want.T_cam_lidar)
     np.testing.assert_allclose(got.points_lidar, want.points_lidar, rtol=0, atol=1e-4)
     assert (got.sequence, got.frame_id) == (want.sequence, want.frame_id)
-
-
-def test_tensorflow_is_not_installed():
-    assert importlib.util.find_spec("tensorflow") is None
 
 
 def test_kitti_records_equal_the_reader(kitti_builder, odometry_root):
@@ -110,12 +107,26 @@ def test_streaming_writer_rejects_duplicate_keys_and_cleans_up(tmp_path):
         tfds_writer.write_split("train", [], serializer, template)
 
 
-def test_default_config_keeps_validation_apart_from_test():
-    default = KittiOdometryBuilder.builder_configs["default"]
-    assert default.test_sequences == ("00",)
-    assert default.validation_sequences == ("06",)
-    assert default.train_sequences == tuple(f"{i:02d}" for i in range(1, 22) if i != 6)
-    assert not set(default.train_sequences) & (set(default.validation_sequences) | set(default.test_sequences))
+def test_default_builder_builds_the_benchmark_layout(tmp_path, odometry_root):
+    """``tfds.builder("kitti_odometry", data_dir=...)`` with every default, on a KITTI odometry layout of
+    sequences 00-21 (one sample frame each): test holds 00 only (REFERENCE.md), validation 06 only, train
+    the other 20, and each record equals the folder reader's frame."""
+    sample = odometry_root / "sequences" / "90"
+    for i in range(22):
+        seq = _fake_sequence(tmp_path / "kitti", sample, frames=(f"{i % 11:06d}",))
+        seq.rename(seq.parent / f"{i:02d}")
+    builder = tfds.builder("kitti_odometry", data_dir=str(tmp_path / "data"))
+    assert builder.builder_config.name == "default" and builder.info.file_format.value == "array_record"
+    builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=str(tmp_path / "kitti")))
+    sequences = {}
+    for split in ("train", "validation", "test"):
+        source = builder.as_data_source(split)
+        sequences[split] = [source[i]["sequence"].decode() for i in range(len(source))]
+    assert sequences["test"] == ["00"] and sequences["validation"] == ["06"]
+    assert sorted(sequences["train"]) == sorted(f"{i:02d}" for i in range(22) if i not in (0, 6))
+    record = builder.as_data_source("train")[4]  # sequence 05, sample frame 000005
+    _assert_frames_equal(example_to_frame(record), KittiOdometry(tmp_path / "kitti", "05")[0])
+    assert "tensorflow" not in sys.modules
 
 
 def test_config_rejects_a_bare_string():
@@ -209,7 +220,7 @@ def test_empty_cloud_is_skipped_and_reported_corrupt_image_fails(tmp_path, odome
     assert [(s["sequence"], s["frame_id"]) for s in skipped] == [("90", "000001")]
     assert "ego box" in skipped[0]["reason"]
     # reopened from disk, the report is still there
-    reopened = KittiOdometryBuilder(data_dir=str(tmp_path / "data"), config=config, file_format="array_record")
+    reopened = tfds.builder("kitti_odometry", data_dir=str(tmp_path / "data"), config=config)
     assert reopened.info.metadata["skipped_frames"]["test"] == skipped
 
     (seq / "image_2" / "000001.png").write_bytes(b"\x89PNG\r\n\x1a\n not really a png")
@@ -253,10 +264,9 @@ def test_png_header_check(odometry_root):
 def synthetic_builder(tmp_path_factory):
     from lccnet_jax.data.tfds_synthetic import LccnetSyntheticBuilder
 
-    builder = LccnetSyntheticBuilder(
-        data_dir=str(tmp_path_factory.mktemp("tfds_synth")), config="tiny", file_format="array_record"
-    )
-    builder.download_and_prepare()
+    builder = tfds.builder("lccnet_synthetic/tiny", data_dir=str(tmp_path_factory.mktemp("tfds_synth")))
+    assert isinstance(builder, LccnetSyntheticBuilder) and builder.info.file_format.value == "array_record"
+    builder.download_and_prepare()  # every default: nothing to download, array_record records
     return builder
 
 
@@ -280,13 +290,20 @@ def test_synthetic_records_equal_the_generator(synthetic_builder):
     assert len(set(all_seeds)) == len(all_seeds)  # disjoint splits
 
 
-def test_synthetic_configs():
+def test_synthetic_default_builder_has_kitti_sensors(tmp_path, odometry_root):
+    """``tfds.builder("lccnet_synthetic")``: the default config, array_record, and frames of the size of a
+    real KITTI odometry image (the sample's PNG); the cpu config has the same sensors, fewer scenes."""
     from lccnet_jax.data.tfds_synthetic import LccnetSyntheticBuilder, SyntheticBuilderConfig
 
-    configs = LccnetSyntheticBuilder.builder_configs
-    assert configs["default"].image_hw == (375, 1242)
-    assert configs["default"].splits == {"train": 2000, "validation": 200, "test": 200}
-    assert sum(configs["cpu"].splits.values()) < sum(configs["default"].splits.values())
+    builder = tfds.builder("lccnet_synthetic", data_dir=str(tmp_path))
+    assert isinstance(builder, LccnetSyntheticBuilder) and builder.info.file_format.value == "array_record"
+    config = builder.builder_config
+    assert config.name == "default"
+    kitti_hw = KittiOdometry(odometry_root, "90")[0].image.shape[:2]
+    assert config.synthetic_config().image_hw == kitti_hw
+    cpu = LccnetSyntheticBuilder.builder_configs["cpu"]
+    assert cpu.synthetic_config() == config.synthetic_config()
+    assert sum(cpu.splits.values()) < sum(config.splits.values())
     with pytest.raises(ValueError, match="num_train"):
         SyntheticBuilderConfig(name="bad", num_train=2_000_000)
 

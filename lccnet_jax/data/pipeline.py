@@ -88,13 +88,13 @@ def get_builder(name: str, *, data_dir: PathLike, config=None):
       config: a config name, a ``BuilderConfig`` instance, or None (default config).
 
     Returns:
-      The builder, set to the ``array_record`` file format.
+      The builder (``array_record``, the builders' default file format).
     """
     if name not in BUILDERS:
         raise ValueError(f"unknown dataset {name!r}; known: {', '.join(sorted(BUILDERS))}")
     module_name, class_name = BUILDERS[name]
     builder_cls = getattr(importlib.import_module(module_name), class_name)
-    return builder_cls(data_dir=os.fspath(data_dir), config=config, file_format="array_record")
+    return builder_cls(data_dir=os.fspath(data_dir), config=config)
 
 
 def check_built_config(builder) -> None:

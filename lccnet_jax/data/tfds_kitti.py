@@ -3,13 +3,14 @@ record features shared with ``lccnet_synthetic``.
 
 KITTI cannot be downloaded automatically: the user points the builder at the
 folder holding ``sequences/XX/{calib.txt, velodyne/, image_2/}`` (the
-``manual_dir``). No TensorFlow is needed: build with
-``file_format="array_record"`` and read with ``builder.as_data_source(split)``
-(``tfds.list_builders()`` would import TensorFlow; use the builder classes)::
+``manual_dir``). No TensorFlow is needed: the builder writes ``array_record``
+by default and is read with ``builder.as_data_source(split)``. Importing this
+module registers the name (``tfds.list_builders()`` would import TensorFlow)::
 
-    builder = KittiOdometryBuilder(data_dir=..., config="default", file_format="array_record")
+    import lccnet_jax.data.tfds_kitti  # registers "kitti_odometry"
+    builder = tfds.builder("kitti_odometry", data_dir="~/tensorflow_datasets")
     builder.download_and_prepare(
-        download_config=tfds.download.DownloadConfig(manual_dir="/data/kitti/odometry"))
+        download_config=tfds.download.DownloadConfig(manual_dir="path/to/kitti/odometry"))
     source = builder.as_data_source("test")
 
 Splits of the ``default`` config: train = sequences 01-21 except 06,

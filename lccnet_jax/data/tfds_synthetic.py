@@ -4,8 +4,11 @@ Each record is the :class:`~lccnet_jax.data.record.Frame` of
 :func:`lccnet_jax.data.synthetic.synthetic_frame` for one seed, stored with the
 features of ``kitti_odometry`` (:func:`lccnet_jax.data.tfds_kitti.frame_features`),
 so the pipeline reads both the same way. ``sequence`` is ``"synthetic"`` and
-``frame_id`` the seed. No TensorFlow needed (``file_format="array_record"``,
-``builder.as_data_source(split)``); nothing is downloaded.
+``frame_id`` the seed. No TensorFlow needed (``array_record``, the default
+file format, read with ``builder.as_data_source(split)``); nothing is
+downloaded. Importing this module registers the name, so
+``tfds.builder("lccnet_synthetic/tiny", data_dir=...).download_and_prepare()``
+builds as it is.
 
 Seeds are fixed per split and the ranges are disjoint: record ``i`` of a split
 is scene ``SPLIT_SEED_OFFSETS[split] + i`` (train from 0, validation from

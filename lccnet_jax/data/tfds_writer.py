@@ -38,7 +38,14 @@ class StreamingSplitsMixin:
 
     ``_split_generators`` must return ``{split: iterator of (key, example)}``
     (the non-legacy TFDS form); keys must be unique within a split.
+
+    The file format defaults to ``array_record`` (TFDS's default, ``tfrecord``,
+    needs TensorFlow to write and to read), so ``tfds.builder(name,
+    data_dir=...)`` builds and reads as it is.
     """
+
+    def __init__(self, *, file_format=None, **kwargs):
+        super().__init__(file_format=file_format or file_adapters.FileFormat.ARRAY_RECORD, **kwargs)
 
     def _generate_splits(self, dl_manager, download_config) -> list[splits_lib.SplitInfo]:
         if self.info.file_format != file_adapters.FileFormat.ARRAY_RECORD:
