@@ -1,4 +1,10 @@
-"""Every file in configs/ loads through train.py's flag parser and passes check_config."""
+"""Every file in configs/ loads through train.py's flag parser and passes check_config.
+
+References (REFERENCE.md, from the paper and its code): the five ranges
+(1.5 m, 20 deg), (1.0 m, 10 deg), (0.5 m, 5 deg), (0.2 m, 2 deg), (0.1 m,
+1 deg); the network at 256x512 input uses about 58.3 M parameters, fc1 alone
+67712 x 512 (+ bias).
+"""
 
 from __future__ import annotations
 
@@ -9,11 +15,14 @@ from absl import flags
 from ml_collections import config_flags
 
 from lccnet_jax.train.config import check_config
+from lccnet_jax.train.state import build_model
 
 pytestmark = pytest.mark.filterwarnings("ignore:the load_module:DeprecationWarning")  # ml_collections
 
 CONFIGS = pathlib.Path(__file__).resolve().parents[1] / "configs"
-# (file[:argument], expected range index). kitti/range_k configs name a source.
+# The paper's range models, k -> (max translation m, max rotation deg), REFERENCE.md.
+PAPER_RANGES = {1: (1.5, 20.0), 2: (1.0, 10.0), 3: (0.5, 5.0), 4: (0.2, 2.0), 5: (0.1, 1.0)}
+# (file[:argument], the paper's range it must train). kitti/range_k configs name a source.
 CASES = [
     ("common.py", 1), ("synthetic.py", 1), ("synthetic.py:3", 3), ("smoke.py", 1), ("smoke.py:synthetic", 1),
     ("gpu.py", 1), ("kitti.py:1", 1), ("kitti.py:5", 5),
@@ -36,7 +45,7 @@ def test_every_config_file_is_covered():
 @pytest.mark.parametrize("spec,index", CASES)
 def test_config_files_load_and_validate(spec, index, tmp_path):
     c = _load(spec)
-    assert c.range.index == index
+    assert (c.range.max_translation_m, c.range.max_rotation_deg) == pytest.approx(PAPER_RANGES[index])
     c.workdir, c.data.data_dir = str(tmp_path / "run"), str(tmp_path)
     if c.data.dataset == "kitti_odometry":  # not built: needs the raw folder
         (tmp_path / "sequences").mkdir()
@@ -48,7 +57,16 @@ def test_config_files_load_and_validate(spec, index, tmp_path):
     check_config(c)
 
 
-def test_gpu_config_is_the_papers_network():
+def test_gpu_config_builds_the_papers_network():
+    """The model the gpu config trains has the paper's size: 58.3 M parameters, fc1 67712 -> 512."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
     c = _load("gpu.py")
-    assert tuple(c.model.input_hw) == (256, 512) and c.model.width == 1.0
-    assert c.train.compute_dtype == "bfloat16" and c.data.dataset == "lccnet_synthetic"
+    model = build_model(c.model, compute_dtype=c.train.compute_dtype)
+    h, w = model.input_hw
+    shapes = jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros((1, h, w, 3)), jnp.zeros((1, h, w, 1))))
+    count = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(shapes["params"]))
+    assert abs(count / 1e6 - 58.3) < 0.05, count
+    assert shapes["params"]["fc1"]["kernel"].shape == (67712, 512)

@@ -8,6 +8,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
 from roofline import compiled_gflop, matmul_peak_gflops  # noqa: E402
@@ -27,5 +28,15 @@ def test_matmul_and_conv_flops_match_hand_counts():
     assert flops < 2 * 2 * 16 * 24 * 9 * 8 * 12  # below the padded count: a floor, not an overestimate
 
 
-def test_peak_is_a_positive_rate():
-    assert matmul_peak_gflops(n=128, repeats=2) > 0
+def test_peak_is_the_matmul_flops_over_the_median_call_time(monkeypatch):
+    """A fake clock instead of timing: the five timed calls last 10, 50, 20, 40, 30 ms, so the median is
+    30 ms and the rate 2 n^3 / 0.03 s, whatever the machine (warm-up calls read no clock)."""
+    import roofline
+
+    stamps, t = [], 100.0
+    for ms in (10, 50, 20, 40, 30):
+        stamps += [t, t + ms / 1e3]
+        t += 1.0
+    monkeypatch.setattr(roofline.time, "perf_counter", iter(stamps).__next__)
+    n = 32
+    assert matmul_peak_gflops(n=n, repeats=5) == pytest.approx(2.0 * n**3 / 0.03 / 1e9, rel=1e-9)
