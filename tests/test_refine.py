@@ -331,15 +331,22 @@ def test_median_left_equivariant_and_robust():
 
 
 def test_multi_frame_median_per_stage_and_errors():
+    """Each stage its own base rotation, axis and spread: every stage's median is the rotation by the scalar
+    median angle about that axis and the per-axis median translation (scipy / numpy); 1e-5."""
     rng = np.random.default_rng(7)
-    T = np.stack([[_T(Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(), rng.normal(size=3))
-                   for _ in range(5)] for _ in range(3)])
-    M = np.asarray(rf.multi_frame_median(jnp.asarray(T, jnp.float32)))
-    assert M.shape == (3, 4, 4)
+    T, expected = [], []
     for k in range(3):
-        np.testing.assert_allclose(M[k], np.asarray(rf.se3_median(jnp.asarray(T[k], jnp.float32))), atol=1e-6)
-        np.testing.assert_allclose(np.linalg.det(M[k, :3, :3]), 1.0, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(rf.se3_median(jnp.asarray(T[0, :1]))), T[0, 0], atol=1e-6)
+        R0 = Rotation.random(random_state=10 + k)
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        theta = rng.uniform(-0.3, 0.3, 5) * (k + 1)
+        t = rng.normal(size=(5, 3))
+        T.append([_T((R0 * Rotation.from_rotvec(axis * th)).as_matrix(), ti) for th, ti in zip(theta, t)])
+        expected.append(_T((R0 * Rotation.from_rotvec(axis * np.median(theta))).as_matrix(), np.median(t, axis=0)))
+    M = np.asarray(rf.multi_frame_median(jnp.asarray(np.array(T), jnp.float32)))
+    assert M.shape == (3, 4, 4)
+    np.testing.assert_allclose(M, np.array(expected), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(rf.se3_median(jnp.asarray(T[0][:1]))), T[0][0], atol=1e-6)
     with pytest.raises(ValueError, match=r"\(N, 4, 4\)"):
         rf.se3_median(jnp.zeros((0, 4, 4)))
     with pytest.raises(ValueError, match=r"\(K, N, 4, 4\)"):
