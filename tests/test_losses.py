@@ -4,7 +4,8 @@ The reference below follows the formulas of the original training code as
 REFERENCE.md describes them ("Loss"): per-sample SmoothL1 summed over xyz,
 the quaternion distance ``2 atan2(|vec(q r*)|, |w(q r*)|)``, and the point-cloud
 term computed one variable-length cloud at a time (a Python list, 4xN
-homogeneous points, ``torch.inverse`` of the 4x4 matrices). Torch runs in
+homogeneous points, ``torch.inverse`` of the 4x4 matrices), combined with the
+original's weights (rescale_trans, rescale_rot, weight_point_cloud). Torch runs in
 float64; the JAX code in float32. Tolerance 1e-5 (absolute + relative).
 """
 
@@ -61,8 +62,13 @@ def torch_translation_mat4(t):
     return m
 
 
-def torch_reference_loss(clouds, t_gt, q_gt, t_pred, q_pred):
-    """Returns (total, L_t, L_R, L_P) as the original computes them."""
+def torch_reference_loss(clouds, t_gt, q_gt, t_pred, q_pred, *, rescale_trans=2.0, rescale_rot=1.0,
+                         weight_point_cloud=0.5):
+    """Returns (total, L_t, L_R, L_P) as the original computes them.
+
+    The original's combination: ``pose = rescale_trans * L_t + rescale_rot * L_R`` and
+    ``total = (1 - weight_point_cloud) * pose + weight_point_cloud * L_P`` (defaults 2.0, 1.0, 0.5).
+    """
     l_t = torch.nn.functional.smooth_l1_loss(t_pred, t_gt, reduction="none", beta=1.0).sum(1).mean()
     q_conj = q_gt * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q_gt.dtype)
     d = torch_quat_mul(q_pred, q_conj)
@@ -75,7 +81,8 @@ def torch_reference_loss(clouds, t_gt, q_gt, t_pred, q_pred):
         moved = torch.inverse(RT_total) @ cloud  # = inv(G_pred) @ G_gt @ P
         l_p = l_p + (moved[:3] - cloud[:3]).norm(dim=0).mean()
     l_p = l_p / len(clouds)
-    total = 0.5 * (2.0 * l_t + 1.0 * l_r) + 0.5 * l_p
+    pose = rescale_trans * l_t + rescale_rot * l_r
+    total = (1.0 - weight_point_cloud) * pose + weight_point_cloud * l_p
     return total, l_t, l_r, l_p
 
 
@@ -189,5 +196,8 @@ def test_padding_is_ignored_and_weights_apply():
         *args, jnp.asarray(points, jnp.float32), jnp.asarray(valid),
         translation_scale=3.0, rotation_scale=0.25, point_cloud_weight=0.2,
     )
-    expect = 0.8 * (3.0 * base["loss_translation"] + 0.25 * base["loss_rotation"]) + 0.2 * base["loss_point_cloud"]
-    np.testing.assert_allclose(float(total), float(expect), rtol=1e-6)
+    tt = lambda a: torch.tensor(a, dtype=torch.float64)  # noqa: E731
+    hom = [torch.cat([tt(c).T, torch.ones(1, len(c), dtype=torch.float64)], 0) for c in clouds]
+    expect = torch_reference_loss(hom, tt(t_gt), tt(q_gt), tt(t_pred), tt(q_pred), rescale_trans=3.0,
+                                  rescale_rot=0.25, weight_point_cloud=0.2)[0]
+    np.testing.assert_allclose(float(total), float(expect), rtol=TOL, atol=TOL)
