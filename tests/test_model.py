@@ -173,15 +173,28 @@ def test_fold_batchnorm_structure_and_values():
     shapes = jax.eval_shape(lambda: fused.init(jax.random.key(0), jnp.zeros((1, *TINY_HW, 3)),
                                                jnp.zeros((1, *TINY_HW, 1))))
     assert jax.tree_util.tree_structure(shapes) == jax.tree_util.tree_structure(folded)
-    # Values against the formula; the folded network's outputs are checked against the
-    # torch reference in test_convert.py.
-    conv = variables["params"]["depth_encoder"]["layer2_1"]["conv1"]["kernel"]
-    bn = variables["params"]["depth_encoder"]["layer2_1"]["bn1"]
-    st = stats["depth_encoder"]["layer2_1"]["bn1"]
-    s = np.asarray(bn["scale"]) / np.sqrt(np.asarray(st["var"]) + 1e-5)  # y = s * (conv - mean) + bias
-    got = folded["params"]["depth_encoder"]["layer2_1"]["conv1"]
-    np.testing.assert_allclose(got["kernel"], np.asarray(conv) * s, rtol=1e-6)
-    np.testing.assert_allclose(got["bias"], np.asarray(bn["bias"]) - np.asarray(st["mean"]) * s, rtol=1e-5, atol=1e-7)
+    # Values: one folded conv against torch's eval-mode Conv2d + BatchNorm2d with the unfolded
+    # weights and statistics, for a 3x3 block conv and the 7x7/2 RGB stem (1e-5); the whole
+    # folded network is checked against the torch reference in test_convert.py.
+    torch = pytest.importorskip("torch")
+    x = np.random.default_rng(5).normal(size=(2, 20, 24, 32)).astype(np.float32)
+    for path, stride in ((("depth_encoder", "layer2_1"), 1), (("rgb_encoder",), 2)):
+        params, st, got = variables["params"], stats, folded["params"]
+        for name in path:
+            params, st, got = params[name], st[name], got[name]
+        kernel, bn, st, got = np.asarray(params["conv1"]["kernel"]), params["bn1"], st["bn1"], got["conv1"]
+        k, c_in, c_out = kernel.shape[0], kernel.shape[2], kernel.shape[3]
+        conv = torch.nn.Conv2d(c_in, c_out, k, stride=stride, padding=k // 2, bias=False)
+        norm = torch.nn.BatchNorm2d(c_out, eps=1e-5).eval()
+        with torch.no_grad():
+            conv.weight.copy_(torch.from_numpy(kernel.transpose(3, 2, 0, 1).copy()))
+            for attr, value in (("weight", bn["scale"]), ("bias", bn["bias"]), ("running_mean", st["mean"]),
+                                ("running_var", st["var"])):
+                getattr(norm, attr).copy_(torch.from_numpy(np.array(value)))
+            want = norm(conv(torch.from_numpy(x[..., :c_in].transpose(0, 3, 1, 2).copy()))).numpy()
+        out = jax.lax.conv_general_dilated(x[..., :c_in], got["kernel"], (stride, stride), [(k // 2, k // 2)] * 2,
+                                           dimension_numbers=("NHWC", "HWIO", "NHWC")) + got["bias"]
+        np.testing.assert_allclose(np.asarray(out), want.transpose(0, 2, 3, 1), rtol=1e-5, atol=1e-5)
     # The depth stem's own bias is kept (it has no BatchNorm).
     np.testing.assert_array_equal(folded["params"]["depth_encoder"]["conv1"]["bias"],
                                   variables["params"]["depth_encoder"]["conv1"]["bias"])
