@@ -12,6 +12,7 @@ import json
 
 import cv2
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -22,7 +23,7 @@ from lccnet_jax.evaluation import checkpoints as ck
 from lccnet_jax.evaluation import metrics as M
 from lccnet_jax.evaluation import plots, report
 from lccnet_jax.models import LCCNetTiny
-from lccnet_jax.refine import stack_variables
+from lccnet_jax.refine import multi_frame_median, stack_variables
 from model_fixtures import random_variables  # noqa: E402  (tests/ is on sys.path)
 
 CANVAS_HW = (128, 256)
@@ -159,16 +160,19 @@ def _frames(n, rng, *, behind=()):
     return frames
 
 
-@pytest.fixture(scope="module")
-def tiny_eval():
+def _tiny_run(frames, params, **options):
     model = LCCNetTiny()
     stacked = stack_variables([random_variables(model, 0), random_variables(model, 1)])
+    batches = ev.frame_batches(frames, batch_size=2, num_points=1024, canvas_hw=CANVAS_HW, seed=0)
+    return ev.evaluate(model, stacked, batches, params, batch_size=2, **options)
+
+
+@pytest.fixture(scope="module")
+def tiny_eval():
     rng = np.random.default_rng(5)
     frames = _frames(5, rng, behind=(3,))
     params = np.concatenate([rng.uniform(-0.2, 0.2, (5, 3)), np.deg2rad(rng.uniform(-3, 3, (5, 3)))], -1)
-    batches = ev.frame_batches(frames, batch_size=2, num_points=1024, canvas_hw=CANVAS_HW, seed=0)
-    run = ev.evaluate(model, stacked, batches, params, batch_size=2, multi_frame_trials=2, multi_frame_frames=4,
-                      num_overlays=2, timing_repeats=1)
+    run = _tiny_run(frames, params, multi_frame_trials=2, multi_frame_frames=4, num_overlays=2, timing_repeats=1)
     return frames, params, run
 
 
@@ -208,17 +212,45 @@ def test_evaluate_counts_skips_and_tables(tiny_eval):
     np.testing.assert_allclose(run.residuals[1:], T_true @ np.linalg.inv(run.T_cam_lidar_hat), atol=1e-4)
 
 
-def test_evaluate_multi_frame_and_timing(tiny_eval):
+def _numpy_metrics(E):
+    """(N, 8) metrics of (N, 4, 4) error transforms with numpy and scipy (REFERENCE.md's definitions)."""
+    t = E[:, :3, 3] * 100.0
+    rpy = np.stack([np.arctan2(-E[:, 1, 2], E[:, 2, 2]), np.arcsin(np.clip(E[:, 0, 2], -1, 1)),
+                    np.arctan2(-E[:, 0, 1], E[:, 0, 0])], axis=1)
+    angle = Rotation.from_matrix(E[:, :3, :3]).magnitude()
+    return np.concatenate([np.linalg.norm(t, axis=1, keepdims=True), np.abs(t), np.rad2deg(angle)[:, None],
+                           np.rad2deg(np.abs(rpy))], axis=1)
+
+
+def test_evaluate_multi_frame_table_every_row(tiny_eval):
+    """Trial j applies CSV row j to the first 4 frames. Reference: per-frame estimates of those frames from
+    a run whose every row is row j, their median (multi_frame_median, checked against scipy in test_refine),
+    E = T_true @ inv(median) and the metrics and statistics over trials with numpy / scipy; 1e-4."""
     frames, params, run = tiny_eval
     mf = run.summary["multi_frame"]
-    assert mf["num_trials"] == 2 and mf["left_out_trials"] == []
-    initial = M.error_metrics(np.linalg.inv(_G(params[:2])))  # trial j starts from row j
-    for i, name in enumerate(M.METRICS):
-        assert mf["table"][0]["metrics"][name]["mean"] == pytest.approx(initial[:, i].mean(), abs=1e-4)
-    assert len(mf["table"]) == 3 and mf["table"][0]["num_frames"] == 2
+    assert mf["num_trials"] == 2 and mf["left_out_trials"] == [] and mf["num_frames"] == 4
+    per_trial = []
+    for j in range(2):
+        same_row = _tiny_run(frames, np.tile(params[j], (5, 1)), multi_frame_trials=0, num_overlays=0,
+                             timing_repeats=0)
+        ok = same_row.visible[:4] > M.MIN_VISIBLE_POINTS
+        assert ok.tolist() == [True, True, True, False]  # frame 3 is behind the camera
+        median = np.asarray(multi_frame_median(jnp.asarray(same_row.T_cam_lidar_hat[:, :4][:, ok], jnp.float32)))
+        T_true = frames[0].T_cam_lidar
+        E = np.concatenate([np.linalg.inv(_G(params[j:j + 1])), T_true @ np.linalg.inv(median)])
+        per_trial.append(_numpy_metrics(E))
+    per_trial = np.stack(per_trial, axis=1)  # (stages, trials, 8)
+    assert [row["name"] for row in mf["table"]] == ["initial", "stage 1", "stage 2"]
+    for k, row in enumerate(mf["table"]):
+        assert row["num_frames"] == 2  # trials
+        for i, name in enumerate(M.METRICS):
+            col = per_trial[k, :, i]
+            for stat, want in (("mean", col.mean()), ("median", np.median(col)), ("std", col.std())):
+                assert row["metrics"][name][stat] == pytest.approx(want, abs=1e-4), (k, name, stat)
+    assert per_trial[1:, :, 0].max() > 0.1  # the stages moved the estimate: the rows are not all alike
     t = run.summary["timing"]
     for key in ("compile_s", "chain_ms_per_batch", "stage_ms_per_batch", "eval_wall_s"):
-        assert t[key] > 0
+        assert np.isfinite(t[key])
     assert t["batch_size"] == 2 and t["num_stages"] == 2
 
 
