@@ -61,7 +61,6 @@ from collections.abc import Iterator, Sequence
 import cv2
 import numpy as np
 import tensorflow_datasets as tfds
-from etils import epath
 
 from lccnet_jax.data import kitti, kitti_calib
 from lccnet_jax.data.record import Frame
@@ -315,12 +314,6 @@ class KittiOdometryBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuilder
     and pass that folder as manual_dir
     (tfds.download.DownloadConfig(manual_dir=...), or lccnet_jax.data.pipeline.open_source(..., manual_dir=...)).
     """
-
-    @tfds.core.utils.classproperty
-    @classmethod
-    def code_path(cls) -> epath.Path:
-        """This file (TFDS's own lookup needs the ``importlib_resources`` backport)."""
-        return epath.Path(__file__)
 
     def _info(self) -> tfds.core.DatasetInfo:
         return self.dataset_info_from_configs(

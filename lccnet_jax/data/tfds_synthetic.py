@@ -33,7 +33,6 @@ import logging
 from collections.abc import Iterator
 
 import tensorflow_datasets as tfds
-from etils import epath
 
 from lccnet_jax.data.synthetic import KITTI_IMAGE_HW, SyntheticConfig, synthetic_frame
 from lccnet_jax.data.tfds_kitti import frame_features, frame_to_example
@@ -133,12 +132,6 @@ class LccnetSyntheticBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuild
         ),
     ]
     DEFAULT_CONFIG_NAME = "default"
-
-    @tfds.core.utils.classproperty
-    @classmethod
-    def code_path(cls) -> epath.Path:
-        """This file (TFDS's own lookup needs the ``importlib_resources`` backport)."""
-        return epath.Path(__file__)
 
     def _info(self) -> tfds.core.DatasetInfo:
         return self.dataset_info_from_configs(

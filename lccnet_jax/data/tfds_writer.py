@@ -24,9 +24,11 @@ from __future__ import annotations
 
 import itertools
 import os
+import sys
 
 import tensorflow_datasets as tfds
 from array_record.python import array_record_module
+from etils import epath
 from tensorflow_datasets.core import example_serializer, file_adapters
 from tensorflow_datasets.core import splits as splits_lib
 
@@ -46,6 +48,12 @@ class StreamingSplitsMixin:
 
     def __init__(self, *, file_format=None, **kwargs):
         super().__init__(file_format=file_format or file_adapters.FileFormat.ARRAY_RECORD, **kwargs)
+
+    @tfds.core.utils.classproperty
+    @classmethod
+    def code_path(cls) -> epath.Path:
+        """The builder's module file (TFDS's own lookup needs the ``importlib_resources`` backport)."""
+        return epath.Path(sys.modules[cls.__module__].__file__)
 
     def _generate_splits(self, dl_manager, download_config) -> list[splits_lib.SplitInfo]:
         if self.info.file_format != file_adapters.FileFormat.ARRAY_RECORD:
