@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
+from lccnet_jax.geometry import quat_normalize
 from lccnet_jax.models.resnet import ResNet18, conv_kernel_init, leaky_relu
 from lccnet_jax.ops import correlation
 
@@ -140,7 +141,7 @@ class LCCNet(nn.Module):
         t = _dense(3, self.head_features, "fc2_trasl", self.dtype)(t)
         q = leaky_relu(_dense(self.head_features, self.fc_features, "fc1_rot", self.dtype)(x))
         q = _dense(4, self.head_features, "fc2_rot", self.dtype)(q).astype(jnp.float32)
-        q = q / jnp.maximum(jnp.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
+        q = quat_normalize(q)  # torch's F.normalize(q, dim=-1, eps=1e-12), as the original head
         return t.astype(jnp.float32), q
 
 
