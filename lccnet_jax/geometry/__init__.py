@@ -1,7 +1,11 @@
 """Pure-jnp geometry: quaternions, SE(3), decalibrations, projection, input preparation.
 
 Nothing here touches files, Flax or configs; every function is jit- and
-vmap-safe and broadcasts over leading batch axes.
+vmap-safe and broadcasts over leading batch axes. The project's rules live
+here once: which points are visible (:func:`visible_mask`, with
+:func:`project_points`; both also take numpy arrays and keep them numpy for
+host-side code) and the rotation angle of a quaternion
+(:func:`quat_rotation_angle`).
 """
 
 from lccnet_jax.geometry.decalibration import (
