@@ -380,7 +380,7 @@ def write_outputs(out_dir: PathLike, run: EvalRun, *, config: dict | None = None
     paths["table_md"].write_text(report.markdown_report(summary), encoding="utf-8")
     for index, image, K, clouds, labels in run.overlays:
         paths[f"overlay_{index}"] = visualize.save_overlay_panel(out_dir / "overlays" / f"frame_{index:06d}.png",
-                                                             image, K, clouds, labels)
+                                                                 image, K, clouds, labels)
     return paths
 
 
