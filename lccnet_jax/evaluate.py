@@ -42,6 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lccnet_jax import visualize
 from lccnet_jax.data.pipeline import fit_points, place_on_canvas
 from lccnet_jax.data.record import Frame
 from lccnet_jax.evaluation import metrics as M
@@ -107,7 +108,7 @@ def open_batches(
     """``(number of records, batch iterator)`` of an evaluation source, in record order.
 
     Sources: a KITTI odometry folder read directly (``kitti_root`` + ``sequence``),
-    ``dataset="random"`` (noise frames of :mod:`lccnet_jax.train.random_data`,
+    ``dataset="random"`` (noise frames of :mod:`lccnet_jax.data.random_data`,
     ``num_frames`` of them, default 16; for smoke tests), or a TFDS builder
     (``lccnet_synthetic``, ``kitti_odometry``) through the evaluation pipeline.
     """
@@ -120,7 +121,7 @@ def open_batches(
     from lccnet_jax.data.pipeline import make_dataset, open_source
 
     if dataset == "random":
-        from lccnet_jax.train.random_data import RandomFrames
+        from lccnet_jax.data.random_data import RandomFrames
 
         source = RandomFrames(num_frames or 16, image_hw=canvas_hw, num_points=num_points, seed=seed,
                               name=f"random/{split}")
@@ -378,8 +379,8 @@ def write_outputs(out_dir: PathLike, run: EvalRun, *, config: dict | None = None
     }
     paths["table_md"].write_text(report.markdown_report(summary), encoding="utf-8")
     for index, image, K, clouds, labels in run.overlays:
-        paths[f"overlay_{index}"] = plots.save_overlay_panel(out_dir / "overlays" / f"frame_{index:06d}.png",
-                                                             image, K, clouds, labels)
+        paths[f"overlay_{index}"] = visualize.save_overlay_panel(out_dir / "overlays" / f"frame_{index:06d}.png",
+                                                                 image, K, clouds, labels)
     return paths
 
 

@@ -4,8 +4,11 @@ Each record is the :class:`~lccnet_jax.data.record.Frame` of
 :func:`lccnet_jax.data.synthetic.synthetic_frame` for one seed, stored with the
 features of ``kitti_odometry`` (:func:`lccnet_jax.data.tfds_kitti.frame_features`),
 so the pipeline reads both the same way. ``sequence`` is ``"synthetic"`` and
-``frame_id`` the seed. No TensorFlow needed (``file_format="array_record"``,
-``builder.as_data_source(split)``); nothing is downloaded.
+``frame_id`` the seed. No TensorFlow needed (``array_record``, the default
+file format, read with ``builder.as_data_source(split)``); nothing is
+downloaded. Importing this module registers the name, so
+``tfds.builder("lccnet_synthetic/tiny", data_dir=...).download_and_prepare()``
+builds as it is.
 
 Seeds are fixed per split and the ranges are disjoint: record ``i`` of a split
 is scene ``SPLIT_SEED_OFFSETS[split] + i`` (train from 0, validation from
@@ -30,7 +33,6 @@ import logging
 from collections.abc import Iterator
 
 import tensorflow_datasets as tfds
-from etils import epath
 
 from lccnet_jax.data.synthetic import KITTI_IMAGE_HW, SyntheticConfig, synthetic_frame
 from lccnet_jax.data.tfds_kitti import frame_features, frame_to_example
@@ -130,12 +132,6 @@ class LccnetSyntheticBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuild
         ),
     ]
     DEFAULT_CONFIG_NAME = "default"
-
-    @tfds.core.utils.classproperty
-    @classmethod
-    def code_path(cls) -> epath.Path:
-        """This file (TFDS's own lookup needs the ``importlib_resources`` backport)."""
-        return epath.Path(__file__)
 
     def _info(self) -> tfds.core.DatasetInfo:
         return self.dataset_info_from_configs(
