@@ -1,7 +1,7 @@
 """The grain input pipeline: batch contract, determinism, resume, sharding, bad records.
 
 References: the records themselves (canvas, clouds, calibration must be copied
-exactly), plain-Python per-pixel formulas of torchvision's ColorJitter ops
+exactly), one shard with the global batch for N shards, plain-Python per-pixel formulas of torchvision's ColorJitter ops
 (tolerance 1 grey level for rounding), numpy set logic for padding, cropping
 and shard coverage, and an uninterrupted iterator for resume.
 """
@@ -260,19 +260,53 @@ def test_eval_is_one_ordered_pass_with_a_short_last_batch_and_fixed_crops():
 
 
 @pytest.mark.parametrize("train", [False, True])
-def test_shards_are_disjoint_and_cover_the_records(train):
-    n, count = 10, 3
-    source = ArraySource(n=n)
-    per_shard = []
-    for shard in range(count):
-        it = _dataset(source, train=train, batch_size=1, shard_index=shard, shard_count=count, num_epochs=1)
-        per_shard.append([int(b["index"][0]) for b in it])
-    flat = [i for shard in per_shard for i in shard]
-    if train:  # each shard drops its remainder: 3 x 3 of 10 records
-        assert [len(s) for s in per_shard] == [3, 3, 3]
-        assert len(set(flat)) == 9 and set(flat) <= set(range(n))
-    else:
-        assert sorted(flat) == list(range(n))
+def test_each_shard_takes_a_contiguous_block_of_every_global_batch(train):
+    """Reference: one shard with the global batch (rows, jitter, crops bit-identical) and numpy set logic."""
+    n, count, b = 10, 3, 2
+    source = ArraySource(n=n, sizes=[200] * n)  # P = 64 < 200: every cloud is cropped by the example's RNG
+    whole = list(_dataset(source, train=train, batch_size=count * b, num_epochs=2 if train else None))
+    shards = [
+        list(_dataset(source, train=train, batch_size=b, shard_index=s, shard_count=count, num_epochs=2 if train else None))
+        for s in range(count)
+    ]
+    assert [len(s) for s in shards] == [len(whole)] * count  # the same number of steps on every process
+    for k, batch in enumerate(whole):
+        for s in range(count):
+            for key in batch:
+                np.testing.assert_array_equal(shards[s][k][key], batch[key][s * b : (s + 1) * b], err_msg=key)
+    if train:  # 2 epochs of 10 records: 3 global batches of 6 (the last 2 dropped)
+        assert len(whole) == 3 and all(len(x["index"]) == 6 for x in whole)
+        assert sorted(np.concatenate([x["index"] for x in whole])[:n]) == list(range(n))  # epoch 1: each once
+    else:  # one ordered pass; shard 2's block of the last batch (records 10, 11) is empty
+        np.testing.assert_array_equal(np.concatenate([x["index"] for x in whole]), np.arange(n))
+        assert [len(s[-1]["index"]) for s in shards] == [2, 2, 0]
+        assert shards[2][-1]["image"].shape == (0, *CANVAS, 3)
+
+
+def test_one_shards_state_resumes_every_shard_and_another_topology():
+    """Reference: the uninterrupted iterators; the state counts global batches and names no shard."""
+    source = ArraySource(n=7)
+    whole = _take(_dataset(source, batch_size=4), 6)
+    shards = [_dataset(source, batch_size=2, shard_index=s, shard_count=2) for s in range(2)]
+    for it in shards:
+        _take(it, 2)
+    state = shards[0].get_state()
+    assert state == shards[1].get_state()
+    for s in range(2):  # shard 0's state (the one a checkpoint stores) resumes shard 1 as well
+        fresh = _dataset(source, batch_size=2, shard_index=s, shard_count=2)
+        fresh.set_state(state)
+        _assert_batches_equal(_take(fresh, 4), [{k: v[2 * s : 2 * s + 2] for k, v in x.items()} for x in whole[2:]])
+    one = _dataset(source, batch_size=4)  # two processes -> one, same global batch
+    one.set_state(state)
+    _assert_batches_equal(_take(one, 4), whole[2:])
+
+
+def test_batches_do_not_depend_on_the_worker_count():
+    source = ArraySource(n=7)
+    in_process = _take(_dataset(source, batch_size=3), 5)
+    workers = _dataset(source, batch_size=3, worker_count=2)
+    _assert_batches_equal(_take(workers, 5), in_process)
+    assert json.loads(workers.get_state())["worker_count"] == 2
 
 
 @pytest.mark.parametrize(
@@ -300,6 +334,8 @@ def test_bad_arguments():
         _dataset(source, batch_size=0)
     with pytest.raises(ValueError, match="seed"):
         _dataset(source, seed=-1)
+    with pytest.raises(ValueError, match="no full global batch of 6"):
+        _dataset(source, batch_size=3, shard_count=2, num_epochs=1)
     with pytest.raises(ValueError, match="split 'validation' not in"):
         _dataset({"train": source}, split="validation")
 
@@ -334,15 +370,6 @@ def test_kitti_batch_contract(kitti_data, kitti_dir):
         assert batch["valid"][b].sum() == n
         np.testing.assert_array_equal(batch["K"][b], frame.K.astype(np.float32))
         np.testing.assert_array_equal(batch["T_cam_lidar"][b], frame.T_cam_lidar.astype(np.float32))
-
-
-def test_kitti_one_worker_process_gives_the_same_batches(kitti_data):
-    _, _, source = kitti_data
-    options = dict(split="train", batch_size=2, num_points=131072, seed=3, train=True)
-    in_process = _take(pipeline.make_dataset(source, worker_count=0, **options), 3)
-    worker_it = pipeline.make_dataset(source, worker_count=1, **options)
-    _assert_batches_equal(_take(worker_it, 3), in_process)
-    assert json.loads(worker_it.get_state())["worker_count"] == 1
 
 
 def test_corrupt_and_missing_record_files(kitti_data, tmp_path):

@@ -24,8 +24,9 @@ Decisions:
   the ego filter, so ``P = 131072`` never crops them.
 - RNG: training shuffles globally with ``seed`` (grain ``IndexSampler``) and
   draws colour jitter and crops from grain's per-example generator,
-  ``Philox(seed + i)`` with ``i`` the position in the sampled stream (so a
-  record gets new jitter each epoch, and a resumed iterator repeats exactly).
+  ``Philox(seed + i)`` with ``i`` the (global) position in the sampled stream
+  (so a record gets new jitter each epoch, a resumed iterator repeats
+  exactly, and the sharding changes nothing).
   Evaluation does not shuffle, has no jitter, and draws crops from
   ``default_rng([seed, record index])``: the same frame always gets the same
   subset, whatever the batching or sharding.
@@ -35,16 +36,32 @@ Decisions:
   end (:func:`color_jitter`).
 - Decoding: the PNG is decoded by the TFDS data source (OpenCV) inside
   ``source[i]``, i.e. in grain's reader threads of each worker process.
+- Batches: the sampled stream (grain ``IndexSampler``: record order, or a
+  new shuffle each epoch when training) is cut into *global* batches of
+  ``B = batch_size * shard_count`` consecutive positions; global batch ``k``
+  holds positions ``k B ... k B + B - 1``.
 - Sharding: ``shard_index`` / ``shard_count`` (multi-host: ``jax.process_index()``,
-  ``jax.process_count()``) split the sampled stream: shard ``s`` takes positions
-  ``s, s + n, s + 2n, ...``. Over one evaluation pass the shards are disjoint and
-  together cover every record.
-- Training drops incomplete batches (fixed shapes, one compilation);
-  evaluation keeps the last, smaller batch.
+  ``jax.process_count()``) give shard ``s`` the contiguous block
+  ``k B + s b ... k B + (s + 1) b - 1`` (``b = batch_size``) of every global
+  batch, which is the row block ``jax.make_array_from_process_local_data``
+  expects of process ``s``. So N processes together feed exactly the batches,
+  rows, jitter and crops of one process with the global batch, in the same
+  order: training does not depend on the topology. Over one evaluation pass
+  the shards are disjoint and together cover every record; each shard yields
+  the same number of batches (its block of the last one may be short or empty).
+- Training drops an incomplete last global batch (fixed shapes, one
+  compilation); evaluation keeps it.
+- Each batch is read and prepared as one unit (in one of ``read_threads``
+  reader threads; with ``worker_count > 0``, in one worker process), so the
+  batches do not depend on the number of workers or threads either.
 - ``make_dataset`` returns grain's ``DataLoaderIterator``: ``next(it)`` gives a
   batch; ``it.get_state()`` returns JSON ``bytes`` (store them in the training
   checkpoint) and ``it.set_state(state)`` resumes on a fresh iterator built
-  with the same arguments (the same ``worker_count`` included).
+  with the same arguments (the same ``worker_count`` included). The state
+  counts global batches and names no shard: every process is at the same
+  position, so one process's state (the one a checkpoint stores) resumes
+  every process, and a run may resume on another number of processes that
+  keeps the global batch size.
 
 Bad records (missing keys, wrong shapes or dtypes, non-finite values, an empty
 cloud, an image larger than the canvas, a record that cannot be read or
@@ -57,6 +74,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import sys
 from collections.abc import Mapping
 
 import cv2
@@ -320,8 +338,8 @@ def check_record(record: Mapping, *, where: str, index: int) -> dict:
     return {"image": image, "points_cam": points, "K": K, "T_cam_lidar": T, "index": index}
 
 
-class PrepareExample(grain.RandomMapTransform):
-    """Record -> one example of the batch contract (see the module docstring)."""
+class PrepareExample:
+    """Record + generator -> one example of the batch contract (see the module docstring)."""
 
     def __init__(
         self, *, train: bool, num_points: int, canvas_hw: tuple[int, int], seed: int, jitter: float, name: str
@@ -333,7 +351,7 @@ class PrepareExample(grain.RandomMapTransform):
         self.jitter = jitter
         self.name = name
 
-    def random_map(self, element: dict, rng: np.random.Generator) -> dict:
+    def __call__(self, element: dict, rng: np.random.Generator) -> dict:
         index = element["index"]
         if not self.train:
             rng = np.random.default_rng([self.seed, index])
@@ -356,6 +374,64 @@ class PrepareExample(grain.RandomMapTransform):
         }
 
 
+def block_positions(batch: int, *, batch_size: int, shard_index: int, shard_count: int, stream_length: int) -> range:
+    """Stream positions of one shard's block of global batch ``batch``.
+
+    Global batch ``k`` holds positions ``[k B, (k + 1) B)`` with
+    ``B = batch_size * shard_count``; shard ``s`` takes the contiguous block
+    ``[k B + s b, k B + (s + 1) b)`` (``b = batch_size``), cut at
+    ``stream_length`` (it may then be short or empty).
+    """
+    start = batch * batch_size * shard_count + shard_index * batch_size
+    return range(min(start, stream_length), min(start + batch_size, stream_length))
+
+
+class GlobalBatches(grain.RandomAccessDataSource):
+    """Item ``k``: this shard's block of global batch ``k``, read and prepared, stacked.
+
+    Args:
+      records: a :class:`FrameRecords`.
+      stream: the sampled stream, a grain ``IndexSampler`` over ``records``
+        (``stream[i]`` -> record key and generator of position ``i``).
+      stream_length: number of positions in ``stream`` (``sys.maxsize``: endless).
+      prepare: a :class:`PrepareExample`.
+      batch_size, shard_index, shard_count: see :func:`block_positions`.
+      drop_remainder: drop an incomplete last global batch (training).
+
+    ``repr`` names the records, the stream and the global batch size but no
+    shard: an iterator state (a count of global batches) is valid on every
+    shard and every topology with this global batch.
+    """
+
+    def __init__(self, records, stream, *, stream_length: int, prepare: PrepareExample, batch_size: int,
+                 shard_index: int, shard_count: int, drop_remainder: bool):
+        self._records, self._stream, self._prepare = records, stream, prepare
+        self._layout = dict(batch_size=batch_size, shard_index=shard_index, shard_count=shard_count,
+                            stream_length=stream_length)
+        global_size = batch_size * shard_count
+        self._global_size = global_size
+        self._len = stream_length // global_size if drop_remainder else -(-stream_length // global_size)
+
+    def __len__(self) -> int:
+        return self._len
+
+    def __repr__(self) -> str:
+        return f"GlobalBatches({self._records!r}, {self._stream!r}, global_batch_size={self._global_size})"
+
+    def _example(self, position: int) -> dict:
+        meta = self._stream[position]
+        return self._prepare(self._records[meta.record_key], meta.rng)
+
+    def __getitem__(self, batch: int) -> dict[str, np.ndarray]:
+        batch = int(batch)
+        if not 0 <= batch < self._len:
+            raise IndexError(f"global batch {batch} out of range for {self._len} batches")
+        examples = [self._example(i) for i in block_positions(batch, **self._layout)]
+        if not examples:  # this shard's block of the last evaluation batch is empty: zero rows
+            return {k: v[None][:0] for k, v in self._example(0).items()}
+        return {k: np.stack([e[k] for e in examples]) for k in examples[0]}
+
+
 def make_dataset(
     source,
     *,
@@ -371,7 +447,6 @@ def make_dataset(
     num_epochs: int | None = None,
     jitter: float = 0.1,
     read_threads: int = 4,
-    read_buffer_size: int = 16,
     worker_buffer_size: int = 2,
 ) -> DataLoaderIterator:
     """The batch iterator of one split (see the module docstring for the contract).
@@ -382,20 +457,23 @@ def make_dataset(
         ``builder.as_data_source()`` returns).
       split: the split's name: picks from a mapping and names the source in
         errors and in the iterator state.
-      batch_size: examples per batch (per shard).
+      batch_size: examples per batch of this shard, ``b``; the global batch
+        is ``batch_size * shard_count``.
       num_points: P, points per example after padding / cropping.
       seed: shuffle and augmentation seed, a non-negative 32-bit int.
       train: shuffle, colour jitter and drop incomplete batches; False: record
         order, no jitter, keep the last batch.
       canvas_hw: the fixed image canvas ``(height, width)``.
       worker_count: grain worker processes (0: everything in this process).
-      shard_index: this process's shard.
+      shard_index: this process's shard ``s``: rows ``[s b, (s + 1) b)`` of every
+        global batch.
       shard_count: number of shards (processes).
       num_epochs: passes over the data; None: forever when training, one pass
         when evaluating.
       jitter: brightness / contrast / saturation strength (train only).
-      read_threads: reader threads per process (reading and PNG decoding).
-      read_buffer_size: records read ahead per process.
+      read_threads: reader threads per process; each reads, decodes and
+        prepares one whole batch, so this is also the number of batches read
+        ahead.
       worker_buffer_size: batches buffered per worker process.
 
     Returns:
@@ -425,21 +503,27 @@ def make_dataset(
         raise ValueError(f"{name}: the split has no record")
     if num_epochs is None and not train:
         num_epochs = 1
-    sampler = grain.IndexSampler(
+    stream_length = sys.maxsize if num_epochs is None else int(num_epochs) * len(records)
+    stream = grain.IndexSampler(
         num_records=len(records), shuffle=train, seed=int(seed), num_epochs=num_epochs, shard_options=grain.NoSharding()
     )
     prepare = PrepareExample(
         train=train, num_points=int(num_points), canvas_hw=tuple(canvas_hw), seed=int(seed), jitter=jitter, name=name
     )
+    batches = GlobalBatches(
+        records, stream, stream_length=stream_length, prepare=prepare, batch_size=int(batch_size),
+        shard_index=int(shard_index), shard_count=int(shard_count), drop_remainder=train,
+    )
+    if len(batches) == 0:
+        raise ValueError(
+            f"{name}: {stream_length} examples make no full global batch of {int(batch_size) * int(shard_count)}"
+        )
     loader = grain.DataLoader(
-        data_source=records,
-        sampler=sampler,
-        operations=[prepare, grain.Batch(batch_size=int(batch_size), drop_remainder=train)],
+        data_source=batches,
+        sampler=grain.SequentialSampler(num_records=len(batches)),
         worker_count=worker_count,
         worker_buffer_size=worker_buffer_size,
-        shard_options=grain.ShardOptions(
-            shard_index=int(shard_index), shard_count=int(shard_count), drop_remainder=train
-        ),
-        read_options=grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=read_buffer_size),
+        shard_options=grain.NoSharding(),
+        read_options=grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=read_threads),
     )
     return iter(loader)

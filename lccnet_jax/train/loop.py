@@ -102,17 +102,12 @@ class _Head:
         return self._source[i]
 
 
-def _pad_batch(local: dict[str, np.ndarray] | None, template: dict[str, np.ndarray], size: int):
-    """Pads a (possibly short or missing) batch to ``size`` rows; returns it and its row mask."""
-    if local is None:
-        local = {k: v[:0] for k, v in template.items()}
+def _pad_batch(local: dict[str, np.ndarray], size: int):
+    """Pads a short (or empty) batch with zero rows to ``size`` rows; returns it and its row mask."""
     n = len(local["index"])
     mask = np.arange(size) < n
-    out = {}
-    for k, v in template.items():
-        v = local[k]
-        pad = np.zeros((size - n,) + v.shape[1:], dtype=v.dtype)
-        out[k] = np.concatenate([v, pad]) if n < size else v
+    out = {k: np.concatenate([v, np.zeros((size - n,) + v.shape[1:], dtype=v.dtype)]) if n < size else v
+           for k, v in local.items()}
     return out, mask
 
 
@@ -128,7 +123,6 @@ class Validator:
         self.mesh = mesh
         self.global_bs = int(config.val.batch_size)
         self.local_bs = distributed.local_batch_size(self.global_bs, mesh)
-        self.num_steps = math.ceil(n / self.global_bs)
         self.eval_step = distributed.jit_eval_step(eval_step, mesh)
 
     def _batches(self):
@@ -139,17 +133,11 @@ class Validator:
             shard_index=jax.process_index(), shard_count=jax.process_count(),
             read_threads=self.config.data.read_threads,
         )
-        template = None
-        for _ in range(self.num_steps):  # the same number of steps on every process
-            local = next(it, None)
-            if local is not None:
-                local = dict(local)
-                local["index"] = np.asarray(local["index"], np.int64)
-                local["decalibration"] = self.decalibrations[local["index"]]
-                template = template or local
-            if template is None:
-                raise ValueError(f"validation split {self.config.data.val_split!r} gave this process no example")
-            yield _pad_batch(local, template, self.local_bs)
+        for local in it:  # every process: the same number of batches, its block of each (maybe short or empty)
+            local = dict(local)
+            local["index"] = np.asarray(local["index"], np.int64)
+            local["decalibration"] = self.decalibrations[local["index"]]
+            yield _pad_batch(local, self.local_bs)
 
     def run(self, variables) -> tuple[dict[str, float], dict[str, np.ndarray]]:
         """One pass. Returns the summary and (process 0) overlay images."""
@@ -303,7 +291,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
         jitter=config.data.jitter, read_threads=config.data.read_threads,
     )
     if data_state is not None:
-        train_iter.set_state(data_state)
+        try:
+            train_iter.set_state(data_state)
+        except ValueError as err:  # grain: another source, sampler or worker count than the saved position's
+            raise ValueError(
+                f"the data position saved in {checkpointer.workdir / 'checkpoints'} does not fit this input "
+                f"pipeline (another dataset, batch size, seed or data.worker_count?): {err}"
+            ) from None
     canvas_hw = tuple(config.data.canvas_hw)
     train_step = distributed.jit_train_step(
         make_train_step(
