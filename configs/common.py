@@ -95,6 +95,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.distributed.coordinator_address = ""  # "host:port"; "" = $JAX_COORDINATOR_ADDRESS or single process
     c.distributed.num_processes = 0  # 0 = $JAX_NUM_PROCESSES
     c.distributed.process_id = -1  # -1 = $JAX_PROCESS_ID
+    c.distributed.peer_timeout_s = 30.0  # stop when another process sent no heartbeat this long (0 = off)
     return c
 
 

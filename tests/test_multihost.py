@@ -1,80 +1,141 @@
-"""Two JAX processes on localhost train as one: same result as one process.
+"""Multi-process training as train.py runs it, and what happens when a process is killed.
 
-Two children start ``jax.distributed`` through
-:func:`lccnet_jax.train.distributed.initialize` (gloo CPU collectives,
-coordinator on a free localhost port), build the 2-device mesh, and each
-feeds its half of every global batch with
-``jax.make_array_from_process_local_data``. A third child runs the same two
-steps alone, on the whole batches. Reference: the single-process run.
-Tolerance: the two processes end bit-identical (one replicated state);
-against the single process, losses 1e-5 relative and every parameter and
-BatchNorm statistic within 1 % of how far the steps moved it (Frobenius) and
-under one step's update (lr 3e-4) everywhere (summation order differs; see
-test_sharding.py).
+The end-to-end tests start ``train.py`` itself (smoke config, random frames
+through the real grain pipeline, gloo CPU collectives over localhost, the
+``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` / ``JAX_PROCESS_ID``
+environment of a user's launch) and read the checkpoints it saves.
+
+Reference: one ``train.py`` process with the same global batch, uninterrupted.
+Tolerance: the data position (iterator state) equal; every parameter and BatchNorm statistic within 1 % of how
+far the run moved it from its initial value (Frobenius) and within one step's
+update (lr 3e-4) everywhere. Only the summation order differs (gloo's
+all-reduce against one process's reduction; see test_sharding.py): Adam's
+``eps`` is 1e-3 in these runs so that a gradient summed in another order
+cannot flip the sign of a near-zero update (with 1e-8 every update has size
+lr whatever the gradient's size). A run whose processes saw other examples,
+rows or decalibrations than one process ends 1e-3 and more away.
+
+The watchdog tests use an in-memory stand-in for the coordination service's
+key-value store; the kill test kills process 1 with SIGKILL and checks that
+process 0 ends by itself within a liveness bound (generous: 120 s for a
+30 s heartbeat timeout), with exit code ``EXIT_PEER_LOST`` and a message
+naming process 1, and that restarting both ends where the uninterrupted run
+ends.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import pathlib
+import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
+import time
 
 import numpy as np
+import pytest
+
+from lccnet_jax.train.distributed import EXIT_PEER_LOST, PeerWatchdog
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-GLOBAL_BATCH = 4
-STEPS = 2
+STEPS = 6
+LIVENESS_BOUND_S = 120.0  # generous: process 0 notices the loss after peer_timeout_s = 30 s
 
 
-def _child(process_id: int, num_processes: int, port: int, out_path: str) -> None:
+# --------------------------------------------------------------------------
+# The watchdog on an in-memory key-value store.
+
+
+class FakeStore:
+    """The two key-value calls of the coordination client the watchdog uses; ``down`` = service gone."""
+
+    def __init__(self):
+        self.values: dict[str, str] = {}
+        self.lock = threading.Lock()
+        self.down = False
+
+    def key_value_set(self, key, value, allow_overwrite=False):
+        if self.down:
+            raise RuntimeError("UNAVAILABLE: Failed to send RPC to coordination service")
+        with self.lock:
+            assert allow_overwrite or key not in self.values
+            self.values[key] = value
+
+    def key_value_dir_get(self, prefix):
+        if self.down:
+            raise RuntimeError("UNAVAILABLE: Failed to send RPC to coordination service")
+        with self.lock:
+            return [(k, v) for k, v in self.values.items() if k.startswith(prefix)]
+
+
+def _beat(store, process, seconds, *, then=None):
+    """Beats for ``process`` every 0.1 s for ``seconds``, then writes ``then`` (None: just stops, as a kill)."""
+    for i in range(int(seconds / 0.1)):
+        store.key_value_set(f"{PeerWatchdog.PREFIX}{process}", str(i), allow_overwrite=True)
+        time.sleep(0.1)
+    if then is not None:
+        store.key_value_set(f"{PeerWatchdog.PREFIX}{process}", then, allow_overwrite=True)
+
+
+def test_watchdog_names_the_process_that_stopped_beating_not_the_one_that_finished():
+    store, lost = FakeStore(), []
+    watchdog = PeerWatchdog(store, process_id=0, num_processes=3, timeout_s=1.5, interval_s=0.1,
+                            on_lost=lambda m: lost.append((time.monotonic(), m)))
+    with watchdog:
+        beats = [threading.Thread(target=_beat, args=(store, 1, 3.0)),  # then killed
+                 threading.Thread(target=_beat, args=(store, 2, 1.0), kwargs=dict(then=PeerWatchdog.DONE))]
+        for t in beats:
+            t.start()
+        for t in beats:
+            t.join()
+        stopped = time.monotonic()
+        deadline = stopped + 30.0  # liveness bound
+        while not lost and time.monotonic() < deadline:
+            time.sleep(0.1)
+    assert len(lost) == 1
+    when, message = lost[0]
+    assert when >= stopped + 1.0  # not while process 1 was beating
+    assert "process 0 of 3: lost process 1: sent no heartbeat" in message and "process 2" not in message
+    assert store.values[f"{PeerWatchdog.PREFIX}0"] != PeerWatchdog.DONE  # it did not finish cleanly
+
+
+def test_watchdog_names_process_0_when_the_coordination_service_is_gone():
+    store, lost = FakeStore(), []
+    watchdog = PeerWatchdog(store, process_id=1, num_processes=2, timeout_s=30.0, interval_s=0.05, on_lost=lost.append)
+    with watchdog:
+        time.sleep(0.3)
+        store.down = True
+        deadline = time.monotonic() + 30.0
+        while not lost and time.monotonic() < deadline:
+            time.sleep(0.05)
+    assert lost and "process 1 of 2: lost process 0: its coordination service stopped answering" in lost[0]
+
+
+def test_watchdog_holds_a_failed_collective_until_it_names_the_lost_process():
     import jax
-    import ml_collections
 
-    from lccnet_jax.train import distributed, state as state_lib, step as step_lib
-    from lccnet_jax.train.random_data import random_batch
+    store, lost = FakeStore(), []
+    watchdog = PeerWatchdog(store, process_id=0, num_processes=2, timeout_s=1.0, interval_s=0.05, on_lost=lost.append)
+    with pytest.raises(jax.errors.JaxRuntimeError, match="Gloo all-reduce failed"):
+        with watchdog:
+            _beat(store, 1, 0.5)  # then killed: the next all-reduce fails at once
+            raise jax.errors.JaxRuntimeError("UNKNOWN: Gloo all-reduce failed: Connection reset by peer")
+    assert lost and "lost process 1" in lost[0]  # reported before the error left the block
 
-    if num_processes > 1:
-        assert distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=num_processes,
-                                      process_id=process_id)
-    assert jax.process_count() == num_processes and jax.device_count() == num_processes
-    canvas = (64, 208)
-    model = state_lib.build_model({"input_hw": (64, 128), "width": 0.25, "max_displacement": 4})
-    optim = ml_collections.ConfigDict(dict(learning_rate=3e-4, weight_decay=5e-6, b1=0.9, b2=0.999, eps=1e-3,
-                                           schedule="constant", boundaries=(), decay_factor=0.5, warmup_steps=0))
-    tx, _ = state_lib.make_optimizer(optim, total_steps=STEPS)
-    train_step = step_lib.make_train_step(model, tx, max_translation_m=1.5, max_rotation_deg=20.0, canvas_hw=canvas)
-    with jax.default_device(jax.local_devices()[0]):  # the same initial state, computed in every process
-        host_state = jax.device_get(jax.jit(lambda: state_lib.create_train_state(jax.random.PRNGKey(0), model, tx))())
-    mesh = distributed.make_mesh()
-    state = distributed.replicate(host_state, mesh)
-    step = distributed.jit_train_step(train_step, mesh, state)
-    rng = np.random.default_rng(0)
-    per_process = distributed.local_batch_size(GLOBAL_BATCH, mesh)
-    losses = []
-    for _ in range(STEPS):
-        full = random_batch(rng, batch_size=GLOBAL_BATCH, num_points=1024, canvas_hw=canvas)
-        rows = slice(process_id * per_process, (process_id + 1) * per_process)
-        batch = distributed.global_batch({k: full[k][rows] for k in step_lib.TRAIN_KEYS}, mesh)
-        assert batch["image"].shape[0] == GLOBAL_BATCH
-        if num_processes > 1 and not losses:
-            # Compile first, then meet at a coordinator barrier: under load one
-            # process can finish compiling long after the other, and gloo's
-            # context set-up inside the first collective waits only 30 s.
-            step = step.lower(state, batch, np.float32(3e-4)).compile()
-            from jax._src import distributed as jax_distributed
 
-            jax_distributed.global_state.client.wait_at_barrier("lccnet_compiled", 600_000)
-        state, metrics = step(state, batch, np.float32(3e-4))
-        losses.append(float(metrics["loss"]))
-    local = lambda x: np.asarray(x.addressable_data(0))
-    trees = {"params": state.params, "batch_stats": state.batch_stats}
-    out = {f"final/{jax.tree_util.keystr(p)}": local(v) for p, v in jax.tree_util.tree_leaves_with_path(trees)}
-    init = {"params": host_state.params, "batch_stats": host_state.batch_stats}
-    out.update({f"init/{jax.tree_util.keystr(p)}": np.asarray(v) for p, v in jax.tree_util.tree_leaves_with_path(init)})
-    np.savez(out_path, losses=np.array(losses), **out)
+def test_watchdog_marks_a_clean_finish():
+    store = FakeStore()
+    with PeerWatchdog(store, process_id=1, num_processes=2, timeout_s=30.0, interval_s=0.05, on_lost=pytest.fail):
+        time.sleep(0.2)
+    assert store.values[f"{PeerWatchdog.PREFIX}1"] == PeerWatchdog.DONE
+
+
+# --------------------------------------------------------------------------
+# train.py on two processes against one.
 
 
 def _free_port() -> int:
@@ -83,38 +144,120 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_processes_equal_one_process(tmp_path):
-    port = _free_port()
-    env = dict(os.environ, JAX_PLATFORMS="cpu",
-               JAX_COMPILATION_CACHE_DIR=str(pathlib.Path(tempfile.gettempdir()) / "lccnet_jax_test_xla_cache"))
+def _train_py(workdir, *, port=None, process_id=0, num_processes=1, log):
+    """Starts ``train.py`` (smoke config, 6 steps) as one process of a job; output to ``log``."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
     env.pop("XLA_FLAGS", None)
-    runs = [(0, 2), (1, 2), (0, 1)]
-    procs = [
-        subprocess.Popen([sys.executable, __file__, str(pid), str(n), str(port), str(tmp_path / f"{pid}_of_{n}.npz")],
-                         env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        for pid, n in runs
+    if num_processes > 1:
+        env.update(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES=str(num_processes),
+                   JAX_PROCESS_ID=str(process_id))
+    cache = pathlib.Path(tempfile.gettempdir()) / "lccnet_jax_test_xla_cache"
+    command = [
+        sys.executable, "train.py", "--config", "configs/smoke.py", f"--config.workdir={workdir}",
+        f"--config.train.steps={STEPS}", "--config.train.checkpoint_every=2", "--config.train.keep_checkpoints=10",
+        "--config.val.every=0", "--config.optim.eps=1e-3", "--config.train.progress_bar=False",
+        "--config.distributed.peer_timeout_s=10", f"--config.compilation_cache_dir={cache}",
     ]
+    return subprocess.Popen(command, env=env, cwd=REPO, stdout=open(log, "w"), stderr=subprocess.STDOUT)
+
+
+def _job(workdir, logs, *, num_processes):
+    port = _free_port()
+    return [_train_py(workdir, port=port, process_id=i, num_processes=num_processes, log=logs / f"{workdir.name}_{i}.log")
+            for i in range(num_processes)]
+
+
+def _wait(procs, logs_glob, *, timeout=600):
     try:
-        logs = [p.communicate(timeout=600)[0] for p in procs]
+        for p in procs:
+            p.wait(timeout=timeout)
     finally:
         for p in procs:
             if p.poll() is None:
                 p.kill()
-    for p, log in zip(procs, logs):
-        assert p.returncode == 0, log[-3000:]
-    a, b, single = (np.load(tmp_path / f"{pid}_of_{n}.npz") for pid, n in runs)
-    names = [k for k in single.files if k.startswith("final/")]
-    assert len(names) > 50
-    for name in names:  # one replicated state on both processes
-        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
-    np.testing.assert_allclose(a["losses"], single["losses"], rtol=1e-5)
-    for name in names:
-        init = single["init/" + name[len("final/"):]]
-        moved = np.linalg.norm(single[name] - init)
+    text = "\n".join(f.read_text()[-3000:] for f in sorted(logs_glob))
+    assert all(p.returncode == 0 for p in procs), text
+
+
+def _final(workdir):
+    """The last checkpoint's parameters and BatchNorm statistics (numpy) and data position (JSON)."""
+    from lccnet_jax.train.checkpoint import load_variables
+
+    variables, _ = load_variables(workdir, step=STEPS)
+    data = json.loads((workdir / "checkpoints" / str(STEPS) / "data" / "metadata").read_text())
+    return _leaves(variables), data
+
+
+def _leaves(tree, prefix=""):
+    if isinstance(tree, dict):
+        return {k: v for key, sub in tree.items() for k, v in _leaves(sub, f"{prefix}/{key}").items()}
+    if isinstance(tree, (list, tuple)):
+        return {k: v for i, sub in enumerate(tree) for k, v in _leaves(sub, f"{prefix}/{i}").items()}
+    return {prefix: np.asarray(tree)}
+
+
+def _initial_variables():
+    """The runs' initial parameters and statistics (config seed), as the scale of how far training moved them."""
+    import jax
+
+    from configs import smoke
+    from lccnet_jax.train.state import build_model, create_train_state, make_optimizer
+
+    config = smoke.get_config()
+    model = build_model(config.model)
+    tx, _ = make_optimizer(config.optim, total_steps=STEPS)
+    state = jax.jit(lambda: create_train_state(jax.random.PRNGKey(config.seed), model, tx))()
+    return _leaves(jax.device_get({"params": state.params, "batch_stats": state.batch_stats}))
+
+
+def _assert_same_run(got, want, init, *, what):
+    (leaves, data), (ref_leaves, ref_data) = got, want
+    assert data == ref_data, f"{what}: data position differs"
+    assert leaves.keys() == ref_leaves.keys() == init.keys() and len(init) > 50
+    for name, ref in ref_leaves.items():
+        moved = np.linalg.norm(ref - init[name])
         assert moved > 0, name
-        assert np.linalg.norm(a[name] - single[name]) <= 1e-2 * moved, name
-        assert np.abs(a[name] - single[name]).max() <= 3e-4, name
+        diff = leaves[name] - ref
+        assert np.linalg.norm(diff) <= 1e-2 * moved, f"{what}: {name} off by {np.linalg.norm(diff)} of {moved}"
+        assert np.abs(diff).max() <= 3e-4, f"{what}: {name} off by {np.abs(diff).max()}"
 
 
-if __name__ == "__main__":
-    _child(int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4])
+def test_train_py_on_two_processes_matches_one_and_resumes_after_a_kill(tmp_path):
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    one, two, killed = tmp_path / "one", tmp_path / "two", tmp_path / "killed"
+    # Phase 1: the one-process reference beside a two-process job whose process 1 is killed after the
+    # first checkpoint is complete (its folder renamed from the temporary one).
+    reference = [_train_py(one, log=logs / "one_0.log")]
+    job = _job(killed, logs, num_processes=2)
+    try:
+        deadline = time.monotonic() + 600
+        while not (killed / "checkpoints" / "2").is_dir():
+            assert job[0].poll() is None and job[1].poll() is None, (logs / "killed_0.log").read_text()[-3000:]
+            assert time.monotonic() < deadline, "the job saved no checkpoint in 600 s"
+            time.sleep(0.2)
+        job[1].send_signal(signal.SIGKILL)
+        killed_at = time.monotonic()
+        rc = job[0].wait(timeout=LIVENESS_BOUND_S)  # raises TimeoutExpired: process 0 hangs
+        waited = time.monotonic() - killed_at
+    finally:
+        for p in job:
+            if p.poll() is None:
+                p.kill()
+    survivor = (logs / "killed_0.log").read_text()
+    assert rc == EXIT_PEER_LOST, survivor[-3000:]
+    assert "process 0 of 2: lost process 1: sent no heartbeat" in survivor, survivor[-3000:]
+    assert waited <= LIVENESS_BOUND_S
+    # Phase 2: both processes restarted with the same command, beside an uninterrupted two-process job.
+    port = _free_port()
+    restart = [_train_py(killed, port=port, process_id=i, num_processes=2, log=logs / f"restart_{i}.log")
+               for i in range(2)]
+    uninterrupted = _job(two, logs, num_processes=2)
+    _wait(reference + restart + uninterrupted, logs.glob("*.log"))
+    resumed = [line for line in (logs / "restart_0.log").read_text().splitlines() if "resumed from" in line]
+    assert resumed and int(resumed[0].rsplit("/", 1)[-1]) in range(2, STEPS), resumed
+
+    init = _initial_variables()
+    want = _final(one)
+    _assert_same_run(_final(two), want, init, what="two processes")
+    _assert_same_run(_final(killed), want, init, what="killed and restarted")

@@ -23,6 +23,7 @@ after a finite step).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import pathlib
@@ -247,12 +248,20 @@ class _Window:
 def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     """Trains one range model as configured; returns the last validation summary.
 
+    Multi-process, a process that loses another one ends itself within
+    ``config.distributed.peer_timeout_s`` (:class:`lccnet_jax.train.distributed.PeerWatchdog`).
+
     Raises:
       ValueError / FileNotFoundError: a bad config, data folder or checkpoint
         (before compiling).
       NonFiniteLossError: the loss became NaN or infinite.
     """
-    distributed.initialize(**config.distributed)
+    watchdog = distributed.initialize(**config.distributed)
+    with watchdog or contextlib.nullcontext():
+        return _train_and_evaluate(config)
+
+
+def _train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     mesh = distributed.make_mesh()
     check_config(config, num_devices=mesh.devices.size)
     workdir = pathlib.Path(config.workdir).expanduser().resolve()  # orbax wants absolute paths
@@ -323,6 +332,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
         for step in range(start + 1, total + 1):
             t0 = time.perf_counter()
             lr = np.float32(schedule(step - 1))  # the rate of update number step - 1 (0-based)
+            if step == start + 1 and jax.process_count() > 1:
+                # Compile, then meet: gloo connects the processes inside the first collective and waits
+                # only about 30 s there, less than one process may lag the other in compiling under load.
+                train_step = train_step.lower(state, batch, lr).compile()
+                distributed.wait_for_all("train_step_compiled")
             state, metrics = train_step(state, batch, lr)
             last = step == total or time.perf_counter() > deadline
             validate = last or bool(config.val.every and step % config.val.every == 0)
