@@ -408,9 +408,9 @@ class GlobalBatches(grain.RandomAccessDataSource):
         self._records, self._stream, self._prepare = records, stream, prepare
         self._layout = dict(batch_size=batch_size, shard_index=shard_index, shard_count=shard_count,
                             stream_length=stream_length)
-        global_size = batch_size * shard_count
-        self._global_size = global_size
-        self._len = stream_length // global_size if drop_remainder else -(-stream_length // global_size)
+        self._global_size = batch_size * shard_count
+        whole, rest = divmod(stream_length, self._global_size)
+        self._len = whole + (1 if rest and not drop_remainder else 0)
 
     def __len__(self) -> int:
         return self._len
