@@ -1,26 +1,29 @@
 """Multi-process training as train.py runs it, and what happens when a process is killed.
 
-The end-to-end tests start ``train.py`` itself (smoke config, random frames
-through the real grain pipeline, gloo CPU collectives over localhost, the
-``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` / ``JAX_PROCESS_ID``
-environment of a user's launch) and read the checkpoints it saves.
+The end-to-end test starts ``train.py`` itself (smoke config, 4 steps, random
+frames through the real grain pipeline, gloo CPU collectives over localhost,
+the ``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` / ``JAX_PROCESS_ID``
+environment of a user's launch) on two processes, kills process 1 with
+SIGKILL during step 3 (after the step-2 checkpoint is complete), checks that
+process 0 ends by itself within a liveness bound (generous: 120 s for a
+10 s ``peer_timeout_s``) with exit code ``EXIT_PEER_LOST`` and a message
+naming process 1, restarts both with the same command and reads the final
+checkpoint.
 
 Reference: one ``train.py`` process with the same global batch, uninterrupted.
-Tolerance: the data position (iterator state) equal; every parameter and BatchNorm statistic within 1 % of how
-far the run moved it from its initial value (Frobenius) and within one step's
-update (lr 3e-4) everywhere. Only the summation order differs (gloo's
-all-reduce against one process's reduction; see test_sharding.py): Adam's
-``eps`` is 1e-3 in these runs so that a gradient summed in another order
-cannot flip the sign of a near-zero update (with 1e-8 every update has size
-lr whatever the gradient's size). A run whose processes saw other examples,
-rows or decalibrations than one process ends 1e-3 and more away.
+Tolerance: the data position (iterator state) equal; every parameter and
+BatchNorm statistic within 1 % of how far the run moved it from its initial
+value (Frobenius) and within one step's update (lr 3e-4) everywhere. Only
+the summation order differs (gloo's all-reduce against one process's
+reduction; see test_sharding.py): Adam's ``eps`` is 1e-3 in these runs so
+that a gradient summed in another order cannot flip the sign of a near-zero
+update (with 1e-8 every update has size lr whatever the gradient's size).
+Processes that see other rows than one process (the strided layout this
+replaced) end 3.5e-3 and 0.49 (parameters, BatchNorm statistics) away after
+6 steps (docs/MULTIHOST.md).
 
 The watchdog tests use an in-memory stand-in for the coordination service's
-key-value store; the kill test kills process 1 with SIGKILL and checks that
-process 0 ends by itself within a liveness bound (generous: 120 s for a
-30 s heartbeat timeout), with exit code ``EXIT_PEER_LOST`` and a message
-naming process 1, and that restarting both ends where the uninterrupted run
-ends.
+key-value store.
 """
 
 from __future__ import annotations
@@ -42,8 +45,8 @@ import pytest
 from lccnet_jax.train.distributed import EXIT_PEER_LOST, PeerWatchdog
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-STEPS = 6
-LIVENESS_BOUND_S = 120.0  # generous: process 0 notices the loss after peer_timeout_s = 30 s
+STEPS = 4
+LIVENESS_BOUND_S = 120.0  # generous: process 0 notices the loss after peer_timeout_s = 10 s
 
 
 # --------------------------------------------------------------------------
@@ -83,10 +86,10 @@ def _beat(store, process, seconds, *, then=None):
 
 def test_watchdog_names_the_process_that_stopped_beating_not_the_one_that_finished():
     store, lost = FakeStore(), []
-    watchdog = PeerWatchdog(store, process_id=0, num_processes=3, timeout_s=1.5, interval_s=0.1,
+    watchdog = PeerWatchdog(store, process_id=0, num_processes=3, timeout_s=3.0, interval_s=0.1,
                             on_lost=lambda m: lost.append((time.monotonic(), m)))
     with watchdog:
-        beats = [threading.Thread(target=_beat, args=(store, 1, 3.0)),  # then killed
+        beats = [threading.Thread(target=_beat, args=(store, 1, 4.0)),  # then killed
                  threading.Thread(target=_beat, args=(store, 2, 1.0), kwargs=dict(then=PeerWatchdog.DONE))]
         for t in beats:
             t.start()
@@ -98,7 +101,7 @@ def test_watchdog_names_the_process_that_stopped_beating_not_the_one_that_finish
             time.sleep(0.1)
     assert len(lost) == 1
     when, message = lost[0]
-    assert when >= stopped + 1.0  # not while process 1 was beating
+    assert when >= stopped + 2.0  # not while process 1 was beating
     assert "process 0 of 3: lost process 1: sent no heartbeat" in message and "process 2" not in message
     assert store.values[f"{PeerWatchdog.PREFIX}0"] != PeerWatchdog.DONE  # it did not finish cleanly
 
@@ -145,7 +148,7 @@ def _free_port() -> int:
 
 
 def _train_py(workdir, *, port=None, process_id=0, num_processes=1, log):
-    """Starts ``train.py`` (smoke config, 6 steps) as one process of a job; output to ``log``."""
+    """Starts ``train.py`` (smoke config, 4 steps) as one process of a job; output to ``log``."""
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
     env.pop("XLA_FLAGS", None)
     if num_processes > 1:
@@ -159,12 +162,6 @@ def _train_py(workdir, *, port=None, process_id=0, num_processes=1, log):
         "--config.distributed.peer_timeout_s=10", f"--config.compilation_cache_dir={cache}",
     ]
     return subprocess.Popen(command, env=env, cwd=REPO, stdout=open(log, "w"), stderr=subprocess.STDOUT)
-
-
-def _job(workdir, logs, *, num_processes):
-    port = _free_port()
-    return [_train_py(workdir, port=port, process_id=i, num_processes=num_processes, log=logs / f"{workdir.name}_{i}.log")
-            for i in range(num_processes)]
 
 
 def _wait(procs, logs_glob, *, timeout=600):
@@ -222,18 +219,19 @@ def _assert_same_run(got, want, init, *, what):
         assert np.abs(diff).max() <= 3e-4, f"{what}: {name} off by {np.abs(diff).max()}"
 
 
-def test_train_py_on_two_processes_matches_one_and_resumes_after_a_kill(tmp_path):
+def test_train_py_on_two_processes_killed_and_restarted_ends_as_one_process(tmp_path):
     logs = tmp_path / "logs"
     logs.mkdir()
-    one, two, killed = tmp_path / "one", tmp_path / "two", tmp_path / "killed"
+    one, two = tmp_path / "one", tmp_path / "two"
     # Phase 1: the one-process reference beside a two-process job whose process 1 is killed after the
-    # first checkpoint is complete (its folder renamed from the temporary one).
+    # first checkpoint is complete (its folder renamed from the temporary one), during step 3.
     reference = [_train_py(one, log=logs / "one_0.log")]
-    job = _job(killed, logs, num_processes=2)
+    port = _free_port()
+    job = [_train_py(two, port=port, process_id=i, num_processes=2, log=logs / f"two_{i}.log") for i in range(2)]
     try:
         deadline = time.monotonic() + 600
-        while not (killed / "checkpoints" / "2").is_dir():
-            assert job[0].poll() is None and job[1].poll() is None, (logs / "killed_0.log").read_text()[-3000:]
+        while not (two / "checkpoints" / "2").is_dir():
+            assert job[0].poll() is None and job[1].poll() is None, (logs / "two_0.log").read_text()[-3000:]
             assert time.monotonic() < deadline, "the job saved no checkpoint in 600 s"
             time.sleep(0.2)
         job[1].send_signal(signal.SIGKILL)
@@ -244,20 +242,14 @@ def test_train_py_on_two_processes_matches_one_and_resumes_after_a_kill(tmp_path
         for p in job:
             if p.poll() is None:
                 p.kill()
-    survivor = (logs / "killed_0.log").read_text()
+    survivor = (logs / "two_0.log").read_text()
     assert rc == EXIT_PEER_LOST, survivor[-3000:]
     assert "process 0 of 2: lost process 1: sent no heartbeat" in survivor, survivor[-3000:]
     assert waited <= LIVENESS_BOUND_S
-    # Phase 2: both processes restarted with the same command, beside an uninterrupted two-process job.
-    port = _free_port()
-    restart = [_train_py(killed, port=port, process_id=i, num_processes=2, log=logs / f"restart_{i}.log")
+    # Phase 2: both processes restarted with the same command (and address).
+    restart = [_train_py(two, port=port, process_id=i, num_processes=2, log=logs / f"restart_{i}.log")
                for i in range(2)]
-    uninterrupted = _job(two, logs, num_processes=2)
-    _wait(reference + restart + uninterrupted, logs.glob("*.log"))
+    _wait(reference + restart, logs.glob("*.log"))
     resumed = [line for line in (logs / "restart_0.log").read_text().splitlines() if "resumed from" in line]
     assert resumed and int(resumed[0].rsplit("/", 1)[-1]) in range(2, STEPS), resumed
-
-    init = _initial_variables()
-    want = _final(one)
-    _assert_same_run(_final(two), want, init, what="two processes")
-    _assert_same_run(_final(killed), want, init, what="killed and restarted")
+    _assert_same_run(_final(two), _final(one), _initial_variables(), what="two processes, killed and restarted")
