@@ -3,13 +3,14 @@ record features shared with ``lccnet_synthetic``.
 
 KITTI cannot be downloaded automatically: the user points the builder at the
 folder holding ``sequences/XX/{calib.txt, velodyne/, image_2/}`` (the
-``manual_dir``). No TensorFlow is needed: build with
-``file_format="array_record"`` and read with ``builder.as_data_source(split)``
-(``tfds.list_builders()`` would import TensorFlow; use the builder classes)::
+``manual_dir``). No TensorFlow is needed: the builder writes ``array_record``
+by default and is read with ``builder.as_data_source(split)``. Importing this
+module registers the name (``tfds.list_builders()`` would import TensorFlow)::
 
-    builder = KittiOdometryBuilder(data_dir=..., config="default", file_format="array_record")
+    import lccnet_jax.data.tfds_kitti  # registers "kitti_odometry"
+    builder = tfds.builder("kitti_odometry", data_dir="~/tensorflow_datasets")
     builder.download_and_prepare(
-        download_config=tfds.download.DownloadConfig(manual_dir="/data/kitti/odometry"))
+        download_config=tfds.download.DownloadConfig(manual_dir="path/to/kitti/odometry"))
     source = builder.as_data_source("test")
 
 Splits of the ``default`` config: train = sequences 01-21 except 06,
@@ -60,7 +61,6 @@ from collections.abc import Iterator, Sequence
 import cv2
 import numpy as np
 import tensorflow_datasets as tfds
-from etils import epath
 
 from lccnet_jax.data import kitti, kitti_calib
 from lccnet_jax.data.record import Frame
@@ -314,12 +314,6 @@ class KittiOdometryBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuilder
     and pass that folder as manual_dir
     (tfds.download.DownloadConfig(manual_dir=...), or lccnet_jax.data.pipeline.open_source(..., manual_dir=...)).
     """
-
-    @tfds.core.utils.classproperty
-    @classmethod
-    def code_path(cls) -> epath.Path:
-        """This file (TFDS's own lookup needs the ``importlib_resources`` backport)."""
-        return epath.Path(__file__)
 
     def _info(self) -> tfds.core.DatasetInfo:
         return self.dataset_info_from_configs(
