@@ -23,6 +23,7 @@ after a finite step).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import pathlib
@@ -102,17 +103,12 @@ class _Head:
         return self._source[i]
 
 
-def _pad_batch(local: dict[str, np.ndarray] | None, template: dict[str, np.ndarray], size: int):
-    """Pads a (possibly short or missing) batch to ``size`` rows; returns it and its row mask."""
-    if local is None:
-        local = {k: v[:0] for k, v in template.items()}
+def _pad_batch(local: dict[str, np.ndarray], size: int):
+    """Pads a short (or empty) batch with zero rows to ``size`` rows; returns it and its row mask."""
     n = len(local["index"])
     mask = np.arange(size) < n
-    out = {}
-    for k, v in template.items():
-        v = local[k]
-        pad = np.zeros((size - n,) + v.shape[1:], dtype=v.dtype)
-        out[k] = np.concatenate([v, pad]) if n < size else v
+    out = {k: np.concatenate([v, np.zeros((size - n,) + v.shape[1:], dtype=v.dtype)]) if n < size else v
+           for k, v in local.items()}
     return out, mask
 
 
@@ -128,7 +124,6 @@ class Validator:
         self.mesh = mesh
         self.global_bs = int(config.val.batch_size)
         self.local_bs = distributed.local_batch_size(self.global_bs, mesh)
-        self.num_steps = math.ceil(n / self.global_bs)
         self.eval_step = distributed.jit_eval_step(eval_step, mesh)
 
     def _batches(self):
@@ -139,17 +134,11 @@ class Validator:
             shard_index=jax.process_index(), shard_count=jax.process_count(),
             read_threads=self.config.data.read_threads,
         )
-        template = None
-        for _ in range(self.num_steps):  # the same number of steps on every process
-            local = next(it, None)
-            if local is not None:
-                local = dict(local)
-                local["index"] = np.asarray(local["index"], np.int64)
-                local["decalibration"] = self.decalibrations[local["index"]]
-                template = template or local
-            if template is None:
-                raise ValueError(f"validation split {self.config.data.val_split!r} gave this process no example")
-            yield _pad_batch(local, template, self.local_bs)
+        for local in it:  # every process: the same number of batches, its block of each (maybe short or empty)
+            local = dict(local)
+            local["index"] = np.asarray(local["index"], np.int64)
+            local["decalibration"] = self.decalibrations[local["index"]]
+            yield _pad_batch(local, self.local_bs)
 
     def run(self, variables) -> tuple[dict[str, float], dict[str, np.ndarray]]:
         """One pass. Returns the summary and (process 0) overlay images."""
@@ -259,12 +248,20 @@ class _Window:
 def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     """Trains one range model as configured; returns the last validation summary.
 
+    Multi-process, a process that loses another one ends itself within
+    ``config.distributed.peer_timeout_s`` (:class:`lccnet_jax.train.distributed.PeerWatchdog`).
+
     Raises:
       ValueError / FileNotFoundError: a bad config, data folder or checkpoint
         (before compiling).
       NonFiniteLossError: the loss became NaN or infinite.
     """
-    distributed.initialize(**config.distributed)
+    watchdog = distributed.initialize(**config.distributed)
+    with watchdog or contextlib.nullcontext():
+        return _train_and_evaluate(config)
+
+
+def _train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     mesh = distributed.make_mesh()
     check_config(config, num_devices=mesh.devices.size)
     workdir = pathlib.Path(config.workdir).expanduser().resolve()  # orbax wants absolute paths
@@ -311,7 +308,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
         jitter=config.data.jitter, read_threads=config.data.read_threads,
     )
     if data_state is not None:
-        train_iter.set_state(data_state)
+        try:
+            train_iter.set_state(data_state)
+        except ValueError as err:  # grain: another source, sampler or worker count than the saved position's
+            raise ValueError(
+                f"the data position saved in {checkpointer.workdir / 'checkpoints'} does not fit this input "
+                f"pipeline (another dataset, batch size, seed or data.worker_count?): {err}"
+            ) from None
     canvas_hw = tuple(config.data.canvas_hw)
     train_step = distributed.jit_train_step(
         make_train_step(
@@ -337,6 +340,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
         for step in range(start + 1, total + 1):
             t0 = time.perf_counter()
             lr = np.float32(schedule(step - 1))  # the rate of update number step - 1 (0-based)
+            if step == start + 1 and jax.process_count() > 1:
+                # Compile, then meet: gloo connects the processes inside the first collective and waits
+                # only about 30 s there, less than one process may lag the other in compiling under load.
+                train_step = train_step.lower(state, batch, lr).compile()
+                distributed.wait_for_all("train_step_compiled")
             state, metrics = train_step(state, batch, lr)
             last = step == total or time.perf_counter() > deadline
             validate = last or bool(config.val.every and step % config.val.every == 0)
