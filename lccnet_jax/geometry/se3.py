@@ -122,25 +122,46 @@ def roll_pitch_yaw(E: Array) -> Array:
     return jnp.stack([roll, pitch, yaw], axis=-1)
 
 
+def _taylor_threshold(dtype) -> float:
+    """``angle**2`` below which the series replace the closed forms (jaxlie's rule)."""
+    return 1e-10 if jnp.dtype(dtype) == jnp.float64 else 1e-5
+
+
 def so3_log(R: Array) -> Array:
     """Rotation vector of ``(..., 3, 3)`` rotations: ``(..., 3)``, axis * angle.
 
-    Radians, angle in ``[0, pi]``; exact near the identity (no division by
-    ``sin(angle)``), through the unit quaternion with ``w >= 0``.
+    Radians, angle in ``[0, pi]``; through the unit quaternion with ``w >= 0``.
+    Near the identity a series replaces ``atan2(s, w) / s`` and the square root
+    is only taken of values away from zero, so value and gradient are finite
+    there (both branches of every ``where`` are finite; cf. brentyi/jaxlie
+    ``SO3.log``). Exactly at an angle of pi the axis sign is arbitrary.
     """
     q = matrix_to_quat(R)  # w >= 0
     w, v = q[..., 0], q[..., 1:]
-    s = jnp.sqrt(jnp.sum(v * v, axis=-1))
-    angle = 2.0 * jnp.arctan2(s, w)
-    small = s < 1e-8
-    scale = jnp.where(small, 2.0 / jnp.where(small, jnp.maximum(w, 1e-12), 1.0), angle / jnp.where(small, 1.0, s))
+    s_sq = jnp.sum(v * v, axis=-1)
+    small = s_sq < _taylor_threshold(s_sq.dtype)
+    s_safe = jnp.sqrt(jnp.where(small, 1.0, s_sq))
+    w_safe = jnp.where(small, w, 1.0)  # ~1 on the small branch (unit q)
+    # 2 atan2(s, w) / s = 2/w - 2 s^2 / (3 w^3) + O(s^4).
+    scale = jnp.where(
+        small,
+        2.0 / w_safe - 2.0 * s_sq / (3.0 * w_safe**3),
+        2.0 * jnp.arctan2(s_safe, w) / s_safe,
+    )
     return v * scale[..., None]
 
 
 def so3_exp(w: Array) -> Array:
-    """Rotation matrix ``(..., 3, 3)`` of a rotation vector ``(..., 3)`` (radians; Rodrigues)."""
-    angle = jnp.sqrt(jnp.sum(w * w, axis=-1))
-    small = angle < 1e-8
-    half_sinc = jnp.where(small, 0.5, jnp.sin(0.5 * angle) / jnp.where(small, 1.0, angle))
-    q = jnp.concatenate([jnp.cos(0.5 * angle)[..., None], w * half_sinc[..., None]], axis=-1)
+    """Rotation matrix ``(..., 3, 3)`` of a rotation vector ``(..., 3)`` (radians; Rodrigues).
+
+    Through the unit quaternion ``(cos(a/2), sin(a/2) w / a)``; below a tiny
+    angle the series of ``cos(a/2)`` and ``sin(a/2)/a`` in ``a**2`` are used,
+    so the gradient is finite (not NaN) at the zero vector.
+    """
+    a_sq = jnp.sum(w * w, axis=-1)
+    small = a_sq < _taylor_threshold(a_sq.dtype)
+    a_safe = jnp.sqrt(jnp.where(small, 1.0, a_sq))
+    real = jnp.where(small, 1.0 - a_sq / 8.0 + a_sq**2 / 384.0, jnp.cos(0.5 * a_safe))
+    half_sinc = jnp.where(small, 0.5 - a_sq / 48.0 + a_sq**2 / 3840.0, jnp.sin(0.5 * a_safe) / a_safe)
+    q = jnp.concatenate([real[..., None], w * half_sinc[..., None]], axis=-1)
     return quat_to_matrix(q)
