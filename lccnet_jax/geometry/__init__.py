@@ -23,7 +23,7 @@ from lccnet_jax.geometry.preprocess import (
     prepare_rgb,
     resize_bilinear,
 )
-from lccnet_jax.geometry.projection import depth_image, project_points
+from lccnet_jax.geometry.projection import depth_image, in_image, project_points
 from lccnet_jax.geometry.quaternion import (
     matrix_to_quat,
     quat_angle,
@@ -48,7 +48,7 @@ from lccnet_jax.geometry.se3 import (
 
 __all__ = [
     "CANVAS_HW", "DEPTH_SCALE_M", "IMAGENET_MEAN", "IMAGENET_STD", "NETWORK_HW",
-    "decalibration_from_params", "depth_image", "euler_xyz_to_matrix", "init_from_params",
+    "decalibration_from_params", "depth_image", "euler_xyz_to_matrix", "in_image", "init_from_params",
     "matrix_to_quat", "native_mask", "normalize_image", "pad_to_canvas", "prepare_depth",
     "prepare_rgb", "project_points", "quat_angle", "quat_conjugate", "quat_multiply",
     "quat_normalize", "quat_to_matrix", "resize_bilinear", "roll_pitch_yaw",

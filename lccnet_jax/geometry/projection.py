@@ -44,14 +44,36 @@ def project_points(points_cam: Array, K: Array) -> tuple[Array, Array]:
     return jnp.stack([u, v], axis=-1), z
 
 
+def in_image(uv: Array, z: Array, image_hw) -> Array:
+    """The visibility rule: in front of the camera and inside the image.
+
+    A point counts when ``z > 1e-6`` m and its pixel ``(floor(u), floor(v))``
+    lies in the image, i.e. ``0 <= u < W`` and ``0 <= v < H``. This is the rule
+    :func:`depth_image` drops points by.
+
+    Args:
+      uv: ``(..., N, 2)`` pixel coordinates from :func:`project_points`.
+      z: ``(..., N)`` depths, metres.
+      image_hw: ``(H, W)`` ints, or a ``(..., 2)`` array broadcast against the
+        points' batch axes (traced values allowed).
+
+    Returns:
+      ``(..., N)`` bool.
+    """
+    hw = jnp.asarray(image_hw)
+    h, w = hw[..., 0, None], hw[..., 1, None]
+    u, v = uv[..., 0], uv[..., 1]
+    return (z > _MIN_Z) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+
+
 def _depth_image_single(points_cam, K, valid, image_hw):
     H, W = image_hw
     uv, z = project_points(points_cam, K)
+    keep = valid & in_image(uv, z, (H, W))
     # Clamp before the integer cast so that far-off points cannot overflow.
     uv = jnp.clip(jnp.floor(uv), -1.0, float(max(H, W)) + 1.0)
     u = uv[..., 0].astype(jnp.int32)
     v = uv[..., 1].astype(jnp.int32)
-    keep = valid & (z > _MIN_Z) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
     flat = jnp.where(keep, v * W + u, H * W)  # out of range: dropped by the scatter
     dtype = jnp.promote_types(points_cam.dtype, jnp.float32)
     z_keep = jnp.where(keep, z, jnp.inf).astype(dtype)
