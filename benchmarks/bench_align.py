@@ -1,0 +1,137 @@
+"""Accuracy, basin and speed of the targetless refinement (lccnet_jax.align).
+
+Usage:
+  python benchmarks/bench_align.py synthetic [--frames 10] [--trials 50]
+  python benchmarks/bench_align.py kitti [--kitti-dir ../shared/kitti] [--trials 20]
+  python benchmarks/bench_align.py basin [--frames 10] [--trials-per-level 8] [--png docs/images/align_basin.png]
+
+Each trial starts ``refine_extrinsic`` from ``T_init = H @ T_true`` with
+``H = T(t) @ R_xyz(r)`` drawn per axis uniformly in ``+-max_translation`` /
+``+-max_rotation`` (``--max-cm`` 20, ``--max-deg`` 2 by default), and
+measures the error ``E = T_est @ inv(T_true)``: ``|t_E|`` in cm and the
+rotation angle of ``E`` in degrees. ``synthetic``: seeds 0.. of
+``lccnet_jax.data.synthetic`` (one KITTI rig); ``kitti``: the 11 frames of
+odometry sequence 90 against the official calibration. Prints median / p90
+errors, the fraction within 2 cm / 0.2 deg, the wall time of the first call
+(compilation included) and the median of the others. ``basin``: success rate
+(within 2 cm / 0.2 deg) against the start's scale, up to +-50 cm / +-5 deg,
+as a PNG. ``--json PATH`` writes the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+
+from lccnet_jax.align import refine_extrinsic
+from lccnet_jax.geometry import init_from_params
+
+SUCCESS_CM, SUCCESS_DEG = 2.0, 0.2
+
+
+def _synthetic(frames: int):
+    from lccnet_jax.data.synthetic import synthetic_frame
+
+    fr = [synthetic_frame(s) for s in range(frames)]
+    return [f.image for f in fr], [f.points_lidar for f in fr], fr[0].K, fr[0].T_cam_lidar
+
+
+def _kitti(root: str):
+    from lccnet_jax.data import KittiOdometry
+
+    fr = list(KittiOdometry(os.path.join(root, "odometry"), 90))
+    return [f.image for f in fr], [f.points_lidar for f in fr], fr[0].K, fr[0].T_cam_lidar
+
+
+def _error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    E = T_est @ np.linalg.inv(T_true)
+    angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+    return float(np.linalg.norm(E[:3, 3]) * 100.0), float(angle)
+
+
+def _trials(data, starts: np.ndarray) -> dict:
+    images, clouds, K, T_true = data
+    init, final, times = [], [], []
+    for k, p in enumerate(starts):
+        T_init = np.asarray(init_from_params(p), np.float64) @ T_true
+        t0 = time.perf_counter()
+        res = refine_extrinsic(images, clouds, K, T_init)
+        times.append(time.perf_counter() - t0)
+        init.append(_error(T_init, T_true))
+        final.append(_error(res.T_cam_lidar, T_true))
+        print(f"  trial {k:3d}: start {init[-1][0]:6.2f} cm {init[-1][1]:.3f} deg -> "
+              f"{final[-1][0]:6.3f} cm {final[-1][1]:.4f} deg  ({times[-1]:.1f} s)", flush=True)
+    final = np.asarray(final)
+    ok = (final[:, 0] <= SUCCESS_CM) & (final[:, 1] <= SUCCESS_DEG)
+    return {
+        "trials": len(starts),
+        "median_cm": float(np.median(final[:, 0])), "median_deg": float(np.median(final[:, 1])),
+        "p90_cm": float(np.percentile(final[:, 0], 90)), "p90_deg": float(np.percentile(final[:, 1], 90)),
+        "success_rate": float(ok.mean()),
+        "first_call_s": times[0], "median_call_s": float(np.median(times[1:])) if len(times) > 1 else None,
+        "frames": len(images),
+    }
+
+
+def _starts(rng, n: int, max_cm: float, max_deg: float) -> np.ndarray:
+    u = rng.uniform(-1.0, 1.0, size=(n, 6))
+    return u * np.r_[[max_cm / 100.0] * 3, [np.radians(max_deg)] * 3]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("mode", choices=["synthetic", "kitti", "basin"])
+    ap.add_argument("--frames", type=int, default=10)
+    ap.add_argument("--trials", type=int, default=None)
+    ap.add_argument("--trials-per-level", type=int, default=8)
+    ap.add_argument("--max-cm", type=float, default=20.0)
+    ap.add_argument("--max-deg", type=float, default=2.0)
+    ap.add_argument("--kitti-dir", default=os.path.join(os.path.dirname(__file__), "..", "..", "shared", "kitti"))
+    ap.add_argument("--png", default="docs/images/align_basin.png")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args()
+    rng = np.random.default_rng(a.seed)
+    if a.mode == "kitti":
+        data = _kitti(a.kitti_dir)
+        out = _trials(data, _starts(rng, a.trials or 20, a.max_cm, a.max_deg))
+    elif a.mode == "synthetic":
+        data = _synthetic(a.frames)
+        out = _trials(data, _starts(rng, a.trials or 50, a.max_cm, a.max_deg))
+    else:
+        data = _synthetic(a.frames)
+        levels = [0.2, 0.4, 0.6, 0.8, 1.0]
+        out = {"scale_of_50cm_5deg": levels, "success_rate": [], "median_cm": [], "median_deg": []}
+        for s in levels:
+            print(f"start scale {s:.1f}: +-{50 * s:.0f} cm / +-{5 * s:.1f} deg", flush=True)
+            r = _trials(data, _starts(rng, a.trials_per_level, 50.0 * s, 5.0 * s))
+            for key in ("success_rate", "median_cm", "median_deg"):
+                out[key].append(r[key])
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
+        ax.plot([50 * s for s in levels], [100 * r for r in out["success_rate"]], "o-")
+        ax.set_xlabel("start error per axis: +-X cm and +-X/10 deg (uniform)")
+        ax.set_ylabel(f"trials within {SUCCESS_CM:g} cm / {SUCCESS_DEG:g} deg (%)")
+        ax.set_ylim(-5, 105)
+        ax.set_title(f"refine_extrinsic basin, {a.frames} synthetic frames, {a.trials_per_level} trials/point")
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        os.makedirs(os.path.dirname(a.png) or ".", exist_ok=True)
+        fig.savefig(a.png)
+        out["png"] = a.png
+    print(json.dumps(out, indent=1))
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,19 @@
+"""Targetless LiDAR-camera extrinsic refinement by differentiable edge alignment.
+
+- :func:`refine_extrinsic`: images + scans + ``K`` + ``T_init`` -> refined
+  ``T_cam_lidar``, per-frame residuals and an observability report.
+- :mod:`lccnet_jax.align.objective`: the pose-differentiable objective
+  (bilinear sampling of an edge-distance field at projected LiDAR edge
+  points, robust loss, Z-buffer occlusion), pure ``jnp``.
+- :mod:`lccnet_jax.align.edges`: LiDAR depth-jump points and image
+  edge-distance fields.
+"""
+
+from lccnet_jax.align.edges import beam_index, edge_distance_field, grey_image, lidar_edge_points
+from lccnet_jax.align.objective import active_points, alignment_objective, bilinear_sample, pose_from_params, robust_loss
+from lccnet_jax.align.refine import AXES, AlignResult, Observability, refine_extrinsic
+
+__all__ = [
+    "AXES", "AlignResult", "beam_index", "Observability", "active_points", "alignment_objective", "bilinear_sample",
+    "edge_distance_field", "grey_image", "lidar_edge_points", "pose_from_params", "refine_extrinsic", "robust_loss",
+]

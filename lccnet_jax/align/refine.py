@@ -1,0 +1,299 @@
+"""Targetless multi-frame extrinsic refinement: :func:`refine_extrinsic`.
+
+One extrinsic shared by every frame is refined from ``T_init`` by minimising
+:func:`lccnet_jax.align.objective.alignment_objective` coarse to fine
+(robust scale and image blur from ``blur_levels_px``, by default 32 -> 2 px,
+so that a start a few degrees off still sees a slope). Each level runs
+``rounds`` rounds; a round recomputes the active points (in view, not
+occluded in the Z-buffer) at the current pose and then runs one jitted
+optimisation: Adam (cosine-decayed step) followed by L-BFGS with a zoom line
+search (optax), all inside ``lax.fori_loop``. The trust region is a box on
+the correction of ``T_init``: every iterate is clipped to
+``+-max_correction_m`` per translation axis and ``+-max_correction_deg``
+per rotation axis.
+
+Host work: input checks, LiDAR edge extraction (once per scan), cropping the
+scans to the view of ``T_init`` (with a margin), the image edge-distance
+fields (OpenCV), padding frames to common point counts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from lccnet_jax.align import objective as obj
+from lccnet_jax.align.edges import edge_distance_field, grey_image, lidar_edge_points
+from lccnet_jax.geometry import in_image, project_points, transform_points
+
+AXES = ("tx", "ty", "tz", "rx", "ry", "rz")
+_UNITS = np.array([obj.TRANSLATION_UNIT_M] * 3 + [obj.ROTATION_UNIT_RAD] * 3)
+
+
+@dataclasses.dataclass(frozen=True)
+class Observability:
+    """How well the frames constrain each direction, at the final pose and finest level.
+
+    Attributes:
+      hessian: ``(6, 6)`` Hessian of the objective in ``(tx, ty, tz)`` metres
+        and ``(rx, ry, rz)`` radians (a left correction, camera frame).
+      eigenvalues: ``(6,)`` ascending eigenvalues of ``hessian``.
+      eigenvectors: ``(6, 6)``; column ``k`` belongs to ``eigenvalues[k]``.
+      axis_curvature: ``{axis: hessian[i, i]}``.
+      weakest_direction: ``{axis: component}`` of the eigenvector of the
+        smallest eigenvalue: the direction the frames constrain least.
+    """
+
+    hessian: np.ndarray
+    eigenvalues: np.ndarray
+    eigenvectors: np.ndarray
+    axis_curvature: dict
+    weakest_direction: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class AlignResult:
+    """Output of :func:`refine_extrinsic`.
+
+    Attributes:
+      T_cam_lidar: ``(4, 4)`` float64 refined extrinsic.
+      correction: ``(6,)`` ``(tx, ty, tz)`` metres and ``(rx, ry, rz)``
+        radians with ``T_cam_lidar = [exp(r) | t] @ T_init``.
+      frame_loss: ``(F,)`` mean robust loss per frame at the finest level
+        (NaN for unused frames).
+      frame_median_px: ``(F,)`` median distance, pixels, of each frame's
+        active edge points to the nearest image edge.
+      frame_points: ``(F,)`` active edge points per frame at the end.
+      unused_frames: ``((index, reason), ...)`` frames given no weight.
+      objective: ``(levels * rounds,)`` objective after each round.
+      observability: :class:`Observability`.
+    """
+
+    T_cam_lidar: np.ndarray
+    correction: np.ndarray
+    frame_loss: np.ndarray
+    frame_median_px: np.ndarray
+    frame_points: np.ndarray
+    unused_frames: tuple
+    objective: np.ndarray
+    observability: Observability
+
+
+def _check_rigid(T_init) -> np.ndarray:
+    T = np.asarray(T_init, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"T_init must be a finite (4, 4) matrix, got shape {T.shape}")
+    R = T[:3, :3]
+    err = np.abs(R.T @ R - np.eye(3)).max()
+    if err > 1e-4 or np.linalg.det(R) < 0 or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9:
+        raise ValueError(
+            f"T_init must be rigid ([[R, t], [0, 0, 0, 1]], R a rotation): |R^T R - I| = {err:.2e}, "
+            f"det R = {np.linalg.det(R):.4f}, last row {T[3].tolist()}"
+        )
+    return T
+
+
+def _check_inputs(images, clouds, K):
+    if not isinstance(images, (list, tuple)) or not isinstance(clouds, (list, tuple)):
+        raise ValueError("images and clouds must be lists (one entry per frame)")
+    if len(images) != len(clouds):
+        raise ValueError(f"images and clouds must have the same length, got {len(images)} and {len(clouds)}")
+    if not images:
+        raise ValueError("images and clouds are empty: need at least one frame")
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"K must be a finite (3, 3) pinhole matrix with positive focal lengths, got {K.tolist()}")
+    hw = None
+    for i, (im, pc) in enumerate(zip(images, clouds)):
+        im = np.asarray(im)
+        if im.dtype != np.uint8 or im.ndim not in (2, 3) or (im.ndim == 3 and im.shape[2] != 3):
+            raise ValueError(f"images[{i}] must be (H, W, 3) or (H, W) uint8, got {im.shape} {im.dtype}")
+        if hw is None:
+            hw = im.shape[:2]
+        elif im.shape[:2] != hw:
+            raise ValueError(f"images[{i}] is {im.shape[:2]}, images[0] is {hw}: one camera, one size")
+        pc = np.asarray(pc)
+        if pc.ndim != 2 or pc.shape[1] not in (3, 4):
+            raise ValueError(f"clouds[{i}] must be (N, 3) or (N, 4), got {pc.shape}")
+        if pc.shape[0] == 0:
+            raise ValueError(f"clouds[{i}] is empty")
+    return K, (int(hw[0]), int(hw[1]))
+
+
+def _pad(arrays: list[np.ndarray], minimum: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(F, n, 3)`` zero-padded points and ``(F, n)`` validity, ``n`` a power of two (few compilations)."""
+    n = max(minimum, 1 << int(np.ceil(np.log2(max(max(len(a) for a in arrays), 1)))))
+    out = np.zeros((len(arrays), n, 3), np.float32)
+    valid = np.zeros((len(arrays), n), bool)
+    for i, a in enumerate(arrays):
+        out[i, : len(a)] = a
+        valid[i, : len(a)] = True
+    return out, valid
+
+
+def _prepare_frame(i, cloud, K, T_init, hw, view_margin):
+    """Edge points and the scan, both cropped to the view of ``T_init`` widened by ``view_margin``."""
+    pts = np.asarray(cloud, dtype=np.float32)[:, :3]
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) == 0:
+        raise ValueError(f"clouds[{i}] has no finite points")
+    edges = lidar_edge_points(pts)
+    if len(edges) == 0:
+        raise ValueError(f"clouds[{i}]: no depth-jump edge points (is the cloud in scan order?)")
+    H, W = hw
+    T = jnp.asarray(T_init, jnp.float32)
+    K = jnp.asarray(K, jnp.float32)
+
+    def views(p):
+        uv, z = project_points(transform_points(T, jnp.asarray(p)), K)
+        shift = jnp.asarray([view_margin * W, view_margin * H])
+        near = in_image(uv + shift, z, (H * (1 + 2 * view_margin), W * (1 + 2 * view_margin)))
+        return np.asarray(near), np.asarray(in_image(uv, z, hw))
+
+    edge_near, edge_in = views(edges)
+    if not edge_in.any():
+        raise ValueError(f"clouds[{i}]: none of its {len(edges)} edge points projects into the image at T_init")
+    return edges[edge_near], pts[views(pts)[0]]
+
+
+@functools.partial(jax.jit, static_argnames=("image_hw",))
+def _active(x, T_ref, edge_pts, edge_valid, cloud, cloud_valid, K, *, image_hw):
+    fn = lambda e, ev, c, cv: obj.active_points(x, T_ref, e, ev, c, cv, K, image_hw=image_hw)  # noqa: E731
+    return jax.vmap(fn)(edge_pts, edge_valid, cloud, cloud_valid)
+
+
+@functools.partial(jax.jit, static_argnames=("adam_steps", "lbfgs_steps"))
+def _optimise(x, T_ref, points, weights, fields, K, scale, lr, bound, *, adam_steps, lbfgs_steps):
+    """One round: Adam then L-BFGS on the fixed active set, iterates clipped to ``+-bound``."""
+    f = lambda p: obj.alignment_objective(p, T_ref, points, weights, fields, K, scale)  # noqa: E731
+    adam = optax.adam(optax.cosine_decay_schedule(lr, max(adam_steps, 1), alpha=0.05))
+
+    def adam_body(_, carry):
+        p, st = carry
+        upd, st = adam.update(jax.grad(f)(p), st, p)
+        return jnp.clip(optax.apply_updates(p, upd), -bound, bound), st
+
+    x, _ = jax.lax.fori_loop(0, adam_steps, adam_body, (x, adam.init(x)))
+    lbfgs = optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=12))
+    value_and_grad = optax.value_and_grad_from_state(f)
+
+    def lbfgs_body(_, carry):
+        p, st = carry
+        value, grad = value_and_grad(p, state=st)
+        upd, st = lbfgs.update(grad, st, p, value=value, grad=grad, value_fn=f)
+        return jnp.clip(optax.apply_updates(p, upd), -bound, bound), st
+
+    x, _ = jax.lax.fori_loop(0, lbfgs_steps, lbfgs_body, (x, lbfgs.init(x)))
+    return x, f(x)
+
+
+@jax.jit
+def _residuals(x, T_ref, points, weights, fields, K, scale):
+    num, den = obj.frame_losses(x, T_ref, points, weights, fields, K, scale)
+    d = jax.vmap(lambda p, fl: obj.edge_distances(x, T_ref, p, fl, K))(points, fields)
+    hess = jax.hessian(lambda p: obj.alignment_objective(p, T_ref, points, weights, fields, K, scale))(x)
+    return num / jnp.maximum(den, 1.0), d, hess
+
+
+def refine_extrinsic(
+    images,
+    clouds,
+    K,
+    T_init,
+    *,
+    blur_levels_px: tuple[float, ...] = (32.0, 16.0, 8.0, 4.0, 2.0),
+    rounds: int = 2,
+    adam_steps: int = 100,
+    lbfgs_steps: int = 20,
+    max_correction_m: float = 0.6,
+    max_correction_deg: float = 6.0,
+    min_points: int = 30,
+    view_margin: float = 0.25,
+) -> AlignResult:
+    """Refines one extrinsic shared by all frames from image and LiDAR edges.
+
+    Args:
+      images: list of ``F`` images, ``(H, W, 3)`` RGB or ``(H, W)`` grey uint8,
+        all of one camera (one size).
+      clouds: list of ``F`` scans, ``(N, 3)`` or ``(N, 4)`` (the 4th column,
+        reflectance, is ignored) LiDAR-frame points in metres, in scan order.
+      K: ``(3, 3)`` intrinsics, pixels.
+      T_init: ``(4, 4)`` initial ``T_cam_lidar``.
+      blur_levels_px: coarse-to-fine robust scales, pixels; the image blur
+        of each level is a quarter of it.
+      rounds: active-set recomputations (Z-buffer) per level.
+      adam_steps, lbfgs_steps: optimiser iterations per round.
+      max_correction_m, max_correction_deg: trust region per axis around ``T_init``.
+      min_points: frames with fewer active edge points get no weight (reported).
+      view_margin: scans are cropped to the view of ``T_init`` widened by this
+        fraction of the image size on each side.
+
+    Returns:
+      :class:`AlignResult`.
+
+    Raises:
+      ValueError: mismatched or empty lists, bad shapes or dtypes, images of
+        different sizes, a non-rigid ``T_init``, an empty scan, a scan
+        without edge points or none of them in view, no usable frame.
+    """
+    K, hw = _check_inputs(images, clouds, K)
+    T_init = _check_rigid(T_init)
+    if not blur_levels_px or min(blur_levels_px) <= 0:
+        raise ValueError(f"blur_levels_px must be positive pixel scales, got {blur_levels_px}")
+    if max_correction_m <= 0 or max_correction_deg <= 0:
+        raise ValueError(f"max_correction_m and max_correction_deg must be > 0, got {max_correction_m}, {max_correction_deg}")
+    prepared = [_prepare_frame(i, c, K, T_init, hw, view_margin) for i, c in enumerate(clouds)]
+    edge_pts, edge_valid = _pad([p[0] for p in prepared], 512)
+    cloud, cloud_valid = _pad([p[1] for p in prepared], 4096)
+    greys = [grey_image(im) for im in images]
+    T_ref = jnp.asarray(T_init, jnp.float32)
+    K_j = jnp.asarray(K, jnp.float32)
+    bound = jnp.asarray(np.r_[[max_correction_m] * 3, [np.deg2rad(max_correction_deg)] * 3] / _UNITS, jnp.float32)
+    x = jnp.zeros(6, jnp.float32)
+    history, unused = [], {}
+    for level in blur_levels_px:
+        fields = jnp.asarray(np.stack([edge_distance_field(g, blur_px=level / 4.0) for g in greys]))
+        for _ in range(rounds):
+            active = np.asarray(_active(x, T_ref, edge_pts, edge_valid, cloud, cloud_valid, K_j, image_hw=hw))
+            counts = active.sum(axis=1)
+            for i in np.flatnonzero(counts < min_points):
+                unused[int(i)] = f"{int(counts[i])} active edge points (< min_points={min_points}) at blur {level:g} px"
+            use = counts >= min_points
+            if not use.any():
+                raise ValueError(f"no frame has >= {min_points} active edge points at blur {level:g} px; counts {counts.tolist()}")
+            weights = jnp.asarray(active & use[:, None], jnp.float32)
+            x, value = _optimise(
+                x, T_ref, edge_pts, weights, fields, K_j, jnp.float32(level), jnp.float32(0.003 * level), bound,
+                adam_steps=adam_steps, lbfgs_steps=lbfgs_steps,
+            )
+            history.append(float(value))
+    frame_loss, dist, hess = _residuals(x, T_ref, edge_pts, weights, fields, K_j, jnp.float32(blur_levels_px[-1]))
+    frame_loss, dist, weights_np = np.asarray(frame_loss, np.float64), np.asarray(dist), np.asarray(weights) > 0
+    median_px = np.array([np.median(dist[i][weights_np[i]]) if weights_np[i].any() else np.nan for i in range(len(images))])
+    frame_loss[~use] = np.nan
+    correction = np.asarray(x, np.float64) * _UNITS
+    T = np.asarray(obj.pose_from_params(jnp.asarray(x, jnp.float32), jnp.eye(4, dtype=jnp.float32)), np.float64)
+    hess_phys = np.asarray(hess, np.float64) / np.outer(_UNITS, _UNITS)
+    evals, evecs = np.linalg.eigh(0.5 * (hess_phys + hess_phys.T))
+    observability = Observability(
+        hessian=hess_phys,
+        eigenvalues=evals,
+        eigenvectors=evecs,
+        axis_curvature={a: float(hess_phys[k, k]) for k, a in enumerate(AXES)},
+        weakest_direction={a: float(evecs[k, 0]) for k, a in enumerate(AXES)},
+    )
+    return AlignResult(
+        T_cam_lidar=T @ T_init,
+        correction=correction,
+        frame_loss=frame_loss,
+        frame_median_px=median_px,
+        frame_points=weights_np.sum(axis=1),
+        unused_frames=tuple(sorted(unused.items())),
+        objective=np.asarray(history),
+        observability=observability,
+    )
