@@ -53,18 +53,19 @@ def _error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(E[:3, 3]) * 100.0), float(angle)
 
 
-def _trials(data, starts: np.ndarray) -> dict:
+def _trials(data, starts: np.ndarray, **options) -> dict:
     images, clouds, K, T_true = data
     init, final, times = [], [], []
     for k, p in enumerate(starts):
         T_init = np.asarray(init_from_params(p), np.float64) @ T_true
         t0 = time.perf_counter()
-        res = refine_extrinsic(images, clouds, K, T_init)
+        res = refine_extrinsic(images, clouds, K, T_init, **options)
         times.append(time.perf_counter() - t0)
         init.append(_error(T_init, T_true))
         final.append(_error(res.T_cam_lidar, T_true))
         print(f"  trial {k:3d}: start {init[-1][0]:6.2f} cm {init[-1][1]:.3f} deg -> "
-              f"{final[-1][0]:6.3f} cm {final[-1][1]:.4f} deg  ({times[-1]:.1f} s)", flush=True)
+              f"{final[-1][0]:6.3f} cm {final[-1][1]:.4f} deg  ({times[-1]:.1f} s)  "
+              f"correction {np.round(res.correction * np.r_[[100] * 3, [np.degrees(1)] * 3], 2).tolist()} (cm, deg)", flush=True)
     final = np.asarray(final)
     ok = (final[:, 0] <= SUCCESS_CM) & (final[:, 1] <= SUCCESS_DEG)
     return {
@@ -93,22 +94,27 @@ def main() -> None:
     ap.add_argument("--kitti-dir", default=os.path.join(os.path.dirname(__file__), "..", "..", "shared", "kitti"))
     ap.add_argument("--png", default="docs/images/align_basin.png")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--levels", type=float, nargs="+", default=None, help="blur_levels_px (default: the library's)")
+    ap.add_argument("--edge-percentile", type=float, default=None, help="edge_percentile (default: the library's)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
+    opts = {"blur_levels_px": tuple(a.levels)} if a.levels else {}
+    if a.edge_percentile is not None:
+        opts["edge_percentile"] = a.edge_percentile
     rng = np.random.default_rng(a.seed)
     if a.mode == "kitti":
         data = _kitti(a.kitti_dir)
-        out = _trials(data, _starts(rng, a.trials or 20, a.max_cm, a.max_deg))
+        out = _trials(data, _starts(rng, a.trials or 20, a.max_cm, a.max_deg), **opts)
     elif a.mode == "synthetic":
         data = _synthetic(a.frames)
-        out = _trials(data, _starts(rng, a.trials or 50, a.max_cm, a.max_deg))
+        out = _trials(data, _starts(rng, a.trials or 50, a.max_cm, a.max_deg), **opts)
     else:
         data = _synthetic(a.frames)
         levels = [0.2, 0.4, 0.6, 0.8, 1.0]
         out = {"scale_of_50cm_5deg": levels, "success_rate": [], "median_cm": [], "median_deg": []}
         for s in levels:
             print(f"start scale {s:.1f}: +-{50 * s:.0f} cm / +-{5 * s:.1f} deg", flush=True)
-            r = _trials(data, _starts(rng, a.trials_per_level, 50.0 * s, 5.0 * s))
+            r = _trials(data, _starts(rng, a.trials_per_level, 50.0 * s, 5.0 * s), **opts)
             for key in ("success_rate", "median_cm", "median_deg"):
                 out[key].append(r[key])
         import matplotlib

@@ -1,20 +1,20 @@
 """The alignment objective and the multi-frame refinement on tiny inputs.
 
-References: bilinear sampling against ``cv2.remap`` (INTER_LINEAR, replicated
-border, 1e-4); LiDAR silhouette points against a plain Python loop over the
-scan (exact up to float32 rounding, 1e-5 m); the objective's pose gradient
-against float64 central differences (1e-6); the refinement recovers a known
-perturbation of a hand-built scene (within 1 cm / 0.1 deg); the bad-input
-errors name the argument.
+References: bilinear sampling against ``scipy.ndimage.map_coordinates``
+(order 1, replicated border, 1e-5); LiDAR silhouette points against a plain
+Python loop over the scan (float32 rounding, 1e-5 m); the objective's pose
+gradient against float64 central differences (1e-6); the refinement
+recovers a known perturbation of a hand-built scene (7 cm / 1.1 deg in,
+< 4 cm / 0.25 deg out); the bad-input errors name the argument.
 """
 
 from __future__ import annotations
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.ndimage import map_coordinates
 
 from lccnet_jax import align
 from lccnet_jax.align import objective as obj
@@ -63,13 +63,16 @@ def _scene(seed: int):
     return image.reshape(HW).astype(np.uint8), cloud
 
 
-def test_bilinear_sample_matches_cv2_remap():
+def test_bilinear_sample_matches_scipy_map_coordinates():
+    """scipy's order-1 spline with mode "nearest" (border replicated) is exact bilinear interpolation."""
     rng = np.random.default_rng(0)
-    field = rng.normal(size=(13, 17)).astype(np.float32)
+    field = rng.normal(size=(13, 17, 2)).astype(np.float32)
     uv = rng.uniform(-1.0, 18.0, size=(200, 2)).astype(np.float32)
-    want = cv2.remap(field, uv[:, 0:1] - 0.5, uv[:, 1:2] - 0.5, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
+    coords = [uv[:, 1] - 0.5, uv[:, 0] - 0.5]  # rows, columns; pixel centres at half-integers
+    want = np.stack([map_coordinates(field[..., c].astype(np.float64), coords, order=1, mode="nearest") for c in range(2)], -1)
     for fn in (align.bilinear_sample, jax.jit(align.bilinear_sample)):
-        np.testing.assert_allclose(np.asarray(fn(jnp.asarray(field), jnp.asarray(uv))), want, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(fn(jnp.asarray(field), jnp.asarray(uv))), want, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(fn(jnp.asarray(field[..., 1]), jnp.asarray(uv))), want[:, 1], atol=1e-5)
 
 
 def _edge_points_loop(points, *, jump=0.5, ratio=0.05, across=0.3, gap_deg=1.0):
@@ -81,14 +84,16 @@ def _edge_points_loop(points, *, jump=0.5, ratio=0.05, across=0.3, gap_deg=1.0):
     for k in range(1, len(pts)):  # this sector scan sweeps upwards in azimuth
         beam.append(beam[-1] + (abs(az[k] - az[k - 1]) > np.pi or az[k] - az[k - 1] < -np.deg2rad(10)))
     wrap = lambda a: abs((a + np.pi) % (2 * np.pi) - np.pi)  # noqa: E731
-    out = []
+    out, kind = [], []
 
     def emit(i, j):
         d = np.asarray(pts[i]) / rng_[i] + np.asarray(pts[j]) / rng_[j]
         out.append(d / np.linalg.norm(d) * rng_[i])
+        kind.append(0)
 
     def emit_near(i, j):
         out.append(np.asarray(pts[i]))
+        kind.append(1)
 
     for shift in (1, -1):
         for i in range(len(pts)):
@@ -96,32 +101,37 @@ def _edge_points_loop(points, *, jump=0.5, ratio=0.05, across=0.3, gap_deg=1.0):
             if 0 <= j < len(pts) and beam[j] == beam[i] and wrap(az[j] - az[i]) <= np.deg2rad(gap_deg):
                 if rng_[j] - rng_[i] > max(jump, ratio * rng_[i]):
                     emit(i, j)
+    members = {}
+    for j, b in enumerate(beam):
+        members.setdefault(b, []).append(j)
     for step in (1, -1):
         for i in range(len(pts)):
-            cands = [j for j in range(len(pts)) if beam[j] == beam[i] + step]
+            cands = members.get(beam[i] + step, [])
             if not cands:
                 continue
             j = min(cands, key=lambda c: wrap(az[c] - az[i]))
             if wrap(az[j] - az[i]) <= np.deg2rad(gap_deg) and rng_[j] - rng_[i] > max(jump, across * rng_[i]):
                 emit_near(i, j)
-    return np.asarray(out).reshape(-1, 3)
+    return np.asarray(out).reshape(-1, 3), np.asarray(kind)
 
 
 def test_lidar_edge_points_match_a_loop():
     _, cloud = _scene(0)
-    sub = cloud.reshape(64, -1, 3)[20:36, ::3].reshape(-1, 3)  # 16 beams x 120 returns
-    got = align.lidar_edge_points(sub)
-    want = _edge_points_loop(sub)
-    assert len(want) > 10
+    sub = cloud.reshape(64, -1, 3)[:, ::3].reshape(-1, 3)  # 64 beams x 120 returns
+    got, got_kind = align.lidar_edge_points(sub)
+    want, want_kind = _edge_points_loop(sub)
+    assert (want_kind == 0).sum() > 10 and (want_kind == 1).sum() > 10
     np.testing.assert_allclose(got, want, atol=1e-5)
+    np.testing.assert_array_equal(got_kind, want_kind)
 
 
 def test_objective_gradient_matches_finite_differences():
     image, cloud = _scene(1)
-    edges = align.lidar_edge_points(cloud)
+    edges, kind = align.lidar_edge_points(cloud)
     field = align.edge_distance_field(align.grey_image(image), blur_px=2.0)
     with jax.enable_x64(True):
-        args = (jnp.asarray(T_CAM_LIDAR), jnp.asarray(edges[None], jnp.float64), jnp.ones((1, len(edges))),
+        weights = jnp.asarray(np.eye(2)[kind][None])
+        args = (jnp.asarray(T_CAM_LIDAR), jnp.asarray(edges[None], jnp.float64), weights,
                 jnp.asarray(field[None], jnp.float64), jnp.asarray(K), jnp.float64(8.0))
         f = lambda x: obj.alignment_objective(x, *args)  # noqa: E731
         x0 = jnp.asarray([0.3, -0.2, 0.1, 0.2, -0.3, 0.1])

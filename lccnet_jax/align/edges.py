@@ -61,6 +61,9 @@ def _nearest_in_beam(az: np.ndarray, beam: np.ndarray, target_beam: np.ndarray) 
     return idx, gap
 
 
+ALONG_BEAM, ACROSS_BEAM = 0, 1
+
+
 def lidar_edge_points(
     points_lidar: np.ndarray,
     *,
@@ -68,7 +71,7 @@ def lidar_edge_points(
     min_jump_ratio: float = 0.05,
     across_beam_ratio: float = 0.3,
     max_azimuth_gap_deg: float = 1.0,
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """Silhouette points of one scan from its depth jumps (host, numpy).
 
     A pair of neighbouring returns ``(i, j)`` marks a silhouette when ``j`` is
@@ -100,9 +103,12 @@ def lidar_edge_points(
       max_azimuth_gap_deg: largest azimuth difference of neighbours, degrees.
 
     Returns:
-      ``(M, 3)`` float32 LiDAR-frame silhouette points, one per pair, ordered
-      along-beam pairs (previous, then next neighbour), then across-beam pairs
-      (beam below in index, then above), each in scan order of ``i``.
+      ``points``: ``(M, 3)`` float32 LiDAR-frame silhouette points, one per
+      pair, ordered along-beam pairs (previous, then next neighbour), then
+      across-beam pairs (beam below in index, then above), each in scan order
+      of ``i``.
+      ``kind``: ``(M,)`` int32, ``ALONG_BEAM`` (0: a roughly vertical
+      silhouette in the image) or ``ACROSS_BEAM`` (1: roughly horizontal).
     """
     p = np.asarray(points_lidar, dtype=np.float64)
     if p.ndim != 2 or p.shape[-1] != 3:
@@ -125,15 +131,16 @@ def lidar_edge_points(
         ok = j >= 0
         j = np.where(ok, j, 0)
         pairs.append((ok & (gap <= max_gap) & (r[j] - r > across), j))
-    out = []
+    out, kind = [], []
     for k, (mask, j) in enumerate(pairs):
         i = np.flatnonzero(mask)
+        kind.append(np.full(len(i), ALONG_BEAM if k < 2 else ACROSS_BEAM, np.int32))
         if k >= 2:  # across beams: the near return itself
             out.append(p[i])
             continue
         bis = p[i] / r[i, None] + p[j[i]] / r[j[i], None]
         out.append(bis / np.linalg.norm(bis, axis=1, keepdims=True) * r[i, None])
-    return np.concatenate(out).astype(np.float32)
+    return np.concatenate(out).astype(np.float32), np.concatenate(kind)
 
 
 def grey_image(image: np.ndarray) -> np.ndarray:
@@ -150,15 +157,20 @@ def edge_distance_field(
     blur_px: float,
     edge_percentile: float = 85.0,
 ) -> np.ndarray:
-    """Distance (pixels) from each pixel to the nearest image edge at one blur level.
+    """Distance (pixels) from each pixel to the nearest image edge of each orientation, at one blur level.
 
     Steps: Gaussian blur with standard deviation ``blur_px`` (at least 1 px),
     Canny with hysteresis thresholds ``(0.5, 1) * P`` where ``P`` is the
-    ``edge_percentile`` percentile of the blurred image's gradient magnitude,
-    ``cv2.distanceTransform`` (L2, exact), averaged with the same computed on
-    the image turned by 180 degrees (removes Canny's half-pixel tie bias),
-    then a Gaussian of ``blur_px / 4`` (at least 0.5 px) to round off the
-    ridges between edges.
+    ``edge_percentile`` percentile of the blurred image's gradient magnitude;
+    the edge pixels are split by gradient direction into channel 0
+    (``|gx| >= |gy| / 2``: roughly vertical edges, matched by ``ALONG_BEAM``
+    LiDAR points) and channel 1 (``|gy| >= |gx| / 2``: roughly horizontal,
+    matched by ``ACROSS_BEAM``; diagonals are in both), then
+    ``cv2.distanceTransform`` (L2, exact) per channel, averaged with the same
+    computed on the image turned by 180 degrees (removes Canny's half-pixel
+    tie bias), then a Gaussian of ``blur_px / 4`` (at least 0.5 px) to round
+    off the ridges between edges. Matching by orientation keeps a silhouette
+    from being pulled onto crossing texture edges.
 
     Args:
       grey: ``(H, W)`` float grey image in [0, 255].
@@ -166,8 +178,8 @@ def edge_distance_field(
       edge_percentile: gradient-magnitude percentile of the Canny high threshold.
 
     Returns:
-      ``(H, W)`` float32 distance in pixels (pixel ``(i, j)`` is the value at
-      the pixel centre ``(u, v) = (j + 0.5, i + 0.5)``).
+      ``(H, W, 2)`` float32 distances in pixels (pixel ``(i, j)`` is the value
+      at the pixel centre ``(u, v) = (j + 0.5, i + 0.5)``).
     """
     sigma = max(float(blur_px), 1.0)
     blurred = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), sigma)
@@ -176,7 +188,8 @@ def edge_distance_field(
     # bias. The same on the image turned by 180 degrees breaks it the other
     # way; the mean of both distance maps is centred on the step.
     dist = 0.5 * (_canny_distance(blurred, edge_percentile) + _canny_distance(blurred[::-1, ::-1], edge_percentile)[::-1, ::-1])
-    return cv2.GaussianBlur(dist.astype(np.float32), (0, 0), max(sigma / 4.0, 0.5)).astype(np.float32)
+    smooth = max(sigma / 4.0, 0.5)
+    return np.stack([cv2.GaussianBlur(np.ascontiguousarray(dist[..., c]), (0, 0), smooth) for c in range(2)], -1).astype(np.float32)
 
 
 def _canny_distance(blurred: np.ndarray, edge_percentile: float) -> np.ndarray:
@@ -184,7 +197,11 @@ def _canny_distance(blurred: np.ndarray, edge_percentile: float) -> np.ndarray:
     gx = cv2.Sobel(blurred, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(blurred, cv2.CV_32F, 0, 1, ksize=3)
     high = max(float(np.percentile(np.hypot(gx, gy), edge_percentile)), 1e-3)
-    edges = cv2.Canny(gx.astype(np.int16), gy.astype(np.int16), 0.5 * high, high, L2gradient=True)
-    if not edges.any():
-        return np.full(blurred.shape, float(max(blurred.shape)), np.float32)
-    return cv2.distanceTransform((edges == 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    edges = cv2.Canny(gx.astype(np.int16), gy.astype(np.int16), 0.5 * high, high, L2gradient=True) > 0
+    out = []
+    for channel in (edges & (np.abs(gx) >= 0.5 * np.abs(gy)), edges & (np.abs(gy) >= 0.5 * np.abs(gx))):
+        if not channel.any():
+            out.append(np.full(blurred.shape, float(max(blurred.shape)), np.float32))
+        else:
+            out.append(cv2.distanceTransform((~channel).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE))
+    return np.stack(out, -1)

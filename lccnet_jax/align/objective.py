@@ -7,7 +7,8 @@ scaled units so that one unit is ``TRANSLATION_UNIT_M`` or
 rotation vector, camera frame).
 
 Per frame, the LiDAR edge points go through ``T_cam_lidar(x)`` and ``K`` to
-pixels; the image edge-distance field is sampled there bilinearly (pixels),
+pixels; the image edge-distance field of the point's edge orientation is
+sampled there bilinearly (pixels),
 and each point pays the Geman-McClure loss ``d^2 / (d^2 + s^2)`` at scale
 ``s`` (pixels, the blur level): quadratic near an edge, bounded far from one,
 so outliers and texture edges cannot dominate. The objective is the mean
@@ -45,18 +46,20 @@ def bilinear_sample(field: Array, uv: Array) -> Array:
     beyond the outer pixel centres take the border value (clamped).
 
     Args:
-      field: ``(H, W)`` values.
+      field: ``(H, W)`` or ``(H, W, C)`` values.
       uv: ``(..., 2)`` pixel coordinates ``(u, v)`` (column, row).
 
     Returns:
-      ``(...)`` interpolated values; differentiable in ``uv``.
+      ``(...)`` or ``(..., C)`` interpolated values; differentiable in ``uv``.
     """
-    H, W = field.shape
+    H, W = field.shape[:2]
     x = jnp.clip(uv[..., 0] - 0.5, 0.0, W - 1.0)
     y = jnp.clip(uv[..., 1] - 0.5, 0.0, H - 1.0)
     x0 = jnp.clip(jnp.floor(x), 0, W - 2).astype(jnp.int32)
     y0 = jnp.clip(jnp.floor(y), 0, H - 2).astype(jnp.int32)
     fx, fy = x - x0, y - y0
+    if field.ndim == 3:
+        fx, fy = fx[..., None], fy[..., None]
     f00, f01 = field[y0, x0], field[y0, x0 + 1]
     f10, f11 = field[y0 + 1, x0], field[y0 + 1, x0 + 1]
     top = f00 + fx * (f01 - f00)
@@ -71,7 +74,7 @@ def robust_loss(d: Array, scale: Array) -> Array:
 
 
 def edge_distances(x: Array, T_ref: Array, points_lidar: Array, field: Array, K: Array) -> Array:
-    """``(P,)`` field value (pixels to the nearest image edge) at each projected point of one frame."""
+    """``(P, C)`` field values (pixels to the nearest image edge per orientation) at each projected point of one frame."""
     uv, _ = project_points(transform_points(pose_from_params(x, T_ref), points_lidar), K)
     return bilinear_sample(field, uv)
 
@@ -83,8 +86,10 @@ def frame_losses(x: Array, T_ref: Array, points: Array, weights: Array, fields: 
       x: ``(6,)`` scaled correction.
       T_ref: ``(4, 4)`` reference ``T_cam_lidar``.
       points: ``(F, P, 3)`` LiDAR-frame edge points, padded.
-      weights: ``(F, P)`` float, 0 for padding and inactive points.
-      fields: ``(F, H, W)`` edge-distance fields, pixels.
+      weights: ``(F, P, C)`` float: point ``p`` pays ``weights[f, p, c]``
+        times the loss on channel ``c`` of the field (one-hot by the point's
+        edge kind; 0 for padding and inactive points).
+      fields: ``(F, H, W, C)`` edge-distance fields, pixels.
       K: ``(3, 3)`` intrinsics.
       scale: robust-loss scale, pixels.
 
@@ -92,7 +97,7 @@ def frame_losses(x: Array, T_ref: Array, points: Array, weights: Array, fields: 
       ``(F,)`` sums of ``weight * loss`` and ``(F,)`` sums of weights.
     """
     d = jax.vmap(lambda p, f: edge_distances(x, T_ref, p, f, K))(points, fields)
-    return jnp.sum(weights * robust_loss(d, scale), axis=-1), jnp.sum(weights, axis=-1)
+    return jnp.sum(weights * robust_loss(d, scale), axis=(-2, -1)), jnp.sum(weights, axis=(-2, -1))
 
 
 def alignment_objective(x: Array, T_ref: Array, points: Array, weights: Array, fields: Array, K: Array, scale: Array) -> Array:

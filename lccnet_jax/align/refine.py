@@ -3,7 +3,8 @@
 One extrinsic shared by every frame is refined from ``T_init`` by minimising
 :func:`lccnet_jax.align.objective.alignment_objective` coarse to fine
 (robust scale and image blur from ``blur_levels_px``, by default 32 -> 2 px,
-so that a start a few degrees off still sees a slope). Each level runs
+so that a start a few degrees off still sees a slope; levels of
+``translation_below_px`` and coarser move the rotation only). Each level runs
 ``rounds`` rounds; a round recomputes the active points (in view, not
 occluded in the Z-buffer) at the current pose and then runs one jitted
 optimisation: Adam (cosine-decayed step) followed by L-BFGS with a zoom line
@@ -142,23 +143,30 @@ def _prepare_frame(i, cloud, K, T_init, hw, view_margin):
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if len(pts) == 0:
         raise ValueError(f"clouds[{i}] has no finite points")
-    edges = lidar_edge_points(pts)
+    edges, kinds = lidar_edge_points(pts)
     if len(edges) == 0:
         raise ValueError(f"clouds[{i}]: no depth-jump edge points (is the cloud in scan order?)")
-    H, W = hw
-    T = jnp.asarray(T_init, jnp.float32)
-    K = jnp.asarray(K, jnp.float32)
-
-    def views(p):
-        uv, z = project_points(transform_points(T, jnp.asarray(p)), K)
-        shift = jnp.asarray([view_margin * W, view_margin * H])
-        near = in_image(uv + shift, z, (H * (1 + 2 * view_margin), W * (1 + 2 * view_margin)))
-        return np.asarray(near), np.asarray(in_image(uv, z, hw))
-
-    edge_near, edge_in = views(edges)
+    edge_near, edge_in = _views(edges, T_init, K, hw, view_margin)
     if not edge_in.any():
         raise ValueError(f"clouds[{i}]: none of its {len(edges)} edge points projects into the image at T_init")
-    return edges[edge_near], pts[views(pts)[0]]
+    return edges[edge_near], kinds[edge_near], pts[_views(pts, T_init, K, hw, view_margin)[0]]
+
+
+@functools.partial(jax.jit, static_argnames=("image_hw", "margin"))
+def _views_padded(points, T, K, *, image_hw, margin):
+    H, W = image_hw
+    uv, z = project_points(transform_points(T, points), K)
+    near = in_image(uv + jnp.asarray([margin * W, margin * H]), z, (H * (1 + 2 * margin), W * (1 + 2 * margin)))
+    return near, in_image(uv, z, image_hw)
+
+
+def _views(points, T_init, K, hw, margin):
+    """Masks (near the view of ``T_init`` widened by ``margin``, strictly in view); one compilation per power-of-two size."""
+    padded, _ = _pad([points], 1024)
+    near, strict = _views_padded(jnp.asarray(padded[0]), jnp.asarray(T_init, jnp.float32), jnp.asarray(K, jnp.float32),
+                                 image_hw=hw, margin=float(margin))
+    n = len(points)
+    return np.asarray(near)[:n], np.asarray(strict)[:n]
 
 
 @functools.partial(jax.jit, static_argnames=("image_hw",))
@@ -168,9 +176,10 @@ def _active(x, T_ref, edge_pts, edge_valid, cloud, cloud_valid, K, *, image_hw):
 
 
 @functools.partial(jax.jit, static_argnames=("adam_steps", "lbfgs_steps"))
-def _optimise(x, T_ref, points, weights, fields, K, scale, lr, bound, *, adam_steps, lbfgs_steps):
-    """One round: Adam then L-BFGS on the fixed active set, iterates clipped to ``+-bound``."""
-    f = lambda p: obj.alignment_objective(p, T_ref, points, weights, fields, K, scale)  # noqa: E731
+def _optimise(x, T_ref, points, weights, fields, K, scale, lr, bound, free, *, adam_steps, lbfgs_steps):
+    """One round: Adam then L-BFGS on the fixed active set, iterates clipped to ``+-bound``; ``free == 0`` entries stay."""
+    x_fixed = x
+    f = lambda p: obj.alignment_objective(free * p + (1 - free) * x_fixed, T_ref, points, weights, fields, K, scale)  # noqa: E731
     adam = optax.adam(optax.cosine_decay_schedule(lr, max(adam_steps, 1), alpha=0.05))
 
     def adam_body(_, carry):
@@ -189,6 +198,7 @@ def _optimise(x, T_ref, points, weights, fields, K, scale, lr, bound, *, adam_st
         return jnp.clip(optax.apply_updates(p, upd), -bound, bound), st
 
     x, _ = jax.lax.fori_loop(0, lbfgs_steps, lbfgs_body, (x, lbfgs.init(x)))
+    x = free * x + (1 - free) * x_fixed
     return x, f(x)
 
 
@@ -214,6 +224,8 @@ def refine_extrinsic(
     max_correction_deg: float = 6.0,
     min_points: int = 30,
     view_margin: float = 0.25,
+    edge_percentile: float = 85.0,
+    translation_below_px: float = 10.0,
 ) -> AlignResult:
     """Refines one extrinsic shared by all frames from image and LiDAR edges.
 
@@ -232,6 +244,13 @@ def refine_extrinsic(
       min_points: frames with fewer active edge points get no weight (reported).
       view_margin: scans are cropped to the view of ``T_init`` widened by this
         fraction of the image size on each side.
+      translation_below_px: levels coarser than this refine the rotation
+        only (a blurred, cluttered image lets the translation drift towards
+        shrinking the cloud into textured regions; rotation dominates the
+        pixel error of the start anyway).
+      edge_percentile: image gradient percentile of the Canny high threshold
+        (:func:`lccnet_jax.align.edges.edge_distance_field`); higher keeps
+        fewer, stronger image edges.
 
     Returns:
       :class:`AlignResult`.
@@ -249,7 +268,10 @@ def refine_extrinsic(
         raise ValueError(f"max_correction_m and max_correction_deg must be > 0, got {max_correction_m}, {max_correction_deg}")
     prepared = [_prepare_frame(i, c, K, T_init, hw, view_margin) for i, c in enumerate(clouds)]
     edge_pts, edge_valid = _pad([p[0] for p in prepared], 512)
-    cloud, cloud_valid = _pad([p[1] for p in prepared], 4096)
+    onehot = np.zeros(edge_valid.shape + (2,), np.float32)
+    for f, p in enumerate(prepared):
+        onehot[f, np.arange(len(p[1])), p[1]] = 1.0
+    cloud, cloud_valid = _pad([p[2] for p in prepared], 4096)
     greys = [grey_image(im) for im in images]
     T_ref = jnp.asarray(T_init, jnp.float32)
     K_j = jnp.asarray(K, jnp.float32)
@@ -257,7 +279,8 @@ def refine_extrinsic(
     x = jnp.zeros(6, jnp.float32)
     history, unused = [], {}
     for level in blur_levels_px:
-        fields = jnp.asarray(np.stack([edge_distance_field(g, blur_px=level / 4.0) for g in greys]))
+        free = jnp.asarray([float(level < translation_below_px)] * 3 + [1.0] * 3, jnp.float32)
+        fields = jnp.asarray(np.stack([edge_distance_field(g, blur_px=level / 4.0, edge_percentile=edge_percentile) for g in greys]))
         for _ in range(rounds):
             active = np.asarray(_active(x, T_ref, edge_pts, edge_valid, cloud, cloud_valid, K_j, image_hw=hw))
             counts = active.sum(axis=1)
@@ -266,14 +289,16 @@ def refine_extrinsic(
             use = counts >= min_points
             if not use.any():
                 raise ValueError(f"no frame has >= {min_points} active edge points at blur {level:g} px; counts {counts.tolist()}")
-            weights = jnp.asarray(active & use[:, None], jnp.float32)
+            weights = jnp.asarray((active & use[:, None])[..., None] * onehot, jnp.float32)
             x, value = _optimise(
-                x, T_ref, edge_pts, weights, fields, K_j, jnp.float32(level), jnp.float32(0.003 * level), bound,
+                x, T_ref, edge_pts, weights, fields, K_j, jnp.float32(level), jnp.float32(0.003 * level), bound, free,
                 adam_steps=adam_steps, lbfgs_steps=lbfgs_steps,
             )
             history.append(float(value))
     frame_loss, dist, hess = _residuals(x, T_ref, edge_pts, weights, fields, K_j, jnp.float32(blur_levels_px[-1]))
-    frame_loss, dist, weights_np = np.asarray(frame_loss, np.float64), np.asarray(dist), np.asarray(weights) > 0
+    frame_loss, weights_np = np.asarray(frame_loss, np.float64), np.asarray(weights) > 0
+    dist = np.sum(np.asarray(dist) * weights_np, axis=-1)  # each point's own channel
+    weights_np = weights_np.any(axis=-1)
     median_px = np.array([np.median(dist[i][weights_np[i]]) if weights_np[i].any() else np.nan for i in range(len(images))])
     frame_loss[~use] = np.nan
     correction = np.asarray(x, np.float64) * _UNITS
