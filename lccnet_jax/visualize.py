@@ -3,18 +3,23 @@
 Contract: images are ``(H, W, 3)`` uint8 in RGB order; depths are metres;
 points are in the camera frame (x right, y down, z forward) and land on pixel
 ``(floor(u), floor(v))`` with ``(u, v, 1) ~ K p``, the same rule as
-:func:`lccnet_jax.geometry.depth_image`. Colours come from OpenCV's turbo
-colormap: near points are red, far points blue, depths at or beyond
-``max_depth_m`` take the farthest colour. Only :func:`save_png` touches files.
+:func:`lccnet_jax.geometry.depth_image` (:func:`lccnet_jax.geometry.visible_mask`).
+Colours come from OpenCV's turbo colormap: near points are red, far points
+blue, depths at or beyond ``max_depth_m`` take the farthest colour.
+:func:`overlay_panel` stacks several clouds on one image with captions. Only
+the ``save_*`` functions touch files.
 """
 
 from __future__ import annotations
 
 import os
 import pathlib
+from typing import Sequence
 
 import cv2
 import numpy as np
+
+from lccnet_jax.geometry.projection import project_points, visible_mask
 
 _COLORMAP = cv2.COLORMAP_TURBO
 
@@ -81,7 +86,8 @@ def splat_depth(
 
     Args:
       points_cam: ``(N, 3)`` camera-frame points, metres; non-finite points and
-        points with ``z <= 0`` are ignored.
+        points at or before the near plane are ignored (the visibility rule of
+        :func:`lccnet_jax.geometry.visible_mask`, on the image grown by ``radius``).
       K: ``(3, 3)`` intrinsics, pixels.
       image_hw: ``(H, W)`` output size.
       radius: disk radius in pixels (0 = one pixel per point).
@@ -98,20 +104,14 @@ def splat_depth(
     if int(radius) != radius or radius < 0:
         raise ValueError(f"radius must be a non-negative integer number of pixels, got {radius}")
     H, W = int(image_hw[0]), int(image_hw[1])
-    front = np.isfinite(points_cam).all(axis=1) & (points_cam[:, 2] > 0)
-    points_front = points_cam[front]
-    proj = points_front @ K.T
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        u = np.floor(proj[:, 0] / proj[:, 2])
-        v = np.floor(proj[:, 1] / proj[:, 2])
-    near = (
-        np.isfinite(u) & np.isfinite(v)
-        & (u >= -radius) & (u < W + radius) & (v >= -radius) & (v < H + radius)
-    )
-    u, v = u[near].astype(np.int64), v[near].astype(np.int64)
-    z = points_front[near, 2]
+    radius = int(radius)
+    uv, z = project_points(points_cam, K)
+    # Visible on the image grown by the disk radius: a disk centred just outside still paints inside.
+    seen = visible_mask(uv + radius, z, image_hw=(H + 2 * radius, W + 2 * radius))
+    u, v = np.floor(uv[seen]).astype(np.int64).T
+    z = z[seen]
     buf = np.full(H * W, np.inf)
-    for dv, du in _disk_offsets(int(radius)):
+    for dv, du in _disk_offsets(radius):
         uu, vv = u + du, v + dv
         inside = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
         np.minimum.at(buf, vv[inside] * W + uu[inside], z[inside])
@@ -129,8 +129,9 @@ def overlay_points(
 ) -> np.ndarray:
     """Draws camera-frame points on an image, coloured by depth.
 
-    Each point with ``z > 0`` paints a disk of ``radius`` pixels around its
-    pixel ``(floor(u), floor(v))``; where disks overlap the nearest point wins.
+    Each point in front of the camera paints a disk of ``radius`` pixels
+    around its pixel ``(floor(u), floor(v))`` (:func:`splat_depth`); where
+    disks overlap the nearest point wins.
 
     Args:
       image_rgb: ``(H, W, 3)`` uint8 RGB.
@@ -151,6 +152,58 @@ def overlay_points(
     filled = depth > 0
     out[filled] = depth_colors(depth[filled], max_depth_m=max_depth_m)
     return out
+
+
+def _label(image: np.ndarray, text: str) -> np.ndarray:
+    """White text on a black box in the top-left corner (a new array)."""
+    out = image.copy()
+    scale = max(0.4, image.shape[1] / 1600.0)
+    thickness = max(1, int(round(2 * scale)))
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thickness)
+    org = (6, h + 6)
+    cv2.rectangle(out, (0, 0), (w + 12, h + base + 10), (0, 0, 0), thickness=-1)
+    cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), thickness, cv2.LINE_AA)
+    return out
+
+
+def overlay_panel(
+    image_rgb: np.ndarray,
+    K: np.ndarray,
+    clouds: Sequence[np.ndarray],
+    labels: Sequence[str],
+    *,
+    max_depth_m: float = 80.0,
+    radius: int = 1,
+) -> np.ndarray:
+    """The same image with different clouds drawn on it, stacked vertically, one caption each.
+
+    The one way clouds are compared on an image: under the initial, the
+    estimated and the true extrinsic (evaluation, calibration), or as
+    decalibrated and corrected (training's validation images).
+
+    Args:
+      image_rgb: ``(H, W, 3)`` uint8 RGB at native size.
+      K: ``(3, 3)`` intrinsics.
+      clouds: camera-frame clouds ``(N_i, 3)`` (e.g. under the initial,
+        estimated and true extrinsics).
+      labels: one caption per cloud.
+      max_depth_m, radius: as :func:`overlay_points`.
+
+    Returns:
+      ``(len(clouds) * H, W, 3)`` uint8.
+    """
+    if len(clouds) != len(labels) or not clouds:
+        raise ValueError(f"overlay_panel: need one label per cloud, got {len(clouds)} clouds and {len(labels)} labels")
+    rows = [
+        _label(overlay_points(image_rgb, np.asarray(c), np.asarray(K), max_depth_m=max_depth_m, radius=radius), text)
+        for c, text in zip(clouds, labels)
+    ]
+    return np.concatenate(rows, axis=0)
+
+
+def save_overlay_panel(path: str | os.PathLike, *args, **kwargs) -> pathlib.Path:
+    """:func:`overlay_panel` written as a PNG."""
+    return save_png(path, overlay_panel(*args, **kwargs))
 
 
 def save_png(path: str | os.PathLike, image_rgb: np.ndarray) -> pathlib.Path:

@@ -113,6 +113,8 @@ def test_quat_angle_away_from_zero(shape):
     q1 = _quats(shape)
     q_ref = np.asarray(g.matrix_to_quat(g.so3_exp(jnp.asarray([0.3, -0.2, 0.1]))))
     _check(lambda a: g.quat_angle(a, jnp.asarray(q_ref)), q1)
+    # Rotation angle of a fixed-offset quaternion: away from 0, includes ~pi - 0.3.
+    _check(lambda a: g.quat_rotation_angle(g.quat_multiply(a, jnp.asarray(q_ref))), q1)
 
 
 @pytest.mark.parametrize("shape", BATCH_SHAPES)
@@ -162,6 +164,7 @@ def test_float32_gradients_finite_at_identity():
             "pose": lambda x: jnp.sum(g.transform_points(pose(x), p)),
             "log_of_eye": lambda x: jnp.sum(g.so3_log(jnp.eye(3) + 0.0 * x[0])),
             "quat_angle": lambda x: g.quat_angle(g.matrix_to_quat(g.so3_exp(x[3:])), jnp.array([1.0, 0, 0, 0])),
+            "quat_rotation_angle": lambda x: g.quat_rotation_angle(g.matrix_to_quat(g.so3_exp(x[3:]))),
             "decalibration": lambda x: jnp.sum(g.decalibration_from_params(x)),
         }
         for name, f in fns.items():

@@ -23,7 +23,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from lccnet_jax.geometry import depth_image, in_image, project_points, se3_compose, se3_from_rt, so3_exp, transform_points
+from lccnet_jax.geometry import depth_image, project_points, se3_compose, se3_from_rt, so3_exp, transform_points, visible_mask
 
 Array = jnp.ndarray
 
@@ -129,7 +129,7 @@ def active_points(
 ) -> Array:
     """Which edge points of one frame are seen by the camera at pose ``x``.
 
-    An edge point is active when it lands in the image (:func:`in_image`)
+    An edge point is active when it lands in the image (:func:`lccnet_jax.geometry.visible_mask`)
     and is not occluded: the camera-frame Z-buffer of the whole cloud
     (:func:`depth_image` at ``1 / downsample`` resolution, then the minimum
     over a ``(2 * window_radius + 1)^2`` window to close the gaps between
@@ -153,7 +153,7 @@ def active_points(
     hw_small = (-(-H // s), -(-W // s))
     zbuf = _min_pool(depth_image(transform_points(T, cloud), K_small, image_hw=hw_small, valid=cloud_valid), window_radius)
     uv, z = project_points(transform_points(T, edge_points), K)
-    inside = edge_valid & in_image(uv, z, (H, W))
+    inside = edge_valid & visible_mask(uv, z, image_hw=(H, W))
     ij = jnp.floor(uv / s).astype(jnp.int32)
     near = zbuf[jnp.clip(ij[:, 1], 0, hw_small[0] - 1), jnp.clip(ij[:, 0], 0, hw_small[1] - 1)]
     return inside & (z * (1.0 + occlusion_ratio) ** -1 <= near)

@@ -30,7 +30,7 @@ import optax
 
 from lccnet_jax.align import objective as obj
 from lccnet_jax.align.edges import edge_distance_field, grey_image, lidar_edge_points
-from lccnet_jax.geometry import in_image, project_points, transform_points
+from lccnet_jax.geometry import project_points, transform_points, visible_mask
 
 AXES = ("tx", "ty", "tz", "rx", "ry", "rz")
 _UNITS = np.array([obj.TRANSLATION_UNIT_M] * 3 + [obj.ROTATION_UNIT_RAD] * 3)
@@ -156,8 +156,8 @@ def _prepare_frame(i, cloud, K, T_init, hw, view_margin):
 def _views_padded(points, T, K, *, image_hw, margin):
     H, W = image_hw
     uv, z = project_points(transform_points(T, points), K)
-    near = in_image(uv + jnp.asarray([margin * W, margin * H]), z, (H * (1 + 2 * margin), W * (1 + 2 * margin)))
-    return near, in_image(uv, z, image_hw)
+    near = visible_mask(uv + jnp.asarray([margin * W, margin * H]), z, image_hw=(H * (1 + 2 * margin), W * (1 + 2 * margin)))
+    return near, visible_mask(uv, z, image_hw=image_hw)
 
 
 def _views(points, T_init, K, hw, margin):

@@ -65,7 +65,7 @@ RANDOM_RECORDS = {"train": 64, "validation": 16}
 def open_sources(config) -> tuple[Any, Any]:
     """The train and validation sources of ``config.data`` (TFDS, built on first use, or random frames)."""
     if config.data.dataset == "random":
-        from lccnet_jax.train.random_data import RandomFrames
+        from lccnet_jax.data.random_data import RandomFrames
 
         hw, p = tuple(config.data.canvas_hw), config.data.num_points
         return tuple(
@@ -180,7 +180,7 @@ class Validator:
 def _overlays(local, mask, got, *, limit: int) -> dict[str, np.ndarray]:
     """Points on the image: top = as decalibrated (``G @ P``), bottom = corrected (``inv(G_pred) @ G @ P``)."""
     try:
-        from lccnet_jax.visualize import overlay_points
+        from lccnet_jax.visualize import overlay_panel
     except ImportError:  # pragma: no cover - visualize is optional
         return {}
     images = {}
@@ -196,7 +196,7 @@ def _overlays(local, mask, got, *, limit: int) -> dict[str, np.ndarray]:
         seen = points @ G[:3, :3].T + G[:3, 3]
         fixed = (seen - G_pred[:3, 3]) @ G_pred[:3, :3]  # inv(G_pred) @ seen
         K = local["K"][row]
-        images[f"overlay/{index}"] = np.concatenate([overlay_points(image, seen, K), overlay_points(image, fixed, K)], 0)
+        images[f"overlay/{index}"] = overlay_panel(image, K, [seen, fixed], ["decalibrated", "corrected"])
     return images
 
 
