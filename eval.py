@@ -1,86 +1,97 @@
 """Evaluate the stage chain on a split with fixed decalibrations (see docs/EVALUATION.md).
 
-    python eval.py --checkpoints runs/synthetic_range_{1,2,3,4,5} --out_dir eval_out
-    python eval.py --checkpoints stages_export --dataset kitti_odometry --manual_dir ~/kitti/odometry
-    python eval.py --checkpoints runs/synthetic_range_1 --single_range 3 --num_frames 50
-    python eval.py --checkpoints kitti_iter1.tar ... kitti_iter5.tar --kitti_root ~/kitti/odometry --sequence 00
+    python eval.py --checkpoints=runs/synthetic_range_{1,2,3,4,5} --out_dir=eval_out
+    python eval.py --checkpoints=stages_export --dataset=kitti_odometry --manual_dir=~/kitti/odometry
+    python eval.py --checkpoints=runs/synthetic_range_1 --single_range=3 --num_frames=50
+    python eval.py --checkpoints=kitti_iter{1,2,3,4,5}.tar --kitti_root=~/kitti/odometry --sequence=00
+
+Points per cloud and the canvas default to the checkpoints' training values
+(a training workdir's config, a stacked export's metadata, the original's
+KITTI preparation for a ``.tar``); ``--num_points`` / ``--canvas_hw`` override
+them, and the override is logged and recorded in summary.json.
 """
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 import sys
 
+from absl import flags
 
-def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    a = p.add_argument
-    a("--checkpoints", nargs="+", required=True, help="one checkpoint per stage (largest range first), or one stacked export")
-    a("--single_range", type=int, default=None, metavar="K", help="use the single checkpoint for K stages")
-    a("--step", default=None, help="training step to load: an int, 'best' or 'latest' (default: best if validated)")
-    a("--export_stacked", default=None, help="also write the stacked stage variables to this folder")
-    a("--dataset", default="lccnet_synthetic",
-      help="TFDS builder lccnet_synthetic (default) or kitti_odometry; or 'random' (noise frames, smoke tests)")
-    a("--builder_config", default=None,
-      help="TFDS builder config (default: 'cpu' for lccnet_synthetic, the one train.py's default trains on; "
-           "the builder's default otherwise)")
-    a("--data_dir", default="~/tensorflow_datasets", help="TFDS data folder")
-    a("--manual_dir", default=None, help="kitti_odometry: the folder holding sequences/ (to build)")
-    a("--split", default="test")
-    a("--kitti_root", default=None, help="read a KITTI odometry folder directly instead of a TFDS dataset")
-    a("--sequence", default="00", help="with --kitti_root: the sequence")
-    a("--num_frames", type=int, default=0, help="evaluate the first N records only (0 = all)")
-    a("--decalibration_csv", default=None, help="id,tx,ty,tz,rx,ry,rz file (created with --seed when absent)")
-    a("--max_translation_m", type=float, default=1.5)
-    a("--max_rotation_deg", type=float, default=20.0)
-    a("--seed", type=int, default=0, help="seed of a generated decalibration file and of point crops")
-    a("--batch_size", type=int, default=8)
-    a("--num_points", type=int, default=131072, help="points per cloud after padding / cropping")
-    a("--canvas_hw", type=int, nargs=2, default=(384, 1280), metavar=("H", "W"))
-    a("--multi_frame_trials", type=int, default=10, help="fixed miscalibrations for the multi-frame median (0 = off)")
-    a("--multi_frame_frames", type=int, default=100, help="frames per multi-frame trial")
-    a("--num_overlays", type=int, default=3)
-    a("--timing_repeats", type=int, default=5)
-    a("--out_dir", default="eval_out")
-    args = p.parse_args(argv)
-    if args.builder_config is None and args.dataset == "lccnet_synthetic":
-        args.builder_config = "cpu"  # what train.py's default trains on
-    return args
+from lccnet_jax import cli
+
+PROG = "eval.py"
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    from lccnet_jax import evaluate as ev
+def _flags() -> flags.FlagValues:
+    fv = cli.new_flags()
+    cli.define_chain_flags(fv)
+    for name, default, help_ in (
+        ("export_stacked", None, "also write the stacked stage variables to this folder"),
+        ("dataset", "lccnet_synthetic", "TFDS builder lccnet_synthetic or kitti_odometry; 'random': noise frames"),
+        ("builder_config", None, "TFDS builder config (default: 'cpu' for lccnet_synthetic, the builder's otherwise)"),
+        ("data_dir", "~/tensorflow_datasets", "TFDS data folder"),
+        ("manual_dir", None, "kitti_odometry: the folder holding sequences/ (to build)"),
+        ("split", "test", "split to evaluate"),
+        ("kitti_root", None, "read a KITTI odometry folder directly instead of a TFDS dataset"),
+        ("sequence", "00", "with --kitti_root: the sequence"),
+        ("decalibration_csv", None, "id,tx,ty,tz,rx,ry,rz file (created with --seed when absent)"),
+        ("out_dir", "eval_out", "output folder"),
+    ):
+        flags.DEFINE_string(name, default, help_, flag_values=fv)
+    for name, default, help_ in (
+        ("num_frames", 0, "evaluate the first N records only (0 = all)"),
+        ("seed", 0, "seed of a generated decalibration file and of point crops"),
+        ("batch_size", 8, "frames per compiled call"),
+        ("multi_frame_trials", 10, "fixed miscalibrations for the multi-frame median (0 = off)"),
+        ("multi_frame_frames", 100, "frames per multi-frame trial"),
+        ("num_overlays", 3, "overlay images written"),
+        ("timing_repeats", 5, "calls per latency median (0: compile time only)"),
+    ):
+        flags.DEFINE_integer(name, default, help_, flag_values=fv)
+    flags.DEFINE_float("max_translation_m", 1.5, "range of a generated decalibration file", flag_values=fv)
+    flags.DEFINE_float("max_rotation_deg", 20.0, "range of a generated decalibration file", flag_values=fv)
+    return fv
+
+
+def _main(argv) -> int:
+    fv = _flags()
+    if cli.parse(fv, argv, prog=PROG, doc=__doc__) is None:
+        return 0
+    from lccnet_jax import checkpoints
     from lccnet_jax.data import decal_csv
-    from lccnet_jax.evaluation.checkpoints import load_stages, save_stacked
+    from lccnet_jax.evaluation import run as ev
 
-    step = int(args.step) if args.step and args.step.isdigit() else args.step
-    out_dir = pathlib.Path(args.out_dir).expanduser()
-    try:
-        model, stacked, sources = load_stages(args.checkpoints, repeat=args.single_range, step=step)
-        if args.export_stacked:
-            save_stacked(args.export_stacked, model, stacked, sources=sources, force=True)
-        n, batches = ev.open_batches(
-            dataset=args.dataset, split=args.split, batch_size=args.batch_size, num_points=args.num_points,
-            canvas_hw=tuple(args.canvas_hw), seed=args.seed, data_dir=args.data_dir, builder_config=args.builder_config,
-            manual_dir=args.manual_dir, kitti_root=args.kitti_root, sequence=args.sequence, num_frames=args.num_frames)
-        csv_path = pathlib.Path(args.decalibration_csv) if args.decalibration_csv else out_dir / \
-            decal_csv.decalibration_filename(max_rotation_deg=args.max_rotation_deg, max_translation_m=args.max_translation_m)
-        params = decal_csv.load_or_create_decalibrations(
-            csv_path, n, max_translation_m=args.max_translation_m, max_rotation_deg=args.max_rotation_deg,
-            seed=args.seed, allow_extra_rows=True)
-        run = ev.evaluate(model, stacked, batches, params, batch_size=args.batch_size, max_frames=args.num_frames,
-                          multi_frame_trials=args.multi_frame_trials, multi_frame_frames=args.multi_frame_frames,
-                          num_overlays=args.num_overlays, timing_repeats=args.timing_repeats)
-    except (FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-    config = dict(vars(args), stage_sources=sources, decalibration_csv=str(csv_path), num_records=n)
+    builder_config = fv.builder_config or ("cpu" if fv.dataset == "lccnet_synthetic" else None)  # train.py's default
+    out_dir = pathlib.Path(fv.out_dir).expanduser()
+    chain, inputs, overrides = cli.load_chain(fv)
+    if fv.export_stacked:
+        checkpoints.save_stacked(fv.export_stacked, chain, force=True)
+    n, batches = ev.open_batches(
+        dataset=fv.dataset, split=fv.split, batch_size=fv.batch_size, num_points=inputs.num_points,
+        canvas_hw=inputs.canvas_hw, seed=fv.seed, data_dir=fv.data_dir, builder_config=builder_config,
+        manual_dir=fv.manual_dir, kitti_root=fv.kitti_root, sequence=fv.sequence, num_frames=fv.num_frames)
+    csv_path = pathlib.Path(fv.decalibration_csv) if fv.decalibration_csv else out_dir / decal_csv.decalibration_filename(
+        max_rotation_deg=fv.max_rotation_deg, max_translation_m=fv.max_translation_m)
+    params = decal_csv.load_or_create_decalibrations(
+        csv_path, n, max_translation_m=fv.max_translation_m, max_rotation_deg=fv.max_rotation_deg, seed=fv.seed,
+        allow_extra_rows=True)
+    run = ev.evaluate(chain.model, chain.variables, batches, params, batch_size=fv.batch_size,
+                      max_frames=fv.num_frames, multi_frame_trials=fv.multi_frame_trials,
+                      multi_frame_frames=fv.multi_frame_frames, num_overlays=fv.num_overlays,
+                      timing_repeats=fv.timing_repeats)
+    config = dict(fv.flag_values_dict(), builder_config=builder_config, stage_sources=chain.sources,
+                  inputs=dict(inputs.to_json(), origin=inputs.origin), input_overrides=overrides,
+                  decalibration_csv=str(csv_path), num_records=n)
     paths = ev.write_outputs(out_dir, run, config=config)
     print(paths["table_md"].read_text(), end="")
     print(f"wrote {', '.join(sorted(p.name for p in paths.values()))} to {out_dir}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line; ``argv`` without the program name (default ``sys.argv[1:]``)."""
+    return cli.run(PROG, lambda: _main(argv))
 
 
 if __name__ == "__main__":

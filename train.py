@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import os
 import pathlib
-import sys
 
 from absl import app, logging
 from ml_collections import config_flags
@@ -28,22 +27,23 @@ _CONFIG = config_flags.DEFINE_config_file("config", str(_DEFAULT), "training con
 def main(argv: list[str]) -> int:
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
-    from lccnet_jax.train.loop import NonFiniteLossError, enable_compilation_cache, train_and_evaluate
+    from lccnet_jax import cli
+    from lccnet_jax.train.loop import enable_compilation_cache, train_and_evaluate
 
     logging.set_verbosity(logging.WARNING)  # orbax logs every file it writes at INFO
     config = _CONFIG.value
     enable_compilation_cache(config.compilation_cache_dir)
-    try:
+
+    def body() -> int:
         summary = train_and_evaluate(config)
-    except (ValueError, FileNotFoundError, NonFiniteLossError) as err:
-        print(f"train.py: error: {err}", file=sys.stderr)
-        return 1
-    if summary:
-        print(
-            "final validation: median {err_t_cm_median:.2f} cm / {err_r_deg_median:.3f} deg, "
-            "mean {err_t_cm_mean:.2f} cm / {err_r_deg_mean:.3f} deg".format(**summary)
-        )
-    return 0
+        if summary:
+            print(
+                "final validation: median {err_t_cm_median:.2f} cm / {err_r_deg_median:.3f} deg, "
+                "mean {err_t_cm_mean:.2f} cm / {err_r_deg_mean:.3f} deg".format(**summary)
+            )
+        return 0
+
+    return cli.run("train.py", body)  # a user's mistake (lccnet_jax.errors.USER_ERRORS): one line, exit 1
 
 
 if __name__ == "__main__":

@@ -50,6 +50,8 @@ import jax  # noqa: E402
 sys.path.insert(0, str(REPO / "benchmarks"))
 from configs import common  # noqa: E402
 from roofline import compiled_gflop, matmul_peak_gflops, peak_label  # noqa: E402
+from lccnet_jax.models import lccnet_from_config  # noqa: E402
+from lccnet_jax.models.lccnet import COMPUTE_DTYPES  # noqa: E402
 from lccnet_jax.train import distributed, state as state_lib, step as step_lib  # noqa: E402
 from lccnet_jax.train.random_data import random_batch  # noqa: E402
 
@@ -62,7 +64,7 @@ FULL_MODEL = {"input_hw": (256, 512), "width": 1.0, "max_displacement": 4}
 def jax_runner(batch_size: int, *, num_points: int, compute_dtype: str):
     """Returns (compile_s, gflop_per_step, run_once) for the JAX train step."""
     config = common.get_config()
-    model = state_lib.build_model(FULL_MODEL, compute_dtype=compute_dtype)
+    model = lccnet_from_config(FULL_MODEL, compute_dtype=compute_dtype)
     tx, _ = state_lib.make_optimizer(config.optim, total_steps=100)
     mesh = distributed.make_mesh()
     state = distributed.jit_init(lambda: state_lib.create_train_state(jax.random.PRNGKey(0), model, tx), mesh)()
@@ -149,7 +151,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=6)
     parser.add_argument("--torch", action="store_true", help="also time the plain-PyTorch step")
     parser.add_argument("--torch-device", default="cpu", help="device of the torch step (cpu, cuda)")
-    parser.add_argument("--compute-dtype", default="float32", choices=sorted(state_lib.COMPUTE_DTYPES))
+    parser.add_argument("--compute-dtype", default="float32", choices=sorted(COMPUTE_DTYPES))
     parser.add_argument("--num-points", type=int, default=131072)
     parser.add_argument("--json", type=pathlib.Path)
     args = parser.parse_args()

@@ -1,54 +1,72 @@
-"""Convert PyTorch weights to an orbax checkpoint that loads without torch.
+"""Convert PyTorch weights to an orbax folder that loads without torch.
 
 Usage::
 
-    python -m lccnet_jax.convert lccnet   kitti_iter1.tar      OUT_DIR [--input-hw 256 512]
+    python -m lccnet_jax.convert lccnet   kitti_iter1.tar       OUT_DIR [--input_hw=256,512]
     python -m lccnet_jax.convert resnet18 resnet18-f37072fd.pth OUT_DIR
 
 ``lccnet`` reads an original LCCNet training checkpoint (``{config, epoch,
 state_dict, optimizer, ...}``); ``resnet18`` a torchvision ResNet-18 (the RGB
-tower, ``fc`` dropped). Read the result with
-``lccnet_jax.models.load_converted(OUT_DIR)`` or ``load_converted_model``.
+tower, ``fc`` dropped). The mapping is :mod:`lccnet_jax.models.torch_import`.
+Read the result with ``model, variables = lccnet_jax.checkpoints.load(OUT_DIR)``.
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 import jax
+from absl import flags
 
-from lccnet_jax.models import convert as conv
+from lccnet_jax import cli
+from lccnet_jax.errors import ConfigError
+
+PROG = "python -m lccnet_jax.convert"
+KINDS = ("lccnet", "resnet18")
+
+
+def _flags() -> flags.FlagValues:
+    fv = cli.new_flags()
+    flags.DEFINE_list("input_hw", None, "LCCNet input size H,W (default: inferred from fc1, 1:2 aspect)",
+                      flag_values=fv)
+    flags.DEFINE_bool("trust_pickle", False, "allow arbitrary pickled objects (weights_only=False); trusted files only",
+                      flag_values=fv)
+    flags.DEFINE_bool("force", False, "overwrite OUT_DIR", flag_values=fv)
+    return fv
+
+
+def _main(argv) -> int:
+    fv = _flags()
+    positional = cli.parse(fv, argv, prog=PROG, doc=__doc__)
+    if positional is None:
+        return 0
+    if len(positional) != 3 or positional[0] not in KINDS:
+        raise ConfigError(f"expected KIND INPUT OUT_DIR with KIND one of {KINDS}, got {positional}")
+    kind, source, out_dir = positional
+    input_hw = None
+    if fv.input_hw is not None:
+        if kind != "lccnet":
+            raise ConfigError("--input_hw applies to 'lccnet' only")
+        if len(fv.input_hw) != 2 or not all(v.strip().isdigit() for v in fv.input_hw):
+            raise ConfigError(f"--input_hw must be two ints H,W, got {','.join(fv.input_hw)!r}")
+        input_hw = tuple(int(v) for v in fv.input_hw)
+    from lccnet_jax.checkpoints import save_converted
+    from lccnet_jax.models import torch_import
+
+    state = torch_import.read_torch_state_dict(source, trust_pickle=fv.trust_pickle)
+    if kind == "lccnet":
+        config, variables = torch_import.convert_lccnet_state_dict(state, input_hw=input_hw, source=source)
+    else:
+        config, variables = torch_import.convert_resnet18_state_dict(state, source=source)
+    out = save_converted(out_dir, variables, kind=kind, config=config, source=source, force=fv.force)
+    n = sum(v.size for v in jax.tree_util.tree_leaves(variables["params"]))
+    print(f"wrote {kind} ({n:,} parameters, config {config}) to {out}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m lccnet_jax.convert", description=__doc__.split("\n\n")[0])
-    parser.add_argument("kind", choices=["lccnet", "resnet18"], help="what the input file holds")
-    parser.add_argument("input", help="PyTorch .tar / .pth file")
-    parser.add_argument("out_dir", help="orbax checkpoint directory to create")
-    parser.add_argument("--input-hw", type=int, nargs=2, metavar=("H", "W"), default=None,
-                        help="LCCNet input size (default: inferred from fc1, 1:2 aspect)")
-    parser.add_argument("--trust-pickle", action="store_true",
-                        help="allow arbitrary pickled objects (weights_only=False); trusted files only")
-    parser.add_argument("--force", action="store_true", help="overwrite OUT_DIR")
-    args = parser.parse_args(argv)
-    try:
-        state = conv.read_torch_state_dict(args.input, trust_pickle=args.trust_pickle)
-        if args.kind == "lccnet":
-            config, variables = conv.convert_lccnet_state_dict(
-                state, input_hw=tuple(args.input_hw) if args.input_hw else None, source=args.input)
-        else:
-            if args.input_hw:
-                parser.error("--input-hw applies to 'lccnet' only")
-            config, variables = conv.convert_resnet18_state_dict(state, source=args.input)
-        out = conv.save_converted(args.out_dir, variables, kind=args.kind, config=config,
-                                  source=args.input, force=args.force)
-    except (conv.CheckpointError, FileNotFoundError, FileExistsError, ImportError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    n = sum(v.size for v in jax.tree_util.tree_leaves(variables["params"]))
-    print(f"wrote {args.kind} ({n:,} parameters, config {config}) to {out}")
-    return 0
+    """The command line; ``argv`` without the program name (default ``sys.argv[1:]``)."""
+    return cli.run(PROG, lambda: _main(argv))
 
 
 if __name__ == "__main__":

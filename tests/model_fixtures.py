@@ -36,3 +36,31 @@ def random_variables(model, seed, *, head_scale=0.01):
         return jnp.asarray(a, x.dtype)
 
     return jax.tree_util.tree_map_with_path(leaf, dict(shapes))
+
+
+def write_training_workdir(workdir, model, variables, *, num_points, canvas_hw, step=1, val_score=None):
+    """A training workdir as train.py leaves it (the smoke config, ``model`` and ``variables``), without training.
+
+    The checkpoint is written by the training Checkpointer itself, so loading it
+    exercises the real on-disk layout; ``data.num_points`` / ``data.canvas_hw``
+    are the preparation the checkpoint claims it was trained with.
+    """
+    import json
+
+    from configs import smoke
+    from lccnet_jax.models import lccnet_config
+    from lccnet_jax.train.checkpoint import Checkpointer
+    from lccnet_jax.train.state import create_train_state, make_optimizer
+
+    config = smoke.get_config()
+    config.workdir = str(workdir)
+    config.data.num_points = int(num_points)
+    config.data.canvas_hw = tuple(canvas_hw)
+    for k, v in lccnet_config(model).items():
+        config.model[k] = tuple(v) if isinstance(v, list) else v
+    tx, _ = make_optimizer(config.optim, total_steps=10)
+    state = create_train_state(jax.random.key(0), model, tx, variables=variables)
+    ckpt = Checkpointer(workdir, keep=2, config=json.loads(config.to_json()))
+    ckpt.save(step, state, data_state=None, metrics=None if val_score is None else {"val_score": val_score})
+    ckpt.close()
+    return workdir

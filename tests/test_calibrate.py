@@ -1,4 +1,4 @@
-"""Tests of the calibrate command (lccnet_jax.calibrate).
+"""Tests of calibration: the rig readers (data.rig), the library (evaluation.calibration), the command.
 
 References: numpy/scipy for the expected composition (a tiny LCCNet whose
 last layers are zero predicts its biases exactly, so the refined extrinsic
@@ -16,14 +16,17 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from lccnet_jax import calibrate as cal
-from lccnet_jax.data import kitti_calib
-from lccnet_jax.evaluation.checkpoints import save_stacked
+from lccnet_jax import calibrate as cli
+from lccnet_jax import checkpoints
+from lccnet_jax.data import kitti_calib, rig
+from lccnet_jax.data.kitti import read_image_rgb
+from lccnet_jax.evaluation import calibration as cal
 from lccnet_jax.models import LCCNetTiny
 from lccnet_jax.refine import stack_variables
-from model_fixtures import random_variables  # noqa: E402  (tests/ is on sys.path)
+from model_fixtures import random_variables, write_training_workdir  # noqa: E402  (tests/ is on sys.path)
 
 SEQ = "odometry/sequences/90"
+PREP = {"num_points": 20000, "canvas_hw": (384, 1280)}  # KITTI images are 375 x 1242
 
 
 def _constant_variables(model, t, q_wxyz):
@@ -44,9 +47,9 @@ def _T(t, q_wxyz):
 
 @pytest.fixture(scope="module")
 def kitti_pairs(kitti_dir):
-    images, scans = cal.kitti_dir_pairs(kitti_dir / SEQ, ["0", "1"])
-    K, T = cal.read_calibration(kitti_dir / SEQ / "calib.txt")
-    return [cal.read_image_rgb(p) for p in images], [cal.read_scan(p) for p in scans], K, T
+    images, scans = rig.kitti_dir_pairs(kitti_dir / SEQ, ["0", "1"])
+    K, T = rig.read_calibration(kitti_dir / SEQ / "calib.txt")
+    return [read_image_rgb(p) for p in images], [rig.read_scan(p) for p in scans], K, T
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -58,41 +61,41 @@ def test_read_calibration_json_and_kitti(tmp_path, kitti_dir):
     T[:3, 3] = [0.1, -0.2, 0.3]
     good = tmp_path / "rig.json"
     good.write_text(json.dumps({"K": K, "T_cam_lidar": T.tolist()}))
-    K2, T2 = cal.read_calibration(good)
+    K2, T2 = rig.read_calibration(good)
     np.testing.assert_array_equal(K2, K)
     np.testing.assert_array_equal(T2, T)
     # KITTI odometry calib.txt and object calib give the readers' values.
-    np.testing.assert_array_equal(cal.read_calibration(kitti_dir / SEQ / "calib.txt")[1],
+    np.testing.assert_array_equal(rig.read_calibration(kitti_dir / SEQ / "calib.txt")[1],
                                   kitti_calib.odometry_calibration(kitti_dir / SEQ / "calib.txt")[1])
     obj = kitti_dir / "object/training/calib/000001.txt"
-    np.testing.assert_array_equal(cal.read_calibration(obj)[0], kitti_calib.object_calibration(obj)[0])
+    np.testing.assert_array_equal(rig.read_calibration(obj)[0], kitti_calib.object_calibration(obj)[0])
 
     bad_k = tmp_path / "bad_k.json"
     bad_k.write_text(json.dumps({"K": [[700.0, 0, 600], [0, 700, 180]], "T_cam_lidar": T.tolist()}))
     with pytest.raises(ValueError, match=r"K must be a 3x3 matrix, got shape \(2, 3\)"):
-        cal.read_calibration(bad_k)
+        rig.read_calibration(bad_k)
     missing = tmp_path / "missing.json"
     missing.write_text(json.dumps({"K": K}))
     with pytest.raises(ValueError, match=r"missing keys \['T_cam_lidar'\]"):
-        cal.read_calibration(missing)
+        rig.read_calibration(missing)
     skew = tmp_path / "skew.json"
     S = T.copy()
     S[0, 1] = 0.5
     skew.write_text(json.dumps({"K": K, "T_cam_lidar": S.tolist()}))
     with pytest.raises(ValueError, match="not a rigid transform"):
-        cal.read_calibration(skew)
+        rig.read_calibration(skew)
     with pytest.raises(FileNotFoundError, match="calibration file not found"):
-        cal.read_calibration(tmp_path / "nope.json")
+        rig.read_calibration(tmp_path / "nope.json")
 
 
 def test_read_scan_npy_and_bin(tmp_path, kitti_dir):
     pts = np.random.default_rng(0).normal(size=(50, 4)).astype(np.float32)
     np.save(tmp_path / "s.npy", pts)
-    np.testing.assert_array_equal(cal.read_scan(tmp_path / "s.npy"), pts[:, :3])
+    np.testing.assert_array_equal(rig.read_scan(tmp_path / "s.npy"), pts[:, :3])
     np.save(tmp_path / "bad.npy", pts[:, :2])
     with pytest.raises(ValueError, match="expected an \\(N, 3\\) or \\(N, 4\\) array"):
-        cal.read_scan(tmp_path / "bad.npy")
-    scan = cal.read_scan(kitti_dir / SEQ / "velodyne/000000.bin")
+        rig.read_scan(tmp_path / "bad.npy")
+    scan = rig.read_scan(kitti_dir / SEQ / "velodyne/000000.bin")
     assert scan.shape[1] == 3 and scan.dtype == np.float32
 
 
@@ -101,17 +104,17 @@ def test_calibrate_input_errors(kitti_pairs):
     model = LCCNetTiny()
     stacked = stack_variables([random_variables(model, 0)])
     with pytest.raises(ValueError, match="got 2 images but 1 scans"):
-        cal.calibrate(model, stacked, images, scans[:1], K, T)
+        cal.calibrate(model, stacked, images, scans[:1], K, T, **PREP)
     with pytest.raises(ValueError, match=r"K must be a 3x3 matrix, got shape \(3, 4\)"):
-        cal.calibrate(model, stacked, images, scans, np.zeros((3, 4)), T)
+        cal.calibrate(model, stacked, images, scans, np.zeros((3, 4)), T, **PREP)
     flip = np.diag([1.0, 1.0, -1.0, 1.0]) @ np.diag([-1.0, 1.0, 1.0, 1.0]) @ T  # camera turned around (rigid)
     with pytest.raises(ValueError, match="behind the camera under the initial extrinsic"):
-        cal.calibrate(model, stacked, images, [scans[0][scans[0][:, 0] > 1.0]] * 2, K, flip)
+        cal.calibrate(model, stacked, images, [scans[0][scans[0][:, 0] > 1.0]] * 2, K, flip, **PREP)
 
 
 def test_cli_mismatched_counts_message(tmp_path, capsys, kitti_dir):
-    rc = cal.main(["--images", "a.png", "b.png", "--scans", "a.bin", "--calib", "x.json",
-                   "--checkpoints", str(tmp_path), "--out_dir", str(tmp_path / "o")])
+    rc = cli.main(["--images=a.png", "--images=b.png", "--scans=a.bin", "--calib=x.json",
+                   f"--checkpoints={tmp_path}", f"--out_dir={tmp_path / 'o'}"])
     assert rc == 1
     assert "got 2 images but 1 scans" in capsys.readouterr().err
 
@@ -126,8 +129,7 @@ def test_calibrate_composes_stage_predictions(kitti_pairs, tmp_path):
     qa, qb = np.array([0.99, 0.05, -0.03, 0.02]), np.array([0.98, -0.02, 0.06, 0.01])
     ta, tb = np.array([0.1, -0.05, 0.2]), np.array([-0.03, 0.04, 0.01])
     stacked = stack_variables([_constant_variables(model, ta, qa), _constant_variables(model, tb, qb)])
-    result = cal.calibrate(model, stacked, images, scans, K, T_init, names=["a", "b"], num_points=20000,
-                           batch_size=2)
+    result = cal.calibrate(model, stacked, images, scans, K, T_init, names=["a", "b"], batch_size=2, **PREP)
     T_a, T_b = _T(ta, qa / np.linalg.norm(qa)), _T(tb, qb / np.linalg.norm(qb))
     expected = np.linalg.inv(T_a @ T_b) @ T_init
     np.testing.assert_allclose(result["calibrated"]["T_cam_lidar"], expected, atol=1e-5)
@@ -142,11 +144,12 @@ def test_calibrate_composes_stage_predictions(kitti_pairs, tmp_path):
 def test_cli_on_kitti_sample_writes_outputs(kitti_dir, tmp_path, capsys):
     """The command on two real KITTI frames with a random tiny model: files, and self-consistent numbers."""
     model = LCCNetTiny()
-    export = save_stacked(tmp_path / "export", model,
-                          stack_variables([random_variables(model, 0), random_variables(model, 1)]))
+    chain = checkpoints.Chain(model, stack_variables([random_variables(model, 0), random_variables(model, 1)]),
+                              ["s0", "s1"], checkpoints.Inputs(20000, (384, 1280), "test"))
+    export = checkpoints.save_stacked(tmp_path / "export", chain)
     out = tmp_path / "out"
-    rc = cal.main(["--kitti_dir", str(kitti_dir / SEQ), "--frames", "0", "1", "--checkpoints", str(export),
-                   "--num_points", "20000", "--batch_size", "2", "--out_dir", str(out)])
+    rc = cli.main([f"--kitti_dir={kitti_dir / SEQ}", "--frames=0,1", f"--checkpoints={export}",
+                   "--batch_size=2", f"--out_dir={out}"])
     assert rc == 0, capsys.readouterr().err
     assert "calibrated T_cam_lidar" in capsys.readouterr().out
     data = json.loads((out / "calibration.json").read_text())
@@ -170,3 +173,50 @@ def test_cli_on_kitti_sample_writes_outputs(kitti_dir, tmp_path, capsys):
     for name in ("overlay_000000.png", "overlay_000001.png"):
         img = cv2.imread(str(out / name))
         assert img is not None and img.shape == (2 * 375, 1242, 3)
+
+
+# ----------------------------------------------------------------------------- inputs as trained
+
+
+def _visible(scan, K, T, hw):
+    """Points in front of the camera inside the image (numpy pinhole projection)."""
+    cam = scan[np.abs(scan[:, :2]).max(axis=1) > 3.0] @ T[:3, :3].T + T[:3, 3]  # ego box dropped, as in training
+    uv = cam @ K.T
+    z = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = uv[:, 0] / z, uv[:, 1] / z
+    return int(np.sum((z > 0) & (u >= 0) & (u < hw[1]) & (v >= 0) & (v < hw[0])))
+
+
+def test_cli_takes_the_checkpoints_training_inputs_and_logs_an_override(kitti_dir, tmp_path, capsys, caplog):
+    """A workdir trained with 2048 points: calibrate uses 2048 by default; --num_points=3000 is used and logged."""
+    model = LCCNetTiny()
+    workdir = write_training_workdir(tmp_path / "run", model, random_variables(model, 0), num_points=2048,
+                                     canvas_hw=(384, 1280))
+    argv = [f"--kitti_dir={kitti_dir / SEQ}", "--frames=0", f"--checkpoints={workdir}", "--batch_size=1"]
+    assert cli.main([*argv, f"--out_dir={tmp_path / 'a'}"]) == 0, capsys.readouterr().err
+    data = json.loads((tmp_path / "a" / "calibration.json").read_text())
+    assert data["inputs"] == {"num_points": 2048, "canvas_hw": [384, 1280]}
+    assert not [r for r in caplog.records if "overrides" in r.getMessage()]
+    with caplog.at_level("WARNING"):
+        assert cli.main([*argv, "--num_points=3000", f"--out_dir={tmp_path / 'b'}"]) == 0, capsys.readouterr().err
+    data = json.loads((tmp_path / "b" / "calibration.json").read_text())
+    assert data["inputs"] == {"num_points": 3000, "canvas_hw": [384, 1280]}
+    logged = [r.getMessage() for r in caplog.records if "overrides" in r.getMessage()]
+    assert len(logged) == 1 and "num_points 3000 overrides 2048 from the training config of" in logged[0]
+
+
+def test_cli_error_names_the_bad_checkpoint(kitti_dir, tmp_path, capsys):
+    """A checkpoint path that does not exist, or is not a checkpoint: exit 1 and one line naming it."""
+    base = [f"--kitti_dir={kitti_dir / SEQ}", "--frames=0", f"--out_dir={tmp_path / 'o'}"]
+    assert cli.main([*base, f"--checkpoints={tmp_path / 'missing'}"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"checkpoint not found: {tmp_path / 'missing'}" in err
+    (tmp_path / "empty").mkdir()
+    assert cli.main([*base, f"--checkpoints={tmp_path / 'empty'}"]) == 1
+    err = capsys.readouterr().err
+    assert f"checkpoint {tmp_path / 'empty'}: not a checkpoint" in err and "Traceback" not in err
+    assert cli.main([*base, "--checkpoints=x", "--canvas_hw=384"]) == 1
+    assert "--canvas_hw must be two positive ints" in capsys.readouterr().err
+    assert cli.main([*base, "--checkpoints=x", "--bogus=1"]) == 1
+    assert "bogus" in capsys.readouterr().err

@@ -27,17 +27,14 @@ from flax import traverse_util
 torch = pytest.importorskip("torch")
 
 import torch_reference as tr  # noqa: E402  (tests/ is on sys.path under pytest's rootdir conftest)
+from lccnet_jax import checkpoints  # noqa: E402
 from lccnet_jax import convert as convert_cli  # noqa: E402
+from lccnet_jax.errors import CheckpointError  # noqa: E402
 from lccnet_jax.models import (  # noqa: E402
-    CheckpointError,
     LCCNet,
     ResNet18,
     convert_lccnet_state_dict,
     fold_batchnorm,
-    lccnet_from_checkpoint,
-    load_converted,
-    load_converted_model,
-    load_lccnet_checkpoint,
     load_torchvision_resnet18,
 )
 
@@ -118,7 +115,7 @@ def tiny(tmp_path_factory):
 @pytest.mark.parametrize("batch", [1, 3])
 def test_tiny_eval_parity(tiny, batch):
     torch_model, path = tiny
-    model, variables = lccnet_from_checkpoint(path)
+    model, variables = checkpoints.load(path)
     assert model == LCCNet(input_hw=TINY_HW, width=TINY_WIDTH)
     rgb, depth = random_inputs(batch, TINY_HW, seed=10 + batch)
     with torch.no_grad():
@@ -134,7 +131,7 @@ def test_tiny_eval_parity(tiny, batch):
 @pytest.mark.parametrize("batch", [1, 3])
 def test_tiny_train_parity_and_running_stats(tiny, batch):
     torch_model, path = tiny
-    model, variables = lccnet_from_checkpoint(path)
+    model, variables = checkpoints.load(path)
     rgb, depth = random_inputs(batch, TINY_HW, seed=20 + batch)
     fresh = copy.deepcopy(torch_model).train()  # the fixture's model stays unmutated
     with torch.no_grad():
@@ -156,7 +153,7 @@ def test_full_size_eval_parity(tmp_path):
     torch_model = make_torch_lccnet((256, 512), 1.0, seed=3)
     path = tmp_path / "kitti_iter1.tar"
     tr.save_original_tar(torch_model, path, prefix="module.")  # DataParallel-style keys
-    variables = load_lccnet_checkpoint(path)
+    variables = checkpoints.load(path)[1]
     rgb, depth = random_inputs(1, (256, 512), seed=30)
     with torch.no_grad():
         t_ref, q_ref, f_rgb_ref, f_depth_ref = torch_model(rgb, depth, return_features=True)
@@ -189,7 +186,7 @@ def test_cli_roundtrip_loads_without_torch(tiny, tmp_path):
     out = tmp_path / "converted"
     assert convert_cli.main(["lccnet", str(path), str(out)]) == 0
     assert convert_cli.main(["lccnet", str(path), str(out)]) == 1  # exists, no --force
-    model, variables = load_converted_model(out)
+    model, variables = checkpoints.load(out)
     assert model == LCCNet(input_hw=TINY_HW, width=TINY_WIDTH)
     rgb, depth = random_inputs(1, TINY_HW, seed=40)
     with torch.no_grad():
@@ -203,8 +200,8 @@ def test_cli_roundtrip_loads_without_torch(tiny, tmp_path):
         sys.modules["torch"] = None  # any torch import now fails
         import jax
         import numpy as np
-        from lccnet_jax.models import load_converted_model
-        model, variables = load_converted_model({str(out)!r})
+        from lccnet_jax import checkpoints
+        model, variables = checkpoints.load({str(out)!r})
         t, _ = jax.jit(model.apply)(variables, np.load({str(tmp_path / 'rgb.npy')!r}),
                                     np.load({str(tmp_path / 'depth.npy')!r}))
         assert np.abs(np.asarray(t) - np.load({str(tmp_path / 't_ref.npy')!r})).max() <= {OUT_ATOL}
@@ -221,11 +218,31 @@ def test_cli_resnet18(tmp_path):
     torch.save(net.state_dict(), pth)
     out = tmp_path / "rn18"
     assert convert_cli.main(["resnet18", str(pth), str(out)]) == 0
-    variables = load_converted(out)
+    model, variables = checkpoints.load(out)
+    assert model == ResNet18(stem="rgb", width=TINY_WIDTH)
     np.testing.assert_array_equal(variables["params"]["conv1"]["kernel"],
                                   net.conv1.weight.detach().numpy().transpose(2, 3, 1, 0))
     np.testing.assert_array_equal(variables["batch_stats"]["layer2_0"]["downsample_bn"]["var"],
                                   net.layer2[0].downsample[1].running_var.numpy())
+
+
+def test_cli_user_errors_are_one_line_and_bugs_keep_their_traceback(tiny, tmp_path, capsys, monkeypatch):
+    assert convert_cli.main(["lccnet", str(tmp_path / "nowhere.tar"), str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err
+    assert f"checkpoint not found: {tmp_path / 'nowhere.tar'}" in err and err.count("\n") == 1
+    assert convert_cli.main(["lccnet", "a.tar"]) == 1
+    assert "expected KIND INPUT OUT_DIR" in capsys.readouterr().err
+    assert convert_cli.main(["resnet18", "a.pth", "out", "--input_hw=256,512"]) == 1
+    assert "--input_hw applies to 'lccnet' only" in capsys.readouterr().err
+    # A plain ValueError inside the conversion is a bug, not a user's mistake: it propagates.
+    from lccnet_jax.models import torch_import
+
+    def broken(*args, **kwargs):
+        raise ValueError("a bug")
+
+    monkeypatch.setattr(torch_import, "convert_lccnet_state_dict", broken)
+    with pytest.raises(ValueError, match="a bug"):
+        convert_cli.main(["lccnet", str(tiny[1]), str(tmp_path / "out2")])
 
 
 # ----------------------------------------------------------------------------- bad files
@@ -244,7 +261,7 @@ def _save(tmp_path, name, state, wrap=True):
 
 def _expect_error(path, *needles):
     with pytest.raises(CheckpointError) as info:
-        load_lccnet_checkpoint(path)
+        checkpoints.load(path)[1]
     for needle in needles:
         assert needle in str(info.value), str(info.value)
 
@@ -289,13 +306,13 @@ def test_error_truncated_and_not_a_checkpoint(tiny, tmp_path):
     torch.save([1, 2, 3], listing)
     _expect_error(listing, "list.tar", "state dict")
     with pytest.raises(FileNotFoundError, match="nowhere.tar"):
-        load_lccnet_checkpoint(tmp_path / "nowhere.tar")
+        checkpoints.load(tmp_path / "nowhere.tar")[1]
 
 
 def test_missing_torch_message(tiny, monkeypatch):
     monkeypatch.setitem(sys.modules, "torch", None)
     with pytest.raises(ImportError, match=r"pip install 'lccnet-jax\[torch\]'"):
-        load_lccnet_checkpoint(tiny[1])
+        checkpoints.load(tiny[1])[1]
 
 
 class _NotAllowed:
@@ -306,5 +323,5 @@ def test_unsafe_pickle_refused_unless_trusted(tiny_state, tmp_path):
     path = tmp_path / "pickled.tar"
     torch.save({"config": {"note": _NotAllowed()}, "state_dict": dict(tiny_state)}, path)
     _expect_error(path, "pickled.tar", "_NotAllowed", "trust_pickle")
-    variables = load_lccnet_checkpoint(path, trust_pickle=True)
+    variables = checkpoints.load(path, trust_pickle=True)[1]
     np.testing.assert_array_equal(variables["params"]["fc2_rot"]["bias"], tiny_state["fc2_rot.bias"].numpy())

@@ -16,14 +16,15 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from lccnet_jax import evaluate as ev
+from lccnet_jax import checkpoints
+from lccnet_jax.data import batch as data_batch
 from lccnet_jax.data.record import Frame
-from lccnet_jax.evaluation import checkpoints as ck
 from lccnet_jax.evaluation import metrics as M
+from lccnet_jax.evaluation import run as ev
 from lccnet_jax.evaluation import plots, report
 from lccnet_jax.models import LCCNetTiny
 from lccnet_jax.refine import stack_variables
-from model_fixtures import random_variables  # noqa: E402  (tests/ is on sys.path)
+from model_fixtures import random_variables, write_training_workdir  # noqa: E402  (tests/ is on sys.path)
 
 CANVAS_HW = (128, 256)
 K_NATIVE = np.array([[200.0, 0.0, 120.0], [0.0, 200.0, 60.0], [0.0, 0.0, 1.0]])
@@ -173,7 +174,7 @@ def tiny_eval():
     rng = np.random.default_rng(5)
     frames = _frames(5, rng, behind=(3,))
     params = np.concatenate([rng.uniform(-0.2, 0.2, (5, 3)), np.deg2rad(rng.uniform(-3, 3, (5, 3)))], -1)
-    batches = ev.frame_batches(frames, batch_size=2, num_points=1024, canvas_hw=CANVAS_HW, seed=0)
+    batches = data_batch.frame_batches(frames, batch_size=2, num_points=1024, canvas_hw=CANVAS_HW, seed=0)
     run = ev.evaluate(model, stacked, batches, params, batch_size=2, multi_frame_trials=2, multi_frame_frames=4,
                       num_overlays=2, timing_repeats=1)
     return frames, params, run
@@ -255,7 +256,7 @@ def test_write_outputs(tiny_eval, tmp_path):
 def test_frame_batches_pad_and_crop():
     rng = np.random.default_rng(6)
     frames = _frames(3, rng)
-    batches = list(ev.frame_batches(frames, batch_size=2, num_points=500, canvas_hw=CANVAS_HW, seed=1))
+    batches = list(data_batch.frame_batches(frames, batch_size=2, num_points=500, canvas_hw=CANVAS_HW, seed=1))
     assert [b["index"].tolist() for b in batches] == [[0, 1], [2]]
     b = batches[0]
     assert b["image"].shape == (2, 128, 256, 3) and b["valid"].all() and b["points_cam"].shape == (2, 500, 3)
@@ -265,8 +266,66 @@ def test_frame_batches_pad_and_crop():
     src = frames[0].points_cam
     pos = [int(np.flatnonzero((src == p).all(axis=1))[0]) for p in b["points_cam"][0]]
     assert pos == sorted(pos)
-    padded, n = ev.pad_batch(batches[1], 2)
-    assert n == 1 and padded["index"].tolist() == [2, 2]
+    padded, mask = data_batch.pad_batch(batches[1], 2)
+    assert mask.tolist() == [True, False] and padded["index"].tolist() == [2, 2]
+    np.testing.assert_array_equal(padded["points_cam"][1], batches[1]["points_cam"][0])
+    # An empty batch (a process with no example left) repeats the template's first row.
+    empty = {k: v[:0] for k, v in b.items()}
+    padded, mask = data_batch.pad_batch(empty, 2, template=b)
+    assert not mask.any() and padded["index"].tolist() == [0, 0]
+
+
+# ----------------------------------------------------------------------------- the command line
+
+
+def _eval_entry():
+    import importlib.util
+    import pathlib
+
+    spec = importlib.util.spec_from_file_location("lccnet_eval_entry", pathlib.Path(__file__).parents[1] / "eval.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_eval_takes_the_checkpoints_training_inputs_and_logs_an_override(tmp_path, capsys, caplog):
+    """A workdir trained with 300 points on a 64x208 canvas: eval.py prepares exactly that by default.
+
+    Independent check: a noise frame of the random source has as many points as
+    it is prepared with, so no frame can show more than 300 visible points; an
+    explicit --num_points=600 is used (about twice as many visible points) and logged.
+    """
+    model = LCCNetTiny()
+    workdir = write_training_workdir(tmp_path / "run", model, random_variables(model, 0), num_points=300,
+                                     canvas_hw=(64, 208))
+    argv = [f"--checkpoints={workdir}", "--dataset=random", "--num_frames=3", "--batch_size=3",
+            "--multi_frame_trials=0", "--num_overlays=0", "--timing_repeats=0"]
+    main = _eval_entry().main
+    assert main([*argv, f"--out_dir={tmp_path / 'a'}"]) == 0, capsys.readouterr().err
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert summary["config"]["inputs"]["num_points"] == 300 and summary["config"]["inputs"]["canvas_hw"] == [64, 208]
+    assert summary["config"]["input_overrides"] == []
+    visible_a = [f["visible_points"] for f in json.loads((tmp_path / "a" / "per_frame.json").read_text())]
+    assert max(visible_a) <= 300 and min(visible_a) > 10
+    with caplog.at_level("WARNING"):
+        assert main([*argv, "--num_points=600", f"--out_dir={tmp_path / 'b'}"]) == 0, capsys.readouterr().err
+    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert summary["config"]["inputs"]["num_points"] == 600
+    assert [m for m in summary["config"]["input_overrides"] if "num_points 600 overrides 300" in m]
+    assert [r for r in caplog.records if "num_points 600 overrides 300 from the training config" in r.getMessage()]
+    visible_b = [f["visible_points"] for f in json.loads((tmp_path / "b" / "per_frame.json").read_text())]
+    assert sum(visible_b) > 1.5 * sum(visible_a)  # twice the points per cloud, about twice as many visible
+
+
+def test_eval_errors_name_the_argument(tmp_path, capsys):
+    main = _eval_entry().main
+    assert main([f"--checkpoints={tmp_path / 'nope'}", "--dataset=random"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("eval.py: error: checkpoint not found:") and str(tmp_path / "nope") in err
+    assert main(["--dataset=random"]) == 1
+    assert "checkpoints" in capsys.readouterr().err  # the required flag is named
+    assert main([f"--checkpoints={tmp_path}", "--canvas_hw=64,x"]) == 1
+    assert "--canvas_hw must be two positive ints" in capsys.readouterr().err
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -275,20 +334,18 @@ def test_frame_batches_pad_and_crop():
 def test_stacked_export_round_trip_and_errors(tmp_path):
     model = LCCNetTiny()
     stacked = stack_variables([random_variables(model, 0), random_variables(model, 1)])
-    out = ck.save_stacked(tmp_path / "export", model, stacked, sources=["a", "b"])
-    assert ck.is_stacked_export(out)
-    model2, stacked2, sources = ck.load_stages([out])
-    assert model2 == model and sources == ["a", "b"]
-    for a, b in zip(jax.tree_util.tree_leaves(stacked), jax.tree_util.tree_leaves(stacked2)):
+    chain = checkpoints.Chain(model, stacked, ["a", "b"], checkpoints.Inputs(4096, (64, 208), "test"))
+    out = checkpoints.save_stacked(tmp_path / "export", chain)
+    chain2 = checkpoints.load_chain([out])
+    assert chain2.model == model and chain2.sources == ["a", "b"]
+    assert chain2.inputs.to_json() == {"num_points": 4096, "canvas_hw": [64, 208]}
+    for a, b in zip(jax.tree_util.tree_leaves(stacked), jax.tree_util.tree_leaves(chain2.variables)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(FileExistsError):
-        ck.save_stacked(out, model, stacked)
+        checkpoints.save_stacked(out, chain)
     with pytest.raises(FileNotFoundError, match="not found"):
-        ck.load_stages([tmp_path / "nope"])
+        checkpoints.load_chain([tmp_path / "nope"])
     with pytest.raises(ValueError, match="at least one"):
-        ck.load_stages([])
-    with pytest.raises(ValueError, match="does not apply"):
-        ck.load_stages([out], repeat=3)
-    assert ck.model_from_config(ck.model_config(model)) == model
-    with pytest.raises(ValueError, match="unknown model config keys"):
-        ck.model_from_config({"input_hw": [64, 128], "bogus": 1})
+        checkpoints.load_chain([])
+    with pytest.raises(ValueError, match="stacked export"):
+        checkpoints.load_chain([out], repeat=3)

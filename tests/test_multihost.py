@@ -33,6 +33,7 @@ def _child(process_id: int, num_processes: int, port: int, out_path: str) -> Non
     import jax
     import ml_collections
 
+    from lccnet_jax.models import lccnet_from_config
     from lccnet_jax.train import distributed, state as state_lib, step as step_lib
     from lccnet_jax.train.random_data import random_batch
 
@@ -41,7 +42,7 @@ def _child(process_id: int, num_processes: int, port: int, out_path: str) -> Non
                                       process_id=process_id)
     assert jax.process_count() == num_processes and jax.device_count() == num_processes
     canvas = (64, 208)
-    model = state_lib.build_model({"input_hw": (64, 128), "width": 0.25, "max_displacement": 4})
+    model = lccnet_from_config({"input_hw": (64, 128), "width": 0.25, "max_displacement": 4})
     optim = ml_collections.ConfigDict(dict(learning_rate=3e-4, weight_decay=5e-6, b1=0.9, b2=0.999, eps=1e-3,
                                            schedule="constant", boundaries=(), decay_factor=0.5, warmup_steps=0))
     tx, _ = state_lib.make_optimizer(optim, total_steps=STEPS)

@@ -32,12 +32,13 @@ def _child(out_path: str) -> None:
     import jax
     import ml_collections
 
+    from lccnet_jax.models import lccnet_from_config
     from lccnet_jax.train import distributed, state as state_lib, step as step_lib
     from lccnet_jax.train.random_data import random_batch
 
     assert jax.device_count() == 4, jax.devices()
     canvas = (96, 320)
-    model = state_lib.build_model({"input_hw": (64, 128), "width": 0.25, "max_displacement": 4})
+    model = lccnet_from_config({"input_hw": (64, 128), "width": 0.25, "max_displacement": 4})
     # Adam's eps raised from 1e-8 to 1e-3: its update lr * g / (|g| + eps) then depends smoothly on the
     # gradient, so summation-order noise is not amplified into sign flips of near-zero gradients.
     optim = ml_collections.ConfigDict(dict(learning_rate=3e-4, weight_decay=5e-6, b1=0.9, b2=0.999, eps=1e-3,

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 
 from lccnet_jax.geometry import IMAGENET_MEAN, IMAGENET_STD, sample_decalibration
 from lccnet_jax.losses import lccnet_loss
+from lccnet_jax.models import lccnet_from_config
 from lccnet_jax.train import distributed, state as state_lib, step as step_lib
 from lccnet_jax.train.random_data import random_batch
 
@@ -147,7 +148,7 @@ def test_network_inputs_match_numpy_reference():
 
 @pytest.fixture(scope="module")
 def tiny():
-    model = state_lib.build_model({"input_hw": INPUT_HW, "width": 0.25, "max_displacement": 4})
+    model = lccnet_from_config({"input_hw": INPUT_HW, "width": 0.25, "max_displacement": 4})
     tx, _ = state_lib.make_optimizer(optim_config(), total_steps=10)
     mesh = distributed.make_mesh(jax.devices()[:1])
     fresh = lambda: distributed.jit_init(lambda: state_lib.create_train_state(jax.random.PRNGKey(0), model, tx), mesh)()
@@ -217,7 +218,7 @@ def test_train_step_against_direct_computation(tiny):
 
 def test_bfloat16_compute_keeps_float32_params(tiny):
     _, tx, mesh, fresh, step, batch = tiny
-    model16 = state_lib.build_model({"input_hw": INPUT_HW, "width": 0.25, "max_displacement": 4}, compute_dtype="bfloat16")
+    model16 = lccnet_from_config({"input_hw": INPUT_HW, "width": 0.25, "max_displacement": 4}, compute_dtype="bfloat16")
     step16 = distributed.jit_train_step(
         step_lib.make_train_step(model16, tx, canvas_hw=CANVAS, **RANGE), mesh, jax.eval_shape(fresh))
     b = distributed.global_batch({k: batch[k] for k in step_lib.TRAIN_KEYS}, mesh)
@@ -227,4 +228,4 @@ def test_bfloat16_compute_keeps_float32_params(tiny):
     assert np.isfinite(float(m16["loss"]))
     np.testing.assert_allclose(float(m16["loss"]), float(m32["loss"]), rtol=5e-2)
     with pytest.raises(ValueError, match="compute_dtype"):
-        state_lib.build_model({"input_hw": INPUT_HW}, compute_dtype="float16")
+        lccnet_from_config({"input_hw": INPUT_HW}, compute_dtype="float16")

@@ -31,6 +31,8 @@ import pathlib
 
 import numpy as np
 
+from lccnet_jax.errors import DataError
+
 PathLike = str | os.PathLike
 
 HEADER = ("id", "tx", "ty", "tz", "rx", "ry", "rz")
@@ -55,7 +57,7 @@ def read_decalibrations(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
 
     Raises:
       FileNotFoundError: ``path`` does not exist.
-      ValueError: the file is empty or has no data row, the header is not
+      DataError: the file is empty or has no data row, the header is not
         ``id,tx,ty,tz,rx,ry,rz``, or a row (named by file and line) has the
         wrong number of columns, a non-integer id, a repeated id, a non-numeric
         value or a NaN / infinite value.
@@ -74,7 +76,7 @@ def read_decalibrations(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
             fields = [v.strip() for v in line.rstrip("\r\n").split(",")]
             if not header_seen:
                 if tuple(fields) != HEADER:
-                    raise ValueError(
+                    raise DataError(
                         f"decalibration file {path}, line {line_no}: header must be {','.join(HEADER)!r}, "
                         f"got {line.strip()[:80]!r}"
                     )
@@ -82,32 +84,32 @@ def read_decalibrations(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
                 continue
             where = f"decalibration file {path}, line {line_no}"
             if len(fields) != len(HEADER):
-                raise ValueError(f"{where}: expected {len(HEADER)} comma-separated columns, got {len(fields)}")
+                raise DataError(f"{where}: expected {len(HEADER)} comma-separated columns, got {len(fields)}")
             try:
                 id_float = float(fields[0])
             except ValueError:
-                raise ValueError(f"{where}: id {fields[0]!r} is not a number") from None
+                raise DataError(f"{where}: id {fields[0]!r} is not a number") from None
             if not (math.isfinite(id_float) and id_float == int(id_float) and id_float >= 0):
-                raise ValueError(f"{where}: id {fields[0]!r} is not a non-negative integer")
+                raise DataError(f"{where}: id {fields[0]!r} is not a non-negative integer")
             frame_id = int(id_float)
             if frame_id in seen:
-                raise ValueError(f"{where}: id {frame_id} already appears on line {seen[frame_id]}")
+                raise DataError(f"{where}: id {frame_id} already appears on line {seen[frame_id]}")
             seen[frame_id] = line_no
             values = []
             for name, text in zip(HEADER[1:], fields[1:]):
                 try:
                     value = float(text)
                 except ValueError:
-                    raise ValueError(f"{where}: column {name} value {text!r} is not a number") from None
+                    raise DataError(f"{where}: column {name} value {text!r} is not a number") from None
                 if not math.isfinite(value):
-                    raise ValueError(f"{where}: column {name} value {text!r} is not finite")
+                    raise DataError(f"{where}: column {name} value {text!r} is not finite")
                 values.append(value)
             ids.append(frame_id)
             rows.append(values)
     if not header_seen:
-        raise ValueError(f"decalibration file {path} is empty (expected header {','.join(HEADER)!r})")
+        raise DataError(f"decalibration file {path} is empty (expected header {','.join(HEADER)!r})")
     if not rows:
-        raise ValueError(f"decalibration file {path} has a header but no data row")
+        raise DataError(f"decalibration file {path} has a header but no data row")
     return np.asarray(ids, dtype=np.int64), np.asarray(rows, dtype=np.float64).reshape(-1, 6)
 
 
@@ -120,21 +122,21 @@ def write_decalibrations(path: PathLike, params: np.ndarray, *, ids: np.ndarray 
       ids: ``(N,)`` non-negative unique integer ids; default ``0 .. N-1``.
 
     Raises:
-      ValueError: ``params`` is not ``(N, 6)`` with N >= 1 or not finite, or the
+      DataError: ``params`` is not ``(N, 6)`` with N >= 1 or not finite, or the
         ids do not match.
     """
     params = np.asarray(params, dtype=np.float64)
     if params.ndim != 2 or params.shape[1] != 6 or params.shape[0] == 0:
-        raise ValueError(f"params must have shape (N, 6) with N >= 1, got {params.shape}")
+        raise DataError(f"params must have shape (N, 6) with N >= 1, got {params.shape}")
     if not np.all(np.isfinite(params)):
-        raise ValueError("params contain NaN or infinite values")
+        raise DataError("params contain NaN or infinite values")
     if ids is None:
         ids = np.arange(params.shape[0], dtype=np.int64)
     ids = np.asarray(ids)
     if ids.shape != (params.shape[0],):
-        raise ValueError(f"ids must have shape ({params.shape[0]},), got {ids.shape}")
+        raise DataError(f"ids must have shape ({params.shape[0]},), got {ids.shape}")
     if not np.issubdtype(ids.dtype, np.integer) or (ids < 0).any() or len(np.unique(ids)) != len(ids):
-        raise ValueError("ids must be unique non-negative integers")
+        raise DataError("ids must be unique non-negative integers")
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     lines = [",".join(HEADER)]
@@ -146,9 +148,9 @@ def write_decalibrations(path: PathLike, params: np.ndarray, *, ids: np.ndarray 
 
 def _check_ranges(*, max_translation_m: float, max_rotation_deg: float) -> None:
     if not (math.isfinite(max_translation_m) and max_translation_m >= 0):
-        raise ValueError(f"max_translation_m must be finite and >= 0, got {max_translation_m}")
+        raise DataError(f"max_translation_m must be finite and >= 0, got {max_translation_m}")
     if not (math.isfinite(max_rotation_deg) and 0 <= max_rotation_deg <= 180):
-        raise ValueError(f"max_rotation_deg must be in [0, 180], got {max_rotation_deg}")
+        raise DataError(f"max_rotation_deg must be in [0, 180], got {max_rotation_deg}")
 
 
 def generate_decalibrations(n: int, *, max_translation_m: float, max_rotation_deg: float, seed: int) -> np.ndarray:
@@ -165,7 +167,7 @@ def generate_decalibrations(n: int, *, max_translation_m: float, max_rotation_de
       ``(n, 6)`` float64 ``[tx, ty, tz, rx, ry, rz]`` of ``H_init``.
     """
     if not (isinstance(n, (int, np.integer)) and n >= 1):
-        raise ValueError(f"n must be an int >= 1, got {n!r}")
+        raise DataError(f"n must be an int >= 1, got {n!r}")
     _check_ranges(max_translation_m=max_translation_m, max_rotation_deg=max_rotation_deg)
     rng = np.random.default_rng(seed)
     max_r = math.radians(max_rotation_deg)
@@ -198,7 +200,7 @@ def load_or_create_decalibrations(
       ``(n, 6)`` float64; row ``i`` is the ``H_init`` of record ``i``.
 
     Raises:
-      ValueError: the file's ids are not ``0 .. n-1`` (or miss one of them
+      DataError: the file's ids are not ``0 .. n-1`` (or miss one of them
         with ``allow_extra_rows``), or a value lies outside the given ranges
         (the file was made for another range model).
     """
@@ -214,14 +216,14 @@ def load_or_create_decalibrations(
     if allow_extra_rows:
         missing = np.setdiff1d(np.arange(n), ids)
         if missing.size:
-            raise ValueError(
+            raise DataError(
                 f"decalibration file {path} has no row for ids {missing[:10].tolist()}"
                 f"{' ...' if missing.size > 10 else ''} ({missing.size} of the {n} records)"
             )
         keep = ids < n
         ids, params = ids[keep], params[keep]
     elif len(ids) != n or ids.min() != 0 or ids.max() != n - 1:
-        raise ValueError(
+        raise DataError(
             f"decalibration file {path}: has {len(ids)} rows with ids {ids.min()}..{ids.max()}, "
             f"expected ids 0..{n - 1} for a split of {n} records"
         )
@@ -229,7 +231,7 @@ def load_or_create_decalibrations(
     max_t = np.abs(params[:, :3]).max()
     max_r = np.abs(params[:, 3:]).max()
     if max_t > max_translation_m + tol or max_r > math.radians(max_rotation_deg) + tol:
-        raise ValueError(
+        raise DataError(
             f"decalibration file {path}: largest |t| {max_t:.4f} m / |r| {math.degrees(max_r):.3f} deg exceed the "
             f"requested range {max_translation_m} m / {max_rotation_deg} deg (a file for another range?)"
         )

@@ -18,7 +18,7 @@ built as described in :mod:`lccnet_jax.data.kitti_calib`.
 
 Bad input raises with the offending file named: ``FileNotFoundError`` for a
 missing scan, image, calib file or folder (folders list what does exist);
-``ValueError`` for a scan whose size is not a multiple of 16 bytes, an empty
+``DataError`` for a scan whose size is not a multiple of 16 bytes, an empty
 scan, an undecodable image, a calib file with a missing key or a wrong number
 of values.
 """
@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 
 from lccnet_jax.data import kitti_calib
+from lccnet_jax.errors import DataError
 from lccnet_jax.data.record import Frame
 
 PathLike = str | os.PathLike
@@ -57,7 +58,7 @@ def read_velodyne_bin(path: PathLike) -> np.ndarray:
 
     Raises:
       FileNotFoundError: ``path`` does not exist.
-      ValueError: the size is not a multiple of 16 bytes, the file is empty, or
+      DataError: the size is not a multiple of 16 bytes, the file is empty, or
         no finite point remains.
     """
     path = pathlib.Path(path)
@@ -65,18 +66,18 @@ def read_velodyne_bin(path: PathLike) -> np.ndarray:
         raise FileNotFoundError(f"velodyne scan not found: {path}")
     size = path.stat().st_size
     if size % _POINT_BYTES:
-        raise ValueError(
+        raise DataError(
             f"velodyne scan {path}: size {size} bytes is not a multiple of {_POINT_BYTES} "
             "(float32 x, y, z, reflectance); the file is truncated or not a KITTI scan"
         )
     if size == 0:
-        raise ValueError(f"velodyne scan {path}: file is empty")
+        raise DataError(f"velodyne scan {path}: file is empty")
     scan = np.fromfile(path, dtype="<f4").reshape(-1, 4)
     finite = np.all(np.isfinite(scan), axis=1)
     if not finite.all():
         n_bad = int(scan.shape[0] - finite.sum())
         if n_bad == scan.shape[0]:
-            raise ValueError(f"velodyne scan {path}: all {n_bad} points are NaN or inf")
+            raise DataError(f"velodyne scan {path}: all {n_bad} points are NaN or inf")
         warnings.warn(
             f"velodyne scan {path}: dropped {n_bad} of {scan.shape[0]} points with NaN or inf values",
             RuntimeWarning,
@@ -100,7 +101,7 @@ def read_image_rgb(path: PathLike) -> np.ndarray:
 
     Raises:
       FileNotFoundError: ``path`` does not exist.
-      ValueError: the file is empty or cannot be decoded.
+      DataError: the file is empty or cannot be decoded.
     """
     return read_image_file(path)[1]
 
@@ -116,10 +117,10 @@ def read_image_file(path: PathLike) -> tuple[bytes, np.ndarray]:
         raise FileNotFoundError(f"image not found: {path}")
     data = path.read_bytes()
     if not data:
-        raise ValueError(f"image {path}: file is empty")
+        raise DataError(f"image {path}: file is empty")
     image_bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if image_bgr is None:
-        raise ValueError(f"image {path}: cannot be decoded (corrupt, truncated or not an image)")
+        raise DataError(f"image {path}: cannot be decoded (corrupt, truncated or not an image)")
     return data, np.ascontiguousarray(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2RGB))
 
 
@@ -163,11 +164,11 @@ def make_frame(
       The frame; ``points_cam`` is computed in float64 and stored as float32.
 
     Raises:
-      ValueError: no point is left outside the ego box.
+      DataError: no point is left outside the ego box.
     """
     keep = outside_ego_box(scan)
     if not keep.any():
-        raise ValueError(
+        raise DataError(
             f"velodyne scan {source or '(array)'}: all {scan.shape[0]} points lie inside the "
             f"ego box |x|<={EGO_HALF_EXTENT_M} m, |y|<={EGO_HALF_EXTENT_M} m; nothing left"
         )
@@ -223,7 +224,7 @@ class _KittiFrames:
         self.sequence = sequence
         ids = {p.stem for p in scan_dir.glob("*.bin")} | {p.stem for p in image_dir.glob("*.png")}
         if not ids:
-            raise ValueError(f"no frames (*.bin in {scan_dir} or *.png in {image_dir})")
+            raise DataError(f"no frames (*.bin in {scan_dir} or *.png in {image_dir})")
         self._frame_ids = sorted(ids)
 
     @property
@@ -268,7 +269,7 @@ class _KittiFrames:
 
         Raises:
           FileNotFoundError: its scan, image or calib file is missing.
-          ValueError: one of them is malformed (see the module docstring).
+          DataError: one of them is malformed (see the module docstring).
         """
         frame_id = self._normalise_id(frame_id)
         scan_path = self.scan_path(frame_id)

@@ -32,6 +32,8 @@ import pathlib
 
 import numpy as np
 
+from lccnet_jax.errors import DataError
+
 PathLike = str | os.PathLike
 
 
@@ -49,11 +51,11 @@ def _parse_calib_lines(path: pathlib.Path) -> tuple[dict[str, np.ndarray], dict[
             key, sep, value = line.partition(":")
             key = key.strip()
             if not sep or not key:
-                raise ValueError(
+                raise DataError(
                     f"calibration file {path}, line {line_no}: expected 'key: values', got {line[:60]!r}"
                 )
             if key in numeric or key in text:
-                raise ValueError(f"calibration file {path}, line {line_no}: key {key!r} appears twice")
+                raise DataError(f"calibration file {path}, line {line_no}: key {key!r} appears twice")
             try:
                 numeric[key] = np.array([float(v) for v in value.split()], dtype=np.float64)
             except ValueError:
@@ -77,7 +79,7 @@ def read_calib_file(path: PathLike) -> dict[str, np.ndarray]:
 
     Raises:
       FileNotFoundError: ``path`` does not exist.
-      ValueError: a line has no ``key:`` or a key appears twice.
+      DataError: a line has no ``key:`` or a key appears twice.
     """
     numeric, _ = _parse_calib_lines(pathlib.Path(path))
     return numeric
@@ -93,17 +95,17 @@ def _require(
     """Returns ``numeric[key]`` reshaped to ``shape``, or raises naming the file."""
     size = int(np.prod(shape))
     if key in text:
-        raise ValueError(f"calibration file {path}: value of {key!r} is not numeric: {text[key][:60]!r}")
+        raise DataError(f"calibration file {path}: value of {key!r} is not numeric: {text[key][:60]!r}")
     if key not in numeric:
         found = ", ".join(sorted(numeric)) or "none"
-        raise ValueError(f"calibration file {path}: missing key {key!r} (found: {found})")
+        raise DataError(f"calibration file {path}: missing key {key!r} (found: {found})")
     values = numeric[key]
     if values.size != size:
-        raise ValueError(
+        raise DataError(
             f"calibration file {path}: key {key!r} has {values.size} values, expected {size}"
         )
     if not np.all(np.isfinite(values)):
-        raise ValueError(f"calibration file {path}: key {key!r} has non-finite values")
+        raise DataError(f"calibration file {path}: key {key!r} has non-finite values")
     return values.reshape(shape)
 
 
@@ -127,9 +129,9 @@ def cam2_from_projection(P2: np.ndarray, *, path: PathLike = "") -> tuple[np.nda
     """
     P2 = np.asarray(P2, dtype=np.float64)
     if P2.shape != (3, 4):
-        raise ValueError(f"P2 from {path or 'argument'} has shape {P2.shape}, expected (3, 4)")
+        raise DataError(f"P2 from {path or 'argument'} has shape {P2.shape}, expected (3, 4)")
     if not P2[0, 0] > 0:
-        raise ValueError(f"P2 from {path or 'argument'} has focal length P2[0,0]={P2[0, 0]}, expected > 0")
+        raise DataError(f"P2 from {path or 'argument'} has focal length P2[0,0]={P2[0, 0]}, expected > 0")
     K = P2[:3, :3].copy()
     T2 = np.eye(4, dtype=np.float64)
     T2[0, 3] = P2[0, 3] / P2[0, 0]

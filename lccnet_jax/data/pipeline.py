@@ -48,7 +48,7 @@ Decisions:
 
 Bad records (missing keys, wrong shapes or dtypes, non-finite values, an empty
 cloud, an image larger than the canvas, a record that cannot be read or
-decoded) raise ``ValueError`` naming the dataset, the split and the record
+decoded) raise ``DataError`` naming the dataset, the split and the record
 index; no sample is silently replaced.
 """
 
@@ -64,6 +64,8 @@ import grain.python as grain
 import numpy as np
 from grain import DataLoaderIterator
 
+from lccnet_jax.data.batch import make_example
+from lccnet_jax.errors import ConfigError, DataError
 from lccnet_jax.geometry import CANVAS_HW
 
 PathLike = str | os.PathLike
@@ -91,7 +93,7 @@ def get_builder(name: str, *, data_dir: PathLike, config=None):
       The builder, set to the ``array_record`` file format.
     """
     if name not in BUILDERS:
-        raise ValueError(f"unknown dataset {name!r}; known: {', '.join(sorted(BUILDERS))}")
+        raise ConfigError(f"unknown dataset {name!r}; known: {', '.join(sorted(BUILDERS))}")
     module_name, class_name = BUILDERS[name]
     builder_cls = getattr(importlib.import_module(module_name), class_name)
     return builder_cls(data_dir=os.fspath(data_dir), config=config, file_format="array_record")
@@ -110,7 +112,7 @@ def check_built_config(builder) -> None:
         return
     expected = json.loads(json.dumps(config.content()))
     if stored != expected:
-        raise ValueError(
+        raise DataError(
             f"dataset {builder.name} at {builder.data_path} was built with config {config.name!r} = {stored}, "
             f"but the requested config {config.name!r} is {expected}; use another config name or delete that folder"
         )
@@ -133,7 +135,8 @@ def open_source(name: str, *, data_dir: PathLike, config=None, split: str, manua
       of numpy arrays (see :func:`lccnet_jax.data.tfds_kitti.frame_features`).
 
     Raises:
-      ValueError: unknown dataset or split.
+      ConfigError: unknown dataset or split.
+      DataError: the records on disk were built from another config.
       FileNotFoundError: the KITTI manual dir is missing or incomplete, or the
         built record files are gone.
     """
@@ -145,7 +148,7 @@ def open_source(name: str, *, data_dir: PathLike, config=None, split: str, manua
     check_built_config(builder)
     splits = sorted(builder.info.splits.keys())
     if split.split("[")[0] not in splits:
-        raise ValueError(
+        raise ConfigError(
             f"dataset {name} ({builder.builder_config.name}) has no split {split!r}; splits: {', '.join(splits)}"
         )
     missing = [
@@ -226,44 +229,6 @@ def color_jitter(
     return apply_color_jitter(image, order, factors)
 
 
-def fit_points(
-    points: np.ndarray, rng: np.random.Generator | None, *, num_points: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Pads or randomly crops a cloud to exactly ``num_points`` rows.
-
-    Args:
-      points: ``(N, 3)`` float32.
-      rng: draws the kept subset when ``N > num_points`` (unused otherwise).
-      num_points: P.
-
-    Returns:
-      ``points`` ``(P, 3)`` float32 and ``valid`` ``(P,)`` bool. ``N <= P``: the
-      N points in order, then zero rows marked invalid. ``N > P``: P distinct
-      points in their original order, all valid.
-    """
-    n = points.shape[0]
-    out = np.zeros((num_points, 3), dtype=np.float32)
-    valid = np.zeros((num_points,), dtype=bool)
-    if n <= num_points:
-        out[:n] = points
-        valid[:n] = True
-    else:
-        keep = np.sort(rng.choice(n, size=num_points, replace=False))
-        out[:] = points[keep]
-        valid[:] = True
-    return out, valid
-
-
-def place_on_canvas(image: np.ndarray, *, canvas_hw: tuple[int, int]) -> np.ndarray:
-    """``(H, W, 3)`` uint8 at the top-left of a zero ``(Hc, Wc, 3)`` canvas."""
-    h, w = image.shape[:2]
-    if h > canvas_hw[0] or w > canvas_hw[1]:
-        raise ValueError(f"image of {h}x{w} does not fit the {canvas_hw[0]}x{canvas_hw[1]} canvas")
-    canvas = np.zeros((canvas_hw[0], canvas_hw[1], 3), dtype=np.uint8)
-    canvas[:h, :w] = image
-    return canvas
-
-
 # --------------------------------------------------------------------------
 # grain pieces.
 
@@ -294,7 +259,7 @@ class FrameRecords(grain.RandomAccessDataSource):
         try:
             record = self._source[index]
         except Exception as err:  # array_record / decoder errors carry no record context
-            raise ValueError(f"{where} cannot be read or decoded ({type(err).__name__}: {err})") from err
+            raise DataError(f"{where} cannot be read or decoded ({type(err).__name__}: {err})") from err
         return check_record(record, where=where, index=index)
 
 
@@ -302,26 +267,26 @@ def check_record(record: Mapping, *, where: str, index: int) -> dict:
     """Validates one decoded record; returns the fields the pipeline uses plus ``index``."""
     missing = [k for k in ("image", "points_cam", "K", "T_cam_lidar") if k not in record]
     if missing:
-        raise ValueError(f"{where}: missing fields {missing} (has {sorted(record)})")
+        raise DataError(f"{where}: missing fields {missing} (has {sorted(record)})")
     image = record["image"]
     if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3):
-        raise ValueError(f"{where}: image must be (H, W, 3) uint8, got {getattr(image, 'shape', type(image))}")
+        raise DataError(f"{where}: image must be (H, W, 3) uint8, got {getattr(image, 'shape', type(image))}")
     points = np.asarray(record["points_cam"])
     if points.ndim != 2 or points.shape[1] != 3 or points.dtype != np.float32:
-        raise ValueError(f"{where}: points_cam must be (N, 3) float32, got {points.shape} {points.dtype}")
+        raise DataError(f"{where}: points_cam must be (N, 3) float32, got {points.shape} {points.dtype}")
     if points.shape[0] == 0:
-        raise ValueError(f"{where}: empty point cloud")
+        raise DataError(f"{where}: empty point cloud")
     if not np.isfinite(points).all():
-        raise ValueError(f"{where}: points_cam has NaN or infinite values")
+        raise DataError(f"{where}: points_cam has NaN or infinite values")
     K = np.asarray(record["K"], dtype=np.float64)
     T = np.asarray(record["T_cam_lidar"], dtype=np.float64)
     if K.shape != (3, 3) or T.shape != (4, 4) or not (np.isfinite(K).all() and np.isfinite(T).all()):
-        raise ValueError(f"{where}: K must be finite (3, 3) and T_cam_lidar finite (4, 4), got {K.shape}, {T.shape}")
+        raise DataError(f"{where}: K must be finite (3, 3) and T_cam_lidar finite (4, 4), got {K.shape}, {T.shape}")
     return {"image": image, "points_cam": points, "K": K, "T_cam_lidar": T, "index": index}
 
 
 class PrepareExample(grain.RandomMapTransform):
-    """Record -> one example of the batch contract (see the module docstring)."""
+    """Record -> one example of the batch contract (:func:`lccnet_jax.data.batch.make_example`)."""
 
     def __init__(
         self, *, train: bool, num_points: int, canvas_hw: tuple[int, int], seed: int, jitter: float, name: str
@@ -341,19 +306,10 @@ class PrepareExample(grain.RandomMapTransform):
         if self.train and self.jitter > 0:
             image = color_jitter(image, rng, brightness=self.jitter, contrast=self.jitter, saturation=self.jitter)
         try:
-            canvas = place_on_canvas(image, canvas_hw=self.canvas_hw)
-        except ValueError as err:
-            raise ValueError(f"{self.name}: record {index}: {err}") from None
-        points, valid = fit_points(element["points_cam"], rng, num_points=self.num_points)
-        return {
-            "image": canvas,
-            "native_hw": np.array(image.shape[:2], dtype=np.int32),
-            "points_cam": points,
-            "valid": valid,
-            "K": element["K"].astype(np.float32),
-            "T_cam_lidar": element["T_cam_lidar"].astype(np.float32),
-            "index": np.int64(index),
-        }
+            return make_example(image, element["points_cam"], K=element["K"], T_cam_lidar=element["T_cam_lidar"],
+                                index=index, num_points=self.num_points, canvas_hw=self.canvas_hw, rng=rng)
+        except DataError as err:
+            raise DataError(f"{self.name}: record {index}: {err}") from None
 
 
 def make_dataset(
@@ -404,7 +360,7 @@ def make_dataset(
     """
     if isinstance(source, Mapping):
         if split not in source:
-            raise ValueError(f"split {split!r} not in the source mapping (has {', '.join(map(str, source))})")
+            raise ConfigError(f"split {split!r} not in the source mapping (has {', '.join(map(str, source))})")
         source = source[split]
     name = f"{getattr(getattr(source, 'dataset_info', None), 'name', 'source')}/{split}"
     for arg, value, low in (
@@ -413,16 +369,16 @@ def make_dataset(
         ("shard_count", shard_count, 1),
     ):
         if not (isinstance(value, (int, np.integer)) and value >= low):
-            raise ValueError(f"{arg} must be an int >= {low}, got {value!r}")
+            raise ConfigError(f"{arg} must be an int >= {low}, got {value!r}")
     if not 0 <= shard_index < shard_count:
-        raise ValueError(f"shard_index must be in [0, {shard_count}), got {shard_index}")
+        raise ConfigError(f"shard_index must be in [0, {shard_count}), got {shard_index}")
     if not (isinstance(seed, (int, np.integer)) and 0 <= seed < 2**32):
-        raise ValueError(f"seed must be a non-negative 32-bit int, got {seed!r}")
+        raise ConfigError(f"seed must be a non-negative 32-bit int, got {seed!r}")
     if len(canvas_hw) != 2 or min(canvas_hw) < 1:
-        raise ValueError(f"canvas_hw must be (height, width), got {canvas_hw!r}")
+        raise ConfigError(f"canvas_hw must be (height, width), got {canvas_hw!r}")
     records = FrameRecords(source, name=name)
     if len(records) == 0:
-        raise ValueError(f"{name}: the split has no record")
+        raise DataError(f"{name}: the split has no record")
     if num_epochs is None and not train:
         num_epochs = 1
     sampler = grain.IndexSampler(

@@ -1,7 +1,16 @@
-"""Evaluation pieces: error metrics and tables, report files, figures, stage checkpoints.
+"""Running the stage chain and scoring it: one package.
 
-The driver that runs the chain over a split is :mod:`lccnet_jax.evaluate`;
-the command lines are ``eval.py`` and ``python -m lccnet_jax.calibrate``.
+- :mod:`~lccnet_jax.evaluation.metrics`: the one error rule (per-frame
+  metrics of a residual ``E``, statistics, tables); training's validation
+  uses it too;
+- :mod:`~lccnet_jax.evaluation.run`: the chain over a split with fixed
+  decalibrations (``eval.py``);
+- :mod:`~lccnet_jax.evaluation.calibration`: the chain over a rig's own
+  frames, combined into one extrinsic (``python -m lccnet_jax.calibrate``);
+- :mod:`~lccnet_jax.evaluation.report`, :mod:`~lccnet_jax.evaluation.plots`:
+  the written tables and figures.
+
+The stage models come from :func:`lccnet_jax.checkpoints.load_chain`.
 """
 
 from lccnet_jax.evaluation.metrics import (

@@ -1,29 +1,29 @@
-"""Flax modules (ResNet-18 towers, LCCNet) and the PyTorch checkpoint import.
+"""Flax modules (ResNet-18 towers, LCCNet) and the PyTorch weight import.
 
 Nothing here imports torch at module load; only reading ``.tar``/``.pth``
-files does (``pip install 'lccnet-jax[torch]'``).
+files does (``pip install 'lccnet-jax[torch]'``). Loading any checkpoint for
+inference is :func:`lccnet_jax.checkpoints.load`.
 """
 
-from lccnet_jax.models.convert import (
-    CheckpointError,
+from lccnet_jax.models.lccnet import (
+    LCCNet,
+    LCCNetTiny,
+    init_lccnet,
+    lccnet_config,
+    lccnet_from_config,
+    merge_rgb_tower,
+)
+from lccnet_jax.models.resnet import BasicBlock, BatchNorm, ResNet18, fold_batchnorm
+from lccnet_jax.models.torch_import import (
     convert_lccnet_state_dict,
     convert_resnet18_state_dict,
-    lccnet_from_checkpoint,
-    load_converted,
-    load_converted_model,
-    load_lccnet_checkpoint,
     load_torchvision_resnet18,
-    merge_rgb_tower,
     read_torch_state_dict,
-    save_converted,
 )
-from lccnet_jax.models.lccnet import LCCNet, LCCNetTiny, init_lccnet
-from lccnet_jax.models.resnet import BasicBlock, BatchNorm, ResNet18, fold_batchnorm
 
 __all__ = [
     "BasicBlock",
     "BatchNorm",
-    "CheckpointError",
     "LCCNet",
     "LCCNetTiny",
     "ResNet18",
@@ -31,12 +31,9 @@ __all__ = [
     "convert_resnet18_state_dict",
     "fold_batchnorm",
     "init_lccnet",
-    "lccnet_from_checkpoint",
-    "load_converted",
-    "load_converted_model",
-    "load_lccnet_checkpoint",
+    "lccnet_config",
+    "lccnet_from_config",
     "load_torchvision_resnet18",
     "merge_rgb_tower",
     "read_torch_state_dict",
-    "save_converted",
 ]

@@ -16,8 +16,12 @@ order; the checkpoint converter permutes the original's (C, H, W) rows.
 
 Init as the original: every conv Kaiming-normal (fan-in, gain sqrt 2) with zero
 bias, every Dense PyTorch's default ``U(-1/sqrt(fan_in), 1/sqrt(fan_in))`` for
-kernel and bias. ``init_lccnet`` optionally loads an ImageNet ResNet-18 for the
-RGB tower.
+kernel and bias. ``init_lccnet`` optionally takes an ImageNet ResNet-18 for the
+RGB tower (read by :mod:`lccnet_jax.models.torch_import`).
+
+:func:`lccnet_from_config` is the one way to build an ``LCCNet`` from a dict
+(a checkpoint's metadata, a training config's ``model`` section);
+:func:`lccnet_config` is its inverse.
 
 References:
     X. Lv, B. Wang, Z. Dou, D. Ye, S. Wang, "LCCNet: LiDAR and Camera
@@ -28,18 +32,25 @@ from __future__ import annotations
 
 import functools
 import math
-import os
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
+from flax import traverse_util
+
+from lccnet_jax.errors import CheckpointError, ConfigError
 
 from lccnet_jax.models.resnet import ResNet18, conv_kernel_init, leaky_relu
 from lccnet_jax.ops import correlation
 
 DEFAULT_INPUT_HW = (256, 512)
 DENSE_FEATURES = (128, 128, 96, 64, 32)
+# The constructor arguments that define an LCCNet's variables (dtype, fused_bn, bn_axis_name do not).
+CONFIG_KEYS = ("input_hw", "width", "max_displacement", "dense_features", "fc_features", "head_features")
+# Keys a training config's model section may hold besides CONFIG_KEYS: how to initialise, not what to build.
+INIT_KEYS = ("resnet18_pth",)
+COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 
 
 def _torch_default_uniform(fan_in: int):
@@ -148,6 +159,75 @@ class LCCNet(nn.Module):
 LCCNetTiny = functools.partial(LCCNet, input_hw=(64, 128), width=0.25)
 
 
+def abstract_variables(model: nn.Module, *inputs) -> dict[str, Any]:
+    """Shapes and dtypes of ``model.init(key, *inputs, train=False)``, without computing it."""
+    return dict(jax.eval_shape(lambda: model.init(jax.random.key(0), *inputs, train=False)))
+
+
+def lccnet_abstract_variables(model: LCCNet) -> dict[str, Any]:
+    """:func:`abstract_variables` of an LCCNet at its own input size."""
+    h, w = model.input_hw
+    return abstract_variables(model, jnp.zeros((1, h, w, 3)), jnp.zeros((1, h, w, 1)))
+
+
+def lccnet_config(model: LCCNet) -> dict[str, Any]:
+    """The JSON-able constructor arguments of an ``LCCNet`` (:data:`CONFIG_KEYS`, tuples as lists)."""
+    cfg = {k: getattr(model, k) for k in CONFIG_KEYS}
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()}
+
+
+def lccnet_from_config(config: Mapping[str, Any], *, compute_dtype: str = "float32") -> LCCNet:
+    """The ``LCCNet`` a dict describes; missing keys take the defaults.
+
+    Args:
+      config: a mapping (dict, ConfigDict) with keys from :data:`CONFIG_KEYS`
+        (lists become tuples); :data:`INIT_KEYS` (a training config's
+        ``resnet18_pth``) are accepted and ignored.
+      compute_dtype: ``"float32"`` or ``"bfloat16"`` (activations; parameters
+        stay float32).
+
+    Raises:
+      ConfigError: an unknown key or compute dtype.
+    """
+    if compute_dtype not in COMPUTE_DTYPES:
+        raise ConfigError(f"compute_dtype must be one of {sorted(COMPUTE_DTYPES)}, got {compute_dtype!r}")
+    config = dict(config.items())
+    unknown = sorted(set(config) - set(CONFIG_KEYS) - set(INIT_KEYS))
+    if unknown:
+        raise ConfigError(f"unknown model config keys {unknown}; known: {list(CONFIG_KEYS)}")
+    kwargs = {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in config.items() if k in CONFIG_KEYS}
+    if "input_hw" in kwargs:
+        kwargs["input_hw"] = tuple(int(v) for v in kwargs["input_hw"])
+    return LCCNet(**kwargs, dtype=COMPUTE_DTYPES[compute_dtype])
+
+
+def merge_rgb_tower(
+    variables: Mapping[str, Any], tower: Mapping[str, Any], *, keep_convs: bool = False
+) -> dict[str, Any]:
+    """Put pretrained RGB-tower weights into LCCNet variables.
+
+    BatchNorm scale, bias and running statistics always come from ``tower``
+    (``ResNet18(stem="rgb")`` variables); conv kernels only with
+    ``keep_convs=True`` (the original re-initialises them).
+
+    Raises:
+      CheckpointError: a tower entry with no place, or another shape, in the model.
+    """
+    flat_params = traverse_util.flatten_dict(dict(variables["params"]))
+    flat_stats = traverse_util.flatten_dict(dict(variables["batch_stats"]))
+    for path, value in traverse_util.flatten_dict(dict(tower["params"])).items():
+        full = ("rgb_encoder", *path)
+        if full not in flat_params:
+            raise CheckpointError(f"pretrained tower entry {'/'.join(path)} has no place in the model")
+        if flat_params[full].shape != value.shape:
+            raise CheckpointError(f"pretrained {'/'.join(path)} {value.shape} != model {flat_params[full].shape}")
+        if path[-1] != "kernel" or keep_convs:
+            flat_params[full] = jnp.asarray(value)
+    for path, value in traverse_util.flatten_dict(dict(tower["batch_stats"])).items():
+        flat_stats[("rgb_encoder", *path)] = jnp.asarray(value)
+    return {"params": traverse_util.unflatten_dict(flat_params), "batch_stats": traverse_util.unflatten_dict(flat_stats)}
+
+
 @functools.lru_cache(maxsize=8)
 def _compiled_init(model: LCCNet):
     """One jitted init per model config (modules hash by value); compiling the
@@ -160,7 +240,7 @@ def init_lccnet(
     key: jax.Array,
     model: LCCNet,
     *,
-    resnet18_pth: str | os.PathLike | None = None,
+    rgb_tower: Mapping[str, Any] | None = None,
     keep_pretrained_convs: bool = False,
 ) -> dict[str, Any]:
     """Initialise LCCNet as the original does.
@@ -168,15 +248,16 @@ def init_lccnet(
     The original builds its RGB tower from an ImageNet-pretrained torchvision
     ResNet-18 and then re-initialises every conv (Kaiming), so only the RGB
     tower's BatchNorm (scale, bias, running statistics) stays pretrained. That
-    is what ``resnet18_pth`` does by default; ``keep_pretrained_convs=True``
+    is what ``rgb_tower`` does by default; ``keep_pretrained_convs=True``
     keeps the pretrained conv kernels too (not what the original does).
 
     Args:
         key: PRNG key.
         model: an ``LCCNet`` with ``fused_bn=False`` and full width (when
             loading ImageNet weights).
-        resnet18_pth: optional local torchvision ``resnet18-*.pth`` (never
-            downloaded). Reading it needs torch.
+        rgb_tower: optional ImageNet ``ResNet18(stem="rgb")`` variables, e.g.
+            :func:`lccnet_jax.models.torch_import.load_torchvision_resnet18`
+            of a local ``resnet18-*.pth``.
         keep_pretrained_convs: also keep the ImageNet conv kernels.
 
     Returns:
@@ -185,9 +266,6 @@ def init_lccnet(
     if model.fused_bn:
         raise ValueError("init_lccnet builds trainable variables; use fused_bn=False and fold_batchnorm afterwards")
     variables = dict(_compiled_init(model)(key))
-    if resnet18_pth is None:
+    if rgb_tower is None:
         return variables
-    from lccnet_jax.models.convert import load_torchvision_resnet18, merge_rgb_tower
-
-    tower = load_torchvision_resnet18(resnet18_pth, width=model.width)
-    return merge_rgb_tower(variables, tower, keep_convs=keep_pretrained_convs)
+    return merge_rgb_tower(variables, rgb_tower, keep_convs=keep_pretrained_convs)

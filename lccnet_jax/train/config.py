@@ -1,6 +1,6 @@
 """Checks of a training config, run before any data is read or anything compiled.
 
-Each problem raises with the offending field and value: ``ValueError`` for
+Each problem raises with the offending field and value: ``ConfigError`` for
 bad values (an unknown dataset, a range that is not one of the five, a
 batch that does not split over the devices), ``FileNotFoundError`` for
 missing folders (KITTI data, ``init_from``). Unknown fields are rejected
@@ -12,7 +12,9 @@ from __future__ import annotations
 import math
 import pathlib
 
-from lccnet_jax.train.state import COMPUTE_DTYPES, SCHEDULES
+from lccnet_jax.errors import ConfigError
+from lccnet_jax.models.lccnet import COMPUTE_DTYPES
+from lccnet_jax.train.state import SCHEDULES
 
 # The five range models of LCCNet, (max_translation_m, max_rotation_deg).
 RANGES = {1: (1.5, 20.0), 2: (1.0, 10.0), 3: (0.5, 5.0), 4: (0.2, 2.0), 5: (0.1, 1.0)}
@@ -20,7 +22,7 @@ DATASETS = ("lccnet_synthetic", "kitti_odometry", "random")  # random: noise fra
 
 
 def _fail(field: str, value, why: str):
-    raise ValueError(f"config.{field} = {value!r}: {why}")
+    raise ConfigError(f"config.{field} = {value!r}: {why}")
 
 
 def _positive_int(c, field: str, *, allow_zero: bool = False):
@@ -43,7 +45,7 @@ def check_config(c, *, num_devices: int = 1) -> None:
     """Validates ``c`` (a ConfigDict with the fields of ``configs/common.py``).
 
     Raises:
-      ValueError: a bad value, naming the field.
+      ConfigError: a bad value, naming the field.
       FileNotFoundError: a missing data folder or ``init_from``.
     """
     if not c.workdir:

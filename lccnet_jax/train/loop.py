@@ -33,17 +33,22 @@ import jax
 import ml_collections
 import numpy as np
 
+from lccnet_jax import checkpoints
 from lccnet_jax.data import decal_csv
+from lccnet_jax.data.batch import pad_batch
 from lccnet_jax.data.pipeline import make_dataset, open_source
+from lccnet_jax.errors import CheckpointError, DataError, LccnetError
+from lccnet_jax.evaluation import metrics as M
+from lccnet_jax.models import init_lccnet, lccnet_from_config
 from lccnet_jax.train import distributed
-from lccnet_jax.train.checkpoint import CONFIG_JSON, Checkpointer, load_variables
+from lccnet_jax.train.checkpoint import CONFIG_JSON, Checkpointer
 from lccnet_jax.train.config import check_config
 from lccnet_jax.train.logging import MetricWriter, Progress, plot_learning_curve
-from lccnet_jax.train.state import TrainState, build_model, create_train_state, make_optimizer, shape_mismatches
+from lccnet_jax.train.state import TrainState, create_train_state, make_optimizer, shape_mismatches
 from lccnet_jax.train.step import EVAL_KEYS, TRAIN_KEYS, make_eval_step, make_train_step
 
 
-class NonFiniteLossError(FloatingPointError):
+class NonFiniteLossError(LccnetError, FloatingPointError):
     """The loss or the gradients became NaN / infinite."""
 
 
@@ -102,20 +107,6 @@ class _Head:
         return self._source[i]
 
 
-def _pad_batch(local: dict[str, np.ndarray] | None, template: dict[str, np.ndarray], size: int):
-    """Pads a (possibly short or missing) batch to ``size`` rows; returns it and its row mask."""
-    if local is None:
-        local = {k: v[:0] for k, v in template.items()}
-    n = len(local["index"])
-    mask = np.arange(size) < n
-    out = {}
-    for k, v in template.items():
-        v = local[k]
-        pad = np.zeros((size - n,) + v.shape[1:], dtype=v.dtype)
-        out[k] = np.concatenate([v, pad]) if n < size else v
-    return out, mask
-
-
 class Validator:
     """Validation passes over the first ``num_examples`` records with fixed decalibrations."""
 
@@ -148,8 +139,9 @@ class Validator:
                 local["decalibration"] = self.decalibrations[local["index"]]
                 template = template or local
             if template is None:
-                raise ValueError(f"validation split {self.config.data.val_split!r} gave this process no example")
-            yield _pad_batch(local, template, self.local_bs)
+                raise DataError(f"validation split {self.config.data.val_split!r} gave this process no example")
+            yield pad_batch(local if local is not None else {k: v[:0] for k, v in template.items()},
+                            self.local_bs, template=template)
 
     def run(self, variables) -> tuple[dict[str, float], dict[str, np.ndarray]]:
         """One pass. Returns the summary and (process 0) overlay images."""
@@ -164,16 +156,17 @@ class Validator:
             if len(overlays) < self.config.val.num_overlays and jax.process_index() == 0:
                 overlays.update(_overlays(local, mask, got, limit=self.config.val.num_overlays - len(overlays)))
         cat = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
-        err_t_cm, err_r_deg = 100.0 * cat["err_t_m"], np.rad2deg(cat["err_r_rad"])
-        init_t_cm, init_r_deg = 100.0 * cat["init_t_m"], np.rad2deg(cat["init_r_rad"])
+        # The evaluation's error rule (eval.py's stage rows): E after one stage, inv(G) = H_init before it.
+        final = M.summarize(M.error_metrics(cat["E"].astype(np.float64)))
+        initial = M.summarize(M.error_metrics(np.linalg.inv(cat["G"].astype(np.float64))))
         summary = {
-            "err_t_cm_mean": float(err_t_cm.mean()), "err_t_cm_median": float(np.median(err_t_cm)),
-            "err_r_deg_mean": float(err_r_deg.mean()), "err_r_deg_median": float(np.median(err_r_deg)),
-            "init_t_cm_median": float(np.median(init_t_cm)), "init_r_deg_median": float(np.median(init_r_deg)),
-            "num_examples": float(len(err_t_cm)),
+            "err_t_cm_mean": final["Et_cm"]["mean"], "err_t_cm_median": final["Et_cm"]["median"],
+            "err_r_deg_mean": final["ER_deg"]["mean"], "err_r_deg_median": final["ER_deg"]["median"],
+            "init_t_cm_median": initial["Et_cm"]["median"], "init_r_deg_median": initial["ER_deg"]["median"],
+            "num_examples": float(len(cat["E"])),
         }
         # The score that picks the best checkpoint: median translation (m) + median rotation (rad).
-        summary["val_score"] = float(np.median(cat["err_t_m"]) + np.median(cat["err_r_rad"]))
+        summary["val_score"] = float(summary["err_t_cm_median"] / 100.0 + np.deg2rad(summary["err_r_deg_median"]))
         return summary, overlays
 
 
@@ -214,17 +207,18 @@ def _initial_state(config, model, tx, mesh, abstract, key, checkpointer, log) ->
         return state, data_state
     variables = None
     if config.init_from:
-        variables, _ = load_variables(config.init_from)
+        _, variables = checkpoints.load(config.init_from)
         problems = shape_mismatches(abstract.variables, variables)
         if problems:
-            raise ValueError(
+            raise CheckpointError(
                 f"config.init_from = {config.init_from!r} does not fit this model: {'; '.join(problems[:8])}"
             )
         log(f"initialised from {config.init_from}")
     elif config.model.resnet18_pth:
-        from lccnet_jax.models import init_lccnet
+        from lccnet_jax.models.torch_import import load_torchvision_resnet18
 
-        variables = init_lccnet(jax.random.split(key)[0], model, resnet18_pth=config.model.resnet18_pth)
+        tower = load_torchvision_resnet18(config.model.resnet18_pth, width=model.width)
+        variables = init_lccnet(jax.random.split(key)[0], model, rgb_tower=tower)
     if variables is None:
         return distributed.jit_init(lambda: create_train_state(key, model, tx), mesh)(), None
     variables = distributed.replicate(variables, mesh)
@@ -260,8 +254,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     """Trains one range model as configured; returns the last validation summary.
 
     Raises:
-      ValueError / FileNotFoundError: a bad config, data folder or checkpoint
-        (before compiling).
+      ConfigError / DataError / CheckpointError / FileNotFoundError: a bad
+        config, data folder or checkpoint (before compiling).
       NonFiniteLossError: the loss became NaN or infinite.
     """
     distributed.initialize(**config.distributed)
@@ -286,7 +280,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     writer = MetricWriter(workdir)
     progress = Progress(total=config.train.steps, initial=0, enabled=config.train.progress_bar)
     log = progress.write
-    model = build_model(config.model, compute_dtype=config.train.compute_dtype)
+    model = lccnet_from_config(config.model, compute_dtype=config.train.compute_dtype)
     tx, schedule = make_optimizer(config.optim, total_steps=config.train.steps)
     key = jax.random.PRNGKey(config.seed)
     abstract = jax.eval_shape(lambda: create_train_state(key, model, tx))

@@ -26,10 +26,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from lccnet_jax.errors import ConfigError
 from lccnet_jax.models import LCCNet, init_lccnet
 
 SCHEDULES = ("constant", "multistep", "cosine")
-COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 
 
 @flax.struct.dataclass
@@ -46,27 +46,6 @@ class TrainState:
     def variables(self) -> dict[str, Any]:
         """``{"params", "batch_stats"}`` for ``model.apply``."""
         return {"params": self.params, "batch_stats": self.batch_stats}
-
-
-def build_model(model_config, *, compute_dtype: str = "float32") -> LCCNet:
-    """The :class:`LCCNet` described by a config's ``model`` section (or its dict).
-
-    Args:
-      model_config: mapping or ConfigDict with ``input_hw``, ``width`` and
-        ``max_displacement``.
-      compute_dtype: ``"float32"`` or ``"bfloat16"`` (activations; parameters
-        stay float32).
-    """
-    if compute_dtype not in COMPUTE_DTYPES:
-        raise ValueError(f"compute_dtype must be one of {sorted(COMPUTE_DTYPES)}, got {compute_dtype!r}")
-    get = model_config.get if hasattr(model_config, "get") else lambda k, d=None: getattr(model_config, k, d)
-    input_hw = tuple(int(v) for v in get("input_hw"))
-    return LCCNet(
-        input_hw=input_hw,
-        width=float(get("width", 1.0)),
-        max_displacement=int(get("max_displacement", 4)),
-        dtype=COMPUTE_DTYPES[compute_dtype],
-    )
 
 
 def learning_rate_schedule(optim_config, *, total_steps: int) -> optax.Schedule:
@@ -87,7 +66,7 @@ def learning_rate_schedule(optim_config, *, total_steps: int) -> optax.Schedule:
     elif kind == "cosine":
         sched = optax.cosine_decay_schedule(lr, decay_steps=max(int(total_steps) - warmup, 1))
     else:
-        raise ValueError(f"optim.schedule must be one of {SCHEDULES}, got {kind!r}")
+        raise ConfigError(f"optim.schedule must be one of {SCHEDULES}, got {kind!r}")
     if warmup > 0:
         sched = optax.join_schedules([optax.linear_schedule(0.0, lr, warmup), sched], [warmup])
     return sched

@@ -19,10 +19,9 @@ axis are already statistics of the global batch (no ``axis_name`` needed).
 
 The evaluation step uses one fixed decalibration per record (the parameters
 of ``H_init``, looked up by the host from the CSV of the validation split) and
-returns per-example errors of the corrected pose: with ``E = inv(G) @ G_pred``
-(the residual after one stage, identity when the prediction is exact) the
-translation error is ``||E[:3, 3]||`` and the rotation error the angle of
-``E[:3, :3]``.
+returns the residual ``E = inv(G) @ G_pred`` of each example (identity when
+the prediction is exact); the host scores it with the evaluation's one error
+rule, :func:`lccnet_jax.evaluation.metrics.error_metrics`.
 """
 
 from __future__ import annotations
@@ -159,15 +158,17 @@ def make_train_step(
 
 
 def make_eval_step(model, *, canvas_hw: tuple[int, int]) -> Callable[[Any, Batch], dict[str, jax.Array]]:
-    """The (unjitted) evaluation step ``(variables, batch) -> per-example errors``.
+    """The (unjitted) evaluation step ``(variables, batch) -> per-example residuals``.
 
     ``batch`` carries ``decalibration (B, 6)``: the ``H_init`` parameters
     ``[tx, ty, tz, rx, ry, rz]`` (metres, radians) of each record, as in the
     evaluation CSV files.
 
     Returns:
-      ``{"err_t_m", "err_r_rad", "init_t_m", "init_r_rad"}`` each ``(B,)``, and
-      the true and predicted decalibrations ``G``, ``G_pred`` ``(B, 4, 4)``.
+      ``(B, 4, 4)`` each: the true and predicted decalibrations ``G``,
+      ``G_pred``, and the residual ``E = inv(G) @ G_pred`` of the stage (what
+      :func:`lccnet_jax.refine.refine_decalibrated` calls ``RT``; scored by
+      :func:`lccnet_jax.evaluation.metrics.error_metrics`, as eval.py does).
     """
     canvas_hw = tuple(canvas_hw)
     input_hw = tuple(model.input_hw)
@@ -176,13 +177,7 @@ def make_eval_step(model, *, canvas_hw: tuple[int, int]) -> Callable[[Any, Batch
         G = decalibration_from_params(batch["decalibration"])
         rgb_in, depth_in = network_inputs(batch, G, canvas_hw=canvas_hw, input_hw=input_hw)
         t, q = model.apply(variables, rgb_in, depth_in, train=False)
-        err_t, err_r = calibration_errors(G, t, q)
-        identity_t = jnp.zeros_like(t)
-        identity_q = jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0, 0.0], q.dtype), q.shape)
-        init_t, init_r = calibration_errors(G, identity_t, identity_q)
-        return {
-            "err_t_m": err_t, "err_r_rad": err_r, "init_t_m": init_t, "init_r_rad": init_r,
-            "G": G, "G_pred": se3_from_tq(t, q),
-        }
+        G_pred = se3_from_tq(t, q)
+        return {"G": G, "G_pred": G_pred, "E": jnp.matmul(se3_inverse(G), G_pred)}
 
     return eval_step

@@ -13,9 +13,11 @@ Layout changes: conv kernels OIHW -> HWIO, Linear ``(out, in)`` -> ``(in, out)``
 and fc1's rows from the original's (C, H, W) flatten order to the model's NHWC
 (H, W, C) order.
 
-Torch is needed only to read the files and is imported lazily. The converted
-weights are written as an orbax checkpoint (``save_converted``) that
-``load_converted`` reads back without torch.
+Torch is needed only to read the files and is imported lazily. The
+converted weights are written as an orbax folder by
+:func:`lccnet_jax.checkpoints.save_converted` (the CLI: ``python -m
+lccnet_jax.convert``), which :func:`lccnet_jax.checkpoints.load` reads back
+without torch; ``load`` also reads a ``.tar`` directly through this module.
 """
 
 from __future__ import annotations
@@ -26,16 +28,14 @@ import pathlib
 import re
 from typing import Any, Callable, Mapping
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
-from lccnet_jax.models import saved
-from lccnet_jax.models.lccnet import LCCNet
+from lccnet_jax.errors import CheckpointError, MissingDependencyError
+from lccnet_jax.models.lccnet import abstract_variables, lccnet_abstract_variables, lccnet_from_config
 from lccnet_jax.models.resnet import ResNet18
 
-FORMAT_VERSION = 1
 TORCH_HINT = "reading PyTorch checkpoints needs torch: pip install 'lccnet-jax[torch]'"
 
 # Keys present in the original checkpoints that the network never uses.
@@ -43,10 +43,6 @@ LCCNET_UNUSED_PREFIXES = (
     "conv1_rgb.", "layer1_rgb.", "layer2_rgb.", "layer3_rgb.", "layer4_rgb.", "net_encoder.encoder.fc.",
 )
 RESNET_UNUSED_PREFIXES = ("fc.",)
-
-
-class CheckpointError(ValueError):
-    """A checkpoint file cannot be read or does not match the model."""
 
 
 # ----------------------------------------------------------------------------- reading
@@ -70,7 +66,7 @@ def read_torch_state_dict(path: str | os.PathLike, *, trust_pickle: bool = False
     Raises:
         FileNotFoundError: no such file.
         CheckpointError: unreadable, truncated, or not a checkpoint.
-        ImportError: torch is not installed.
+        MissingDependencyError: torch is not installed (an ImportError).
     """
     path = pathlib.Path(path)
     if not path.is_file():
@@ -78,7 +74,7 @@ def read_torch_state_dict(path: str | os.PathLike, *, trust_pickle: bool = False
     try:
         import torch
     except ImportError as e:  # pragma: no cover - depends on the environment
-        raise ImportError(f"{TORCH_HINT} (needed for {path})") from e
+        raise MissingDependencyError(f"{TORCH_HINT} (needed for {path})") from e
     try:
         payload = torch.load(path, map_location="cpu", weights_only=not trust_pickle)
     except Exception as e:  # torch raises RuntimeError, EOFError, UnpicklingError, ...
@@ -88,7 +84,7 @@ def read_torch_state_dict(path: str | os.PathLike, *, trust_pickle: bool = False
             raise CheckpointError(
                 f"{path}: the safe loader (torch.load weights_only=True) refused "
                 f"{unsafe[1] if unsafe else 'a non-tensor object'} in this file; if you trust the file, "
-                "pass trust_pickle=True (CLI: --trust-pickle)"
+                "pass trust_pickle=True (CLI: --trust_pickle)"
             ) from None
         first = detail.strip().splitlines()[0] if detail.strip() else ""
         raise CheckpointError(
@@ -301,7 +297,7 @@ def lccnet_config_from_state_dict(
         input_hw = (32 * fh, 64 * fh)
     config = dict(input_hw=tuple(int(v) for v in input_hw), max_displacement=d, width=width,
                   dense_features=tuple(dense), fc_features=int(fc1.shape[0]), head_features=int(head.shape[0]))
-    model = LCCNet(**config)
+    model = lccnet_from_config(config)
     if model.feature_hw[0] * model.feature_hw[1] != cells:
         raise CheckpointError(f"{source}: fc1.weight has {fc1.shape[1]} inputs; input_hw {input_hw} needs "
                               f"{model.fc1_in_features}")
@@ -314,40 +310,15 @@ def convert_lccnet_state_dict(
     """Convert an original LCCNet state dict.
 
     Returns:
-        ``(config, variables)``: ``LCCNet(**config)`` matches ``variables``
+        ``(config, variables)``: ``lccnet_from_config(config)`` matches ``variables``
         (``{"params", "batch_stats"}``, numpy float32).
     """
     config = lccnet_config_from_state_dict(state, input_hw=input_hw, source=source)
-    model = LCCNet(**config)
-    template = saved.lccnet_abstract_variables(model)
+    model = lccnet_from_config(config)
+    template = lccnet_abstract_variables(model)
     variables = _convert(state, template, _lccnet_target, _lccnet_torch_key, LCCNET_UNUSED_PREFIXES,
                          source=source, feature_hw=model.feature_hw)
     return config, variables
-
-
-def lccnet_from_checkpoint(
-    path: str | os.PathLike, *, input_hw: tuple[int, int] | None = None, trust_pickle: bool = False
-) -> tuple[LCCNet, dict[str, Any]]:
-    """Read an original ``.tar`` into ``(LCCNet model, variables)``."""
-    state = read_torch_state_dict(path, trust_pickle=trust_pickle)
-    config, variables = convert_lccnet_state_dict(state, input_hw=input_hw, source=str(path))
-    return LCCNet(**config), variables
-
-
-def load_lccnet_checkpoint(
-    path: str | os.PathLike, *, input_hw: tuple[int, int] | None = None, trust_pickle: bool = False
-) -> dict[str, Any]:
-    """Read an original LCCNet ``.tar`` (``kitti_iter*.tar``) as Flax variables.
-
-    Args:
-        path: the ``torch.save`` file.
-        input_hw: network input size; inferred from fc1 (1:2 aspect) if None.
-        trust_pickle: see ``read_torch_state_dict``.
-
-    Returns:
-        ``{"params", "batch_stats"}`` for ``LCCNet(input_hw=...)``.
-    """
-    return lccnet_from_checkpoint(path, input_hw=input_hw, trust_pickle=trust_pickle)[1]
 
 
 # ----------------------------------------------------------------------------- ResNet-18
@@ -366,7 +337,7 @@ def convert_resnet18_state_dict(
     if conv1.shape[1] != 3:
         raise CheckpointError(f"{source}: conv1.weight has shape {conv1.shape}, expected 3 input channels")
     config = {"width": conv1.shape[0] / 64.0}
-    template = saved.abstract_variables(ResNet18(stem="rgb", **config), jnp.zeros((1, 64, 64, 3)))
+    template = abstract_variables(ResNet18(stem="rgb", **config), jnp.zeros((1, 64, 64, 3)))
     variables = _convert(state, template, lambda k: _tower_target(k, ()), lambda p: _tower_torch_key(p[1:]),
                          RESNET_UNUSED_PREFIXES, source=source)
     return config, variables
@@ -386,73 +357,3 @@ def load_torchvision_resnet18(path: str | os.PathLike, *, width: float | None = 
     if width is not None and config["width"] != width:
         raise CheckpointError(f"{path}: ResNet width {config['width']} does not match the model's {width}")
     return variables
-
-
-def merge_rgb_tower(
-    variables: Mapping[str, Any], tower: Mapping[str, Any], *, keep_convs: bool = False
-) -> dict[str, Any]:
-    """Put pretrained RGB-tower weights into LCCNet variables.
-
-    BatchNorm scale, bias and running statistics always come from ``tower``;
-    conv kernels only with ``keep_convs=True`` (the original re-initialises
-    them).
-    """
-    flat_params = traverse_util.flatten_dict(dict(variables["params"]))
-    flat_stats = traverse_util.flatten_dict(dict(variables["batch_stats"]))
-    for path, value in traverse_util.flatten_dict(dict(tower["params"])).items():
-        full = ("rgb_encoder", *path)
-        if full not in flat_params:
-            raise CheckpointError(f"pretrained tower entry {'/'.join(path)} has no place in the model")
-        if flat_params[full].shape != value.shape:
-            raise CheckpointError(f"pretrained {'/'.join(path)} {value.shape} != model {flat_params[full].shape}")
-        if path[-1] != "kernel" or keep_convs:
-            flat_params[full] = jnp.asarray(value)
-    for path, value in traverse_util.flatten_dict(dict(tower["batch_stats"])).items():
-        flat_stats[("rgb_encoder", *path)] = jnp.asarray(value)
-    return {"params": traverse_util.unflatten_dict(flat_params), "batch_stats": traverse_util.unflatten_dict(flat_stats)}
-
-
-# ----------------------------------------------------------------------------- orbax files
-
-
-def save_converted(out_dir: str | os.PathLike, variables: Mapping[str, Any], *, kind: str,
-                   config: Mapping[str, Any], source: str = "", force: bool = False) -> pathlib.Path:
-    """Write converted variables and their model config as one orbax checkpoint (atomic)."""
-    if kind not in ("lccnet", "resnet18"):
-        raise ValueError(f"kind must be 'lccnet' or 'resnet18', got {kind!r}")
-    meta = {"format_version": FORMAT_VERSION, "kind": kind, "source": str(source),
-            "config": {k: list(v) if isinstance(v, tuple) else v for k, v in config.items()}}
-    return saved.save_with_meta(out_dir, variables, meta, force=force)
-
-
-def _model_from_meta(meta: Mapping[str, Any]):
-    """``(model, abstract variables)`` named by a converted checkpoint's metadata."""
-    if meta["kind"] == "lccnet":
-        try:
-            model = saved.lccnet_from_config(meta["config"])
-        except (TypeError, ValueError) as err:
-            raise CheckpointError(f"converted checkpoint: bad model config {meta['config']}: {err}") from None
-        return model, saved.lccnet_abstract_variables(model)
-    model = ResNet18(stem="rgb", **meta["config"])
-    return model, saved.abstract_variables(model, jnp.zeros((1, 64, 64, 3)))
-
-
-def load_converted_model(path: str | os.PathLike) -> tuple[Any, dict[str, Any]]:
-    """Read a ``save_converted`` checkpoint: ``(model, variables)``; no torch needed.
-
-    The model is ``LCCNet(**config)`` for ``kind="lccnet"`` and
-    ``ResNet18(stem="rgb", ...)`` for ``kind="resnet18"``.
-    """
-    path = pathlib.Path(path).absolute()
-    if not saved.is_saved_folder(path):
-        raise FileNotFoundError(f"not a converted checkpoint (no meta/ and variables/): {path}")
-    meta = saved.peek_meta(path)
-    if meta is None or meta.get("format_version") != FORMAT_VERSION or meta.get("kind") not in ("lccnet", "resnet18"):
-        raise CheckpointError(f"{path}: unsupported converted checkpoint metadata {meta}")
-    model, abstract = _model_from_meta(meta)
-    return model, saved.restore_variables(path, abstract)
-
-
-def load_converted(path: str | os.PathLike) -> dict[str, Any]:
-    """Read the variables of a ``save_converted`` checkpoint (no torch needed)."""
-    return load_converted_model(path)[1]

@@ -3,9 +3,8 @@
 ``eval.py`` at the repository root is the command line; this module is the
 library a notebook can call too:
 
-- :func:`frame_batches`: frames (KITTI readers, synthetic scenes) -> the
-  batch contract of :mod:`lccnet_jax.data.pipeline`, for sources that are not
-  TFDS datasets.
+- :func:`open_batches`: the batches of an evaluation source (a KITTI folder,
+  a TFDS dataset, noise frames), built by :mod:`lccnet_jax.data.batch`.
 - :func:`evaluate`: runs the jitted chain (:func:`lccnet_jax.refine.refine_decalibrated`)
   over batches, each frame starting from its row of the decalibration CSV, and
   returns the per-frame errors after every stage, the tables, the multi-frame
@@ -42,51 +41,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lccnet_jax.data.pipeline import fit_points, place_on_canvas
-from lccnet_jax.data.record import Frame
+from lccnet_jax.data.batch import BATCH_KEYS, frame_batches, pad_batch
+from lccnet_jax.errors import DataError
 from lccnet_jax.evaluation import metrics as M
 from lccnet_jax.evaluation import plots, report
 from lccnet_jax.geometry import CANVAS_HW, decalibration_from_params
 from lccnet_jax.refine import multi_frame_median, num_stages, refine_decalibrated, stack_variables, stage_variables
 
 PathLike = str | os.PathLike
-_BATCH_KEYS = ("image", "native_hw", "points_cam", "valid", "K", "T_cam_lidar", "index")
 
 
 # ----------------------------------------------------------------------------- batches
-
-
-def frame_batches(
-    frames: Iterable[Frame],
-    *,
-    batch_size: int,
-    num_points: int,
-    canvas_hw: tuple[int, int] = CANVAS_HW,
-    seed: int = 0,
-) -> Iterator[dict]:
-    """Batches in the pipeline's contract from an iterable of frames (record index = position).
-
-    Clouds larger than ``num_points`` are cropped to a random subset drawn from
-    ``default_rng([seed, index])``, as the evaluation pipeline does; the last
-    batch may be smaller.
-    """
-    if batch_size < 1 or num_points < 1:
-        raise ValueError(f"batch_size and num_points must be >= 1, got {batch_size}, {num_points}")
-    buf: list[dict] = []
-    for index, frame in enumerate(frames):
-        points, valid = fit_points(frame.points_cam, np.random.default_rng([seed, index]), num_points=num_points)
-        buf.append({
-            "image": place_on_canvas(frame.image, canvas_hw=canvas_hw),
-            "native_hw": np.asarray(frame.image_hw, np.int32),
-            "points_cam": points, "valid": valid,
-            "K": np.asarray(frame.K, np.float32), "T_cam_lidar": np.asarray(frame.T_cam_lidar, np.float32),
-            "index": np.int64(index),
-        })
-        if len(buf) == batch_size:
-            yield {k: np.stack([b[k] for b in buf]) for k in _BATCH_KEYS}
-            buf = []
-    if buf:
-        yield {k: np.stack([b[k] for b in buf]) for k in _BATCH_KEYS}
 
 
 def open_batches(
@@ -130,16 +95,6 @@ def open_batches(
     batches = make_dataset(source, split=split, batch_size=batch_size, num_points=num_points, seed=seed,
                            train=False, canvas_hw=canvas_hw)
     return len(source), batches
-
-
-def pad_batch(batch: dict, batch_size: int) -> tuple[dict, int]:
-    """Pads a short batch to ``batch_size`` by repeating its last example (one compilation)."""
-    n = int(batch["index"].shape[0])
-    if n > batch_size:
-        raise ValueError(f"batch of {n} examples exceeds batch_size {batch_size}")
-    if n == batch_size:
-        return batch, n
-    return {k: np.concatenate([v, np.repeat(v[-1:], batch_size - n, axis=0)]) for k, v in batch.items()}, n
 
 
 # ----------------------------------------------------------------------------- running
@@ -255,15 +210,16 @@ def evaluate(
     mf = [{"T_hat": [], "T_true": [], "visible": []} for _ in range(trials)]
     wall0 = time.perf_counter()
     for batch in batches:
-        batch = {key: np.asarray(batch[key]) for key in _BATCH_KEYS}
+        batch = {key: np.asarray(batch[key]) for key in BATCH_KEYS}
         keep = batch["index"] < max_frames if max_frames else np.ones(batch["index"].shape, bool)
         if not keep.any():
             break
         batch = {key: v[keep] for key, v in batch.items()}
         if batch["index"].max() >= params.shape[0]:
-            raise ValueError(f"record {int(batch['index'].max())} has no decalibration row "
+            raise DataError(f"record {int(batch['index'].max())} has no decalibration row "
                              f"(the file has {params.shape[0]}); regenerate it for this split")
-        batch, n = pad_batch(batch, batch_size)
+        batch, mask = pad_batch(batch, batch_size)
+        n = int(mask.sum())
         G = _decalibrations(params[batch["index"]])
         args = _device_args(batch, G)
         if compiled is None:
@@ -287,7 +243,7 @@ def evaluate(
                 mf[j]["T_true"].append(batch["T_cam_lidar"][:n][in_mf].astype(np.float64))
                 mf[j]["visible"].append(np.asarray(vis_j)[:n][in_mf])
     if compiled is None:
-        raise ValueError("no frame to evaluate (empty split or max_frames excludes every record)")
+        raise DataError("no frame to evaluate (empty split or max_frames excludes every record)")
     timing["eval_wall_s"] = time.perf_counter() - wall0
     timing["loop_ms_per_batch_with_transfer"] = float(np.median(loop_ms))
 

@@ -1,0 +1,285 @@
+"""One loader for every on-disk form of an LCCNet checkpoint.
+
+    from lccnet_jax import checkpoints
+
+    model, variables = checkpoints.load(path)            # one network
+    chain = checkpoints.load_chain([path_1, ..., path_5])  # the stage chain for refinement
+
+``path`` may be
+
+- a training workdir, its ``checkpoints/`` folder or one step folder
+  (``step``: an int, ``"latest"``, ``"best"``; default the best validated
+  step, else the latest);
+- a converted original checkpoint (``python -m lccnet_jax.convert``: a
+  folder with ``meta/`` and ``variables/``); ``kind=resnet18`` gives a
+  ``ResNet18(stem="rgb")``;
+- a stacked export (``eval.py --export_stacked``): ``load`` returns the
+  variables with a leading stage axis ``K`` (what :mod:`lccnet_jax.refine`
+  takes), ``load_chain([path])`` the whole chain;
+- an original LCCNet ``.tar`` (needs torch; converted on the fly).
+
+``load`` returns ``(model, variables)`` with the variables on the default
+device. :func:`load_chain` is the one way to get the stages of a chain: it
+stacks several checkpoints (one per stage, largest range first), repeats one
+(``repeat``), or reads a stacked export, and says how the checkpoints' inputs
+were prepared in training (:class:`Inputs`: points per cloud, canvas), which
+evaluation and calibration use unless told otherwise (:func:`override`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+from typing import Any, Sequence
+
+import jax
+
+from lccnet_jax.checkpoints import folders, workdir
+from lccnet_jax.checkpoints.folders import save_converted
+from lccnet_jax.errors import CheckpointError, ConfigError
+from lccnet_jax.models.lccnet import LCCNet, lccnet_abstract_variables, lccnet_config, lccnet_from_config
+from lccnet_jax.refine import stack_variables
+
+PathLike = str | os.PathLike
+
+TORCH_SUFFIXES = (".tar", ".pth", ".pt")
+# The original LCCNet's preparation (KITTI): every point of a scan (an HDL-64 scan keeps
+# at most about 125k points after the ego filter) on a 384x1280 canvas.
+ORIGINAL_NUM_POINTS = 131072
+ORIGINAL_CANVAS_HW = (384, 1280)
+
+
+# ----------------------------------------------------------------------------- one network
+
+
+def _form(path: pathlib.Path) -> str:
+    if path.is_file():
+        if path.suffix not in TORCH_SUFFIXES:
+            raise CheckpointError(f"checkpoint {path}: a file must be an original LCCNet .tar / .pth "
+                                  f"(got {path.suffix!r}); folders hold the other forms")
+        return "torch"
+    if folders.is_stacked(path):
+        return "stacked"
+    if folders.is_folder(path):
+        return "converted"
+    if workdir.is_workdir(path):
+        return "workdir"
+    raise CheckpointError(
+        f"checkpoint {path}: not a checkpoint (expected a training workdir with checkpoints/<step>/, a step "
+        "folder, a converted or stacked folder with meta/ and variables/, or an original .tar)"
+    )
+
+
+def _checked_path(path: PathLike) -> pathlib.Path:
+    path = pathlib.Path(path).expanduser()
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    return path
+
+
+def load(path: PathLike, *, step: int | str | None = None, input_hw: tuple[int, int] | None = None,
+         trust_pickle: bool = False) -> tuple[Any, dict]:
+    """``(model, variables)`` of any checkpoint form (see the module docstring).
+
+    Args:
+      path: the checkpoint.
+      step: which training step of a workdir (an int, ``"latest"``, ``"best"``,
+        None = best if validated, else latest); only for workdirs.
+      input_hw: an original ``.tar``'s network input size (default: inferred
+        from fc1 with a 1:2 aspect).
+      trust_pickle: an original ``.tar`` with non-tensor objects
+        (``torch.load(weights_only=False)``; trusted files only).
+
+    Returns:
+      The ``LCCNet`` (or ``ResNet18`` for a converted ResNet) and
+      ``{"params", "batch_stats"}`` on the default device; a stacked
+      export's variables have a leading stage axis.
+
+    Raises:
+      FileNotFoundError: no such path, or no saved step in a workdir.
+      CheckpointError: not a checkpoint, unreadable, or not matching its model.
+    """
+    path = _checked_path(path)
+    form = _form(path)
+    if step is not None and form != "workdir":
+        raise CheckpointError(f"checkpoint {path}: step={step!r} applies to training workdirs only")
+    if form == "torch":
+        from lccnet_jax.models import torch_import
+
+        state = torch_import.read_torch_state_dict(path, trust_pickle=trust_pickle)
+        config, variables = torch_import.convert_lccnet_state_dict(state, input_hw=input_hw, source=str(path))
+        model = lccnet_from_config(config)
+    elif form == "stacked":
+        model, variables, _ = folders.read_stacked(path)
+    elif form == "converted":
+        model, variables = folders.read_converted(path)
+    else:
+        step_dir = workdir.resolve_step(path, step)
+        model = _workdir_model(step_dir)
+        variables = workdir.read_variables(step_dir)
+        _check_fits(model, variables, where=step_dir)
+    return model, jax.device_put(variables)
+
+
+def _workdir_model(step_dir: pathlib.Path) -> LCCNet:
+    config = workdir.read_config(step_dir)
+    if "model" not in config:
+        raise CheckpointError(f"{step_dir}: the saved config has no model section")
+    try:
+        return lccnet_from_config(config["model"])
+    except (ConfigError, TypeError) as err:
+        raise CheckpointError(f"{step_dir}: bad model config {config['model']}: {err}") from None
+
+
+def _check_fits(model: LCCNet, variables: dict, *, where) -> None:
+    want = jax.tree_util.tree_flatten_with_path(lccnet_abstract_variables(model))[0]
+    got = dict(jax.tree_util.tree_flatten_with_path(variables)[0])
+    bad = [jax.tree_util.keystr(p) for p, v in want if p not in got or tuple(got[p].shape) != tuple(v.shape)]
+    if bad or len(got) != len(want):
+        raise CheckpointError(f"{where}: the saved variables do not match the saved model config "
+                              f"({len(bad)} missing or misshaped, e.g. {bad[:3]})")
+
+
+# ----------------------------------------------------------------------------- how inputs were prepared
+
+
+@dataclasses.dataclass(frozen=True)
+class Inputs:
+    """How a checkpoint's training inputs were prepared (the network input size is ``model.input_hw``).
+
+    Attributes:
+      num_points: points per cloud after padding / cropping.
+      canvas_hw: the image canvas ``(height, width)``, pixels.
+      origin: where these values come from (for messages).
+    """
+
+    num_points: int
+    canvas_hw: tuple[int, int]
+    origin: str
+
+    def to_json(self) -> dict:
+        return {"num_points": int(self.num_points), "canvas_hw": [int(v) for v in self.canvas_hw]}
+
+
+def _original_inputs(why: str) -> Inputs:
+    return Inputs(ORIGINAL_NUM_POINTS, ORIGINAL_CANVAS_HW, f"the original LCCNet's KITTI preparation ({why})")
+
+
+def read_inputs(path: PathLike, *, step: int | str | None = None) -> Inputs:
+    """The input preparation a checkpoint was trained with (see :class:`Inputs`).
+
+    A training workdir's saved config gives ``data.num_points`` and
+    ``data.canvas_hw``; a stacked export carries them in its metadata; an
+    original ``.tar`` (or its conversion) was trained on whole KITTI clouds on
+    a 384x1280 canvas.
+    """
+    path = _checked_path(path)
+    form = _form(path)
+    if form == "workdir":
+        step_dir = workdir.resolve_step(path, step)
+        data = workdir.read_config(step_dir).get("data", {})
+        if "num_points" not in data or "canvas_hw" not in data:
+            raise CheckpointError(f"{step_dir}: the saved config has no data.num_points / data.canvas_hw")
+        return Inputs(int(data["num_points"]), tuple(int(v) for v in data["canvas_hw"]),
+                      f"the training config of {step_dir}")
+    if form == "stacked":
+        saved = folders.peek_meta(path).get("inputs")
+        if not saved:
+            return _original_inputs(f"{path} does not record its inputs")
+        return Inputs(int(saved["num_points"]), tuple(int(v) for v in saved["canvas_hw"]), f"the export {path}")
+    return _original_inputs(f"{path} is an original checkpoint")
+
+
+def override(inputs: Inputs, *, num_points: int | None = None,
+             canvas_hw: Sequence[int] | None = None) -> tuple[Inputs, list[str]]:
+    """``inputs`` with deliberate overrides (None keeps the checkpoint's value).
+
+    Returns:
+      The inputs to use and one message per value that differs from the
+      checkpoint's (for the caller to log).
+    """
+    notes = []
+    if num_points is not None and int(num_points) != inputs.num_points:
+        notes.append(f"num_points {int(num_points)} overrides {inputs.num_points} from {inputs.origin}")
+    if canvas_hw is not None and tuple(int(v) for v in canvas_hw) != tuple(inputs.canvas_hw):
+        notes.append(f"canvas_hw {tuple(int(v) for v in canvas_hw)} overrides {tuple(inputs.canvas_hw)} "
+                     f"from {inputs.origin}")
+    if not notes:
+        return inputs, []
+    return Inputs(int(num_points if num_points is not None else inputs.num_points),
+                  tuple(int(v) for v in (canvas_hw if canvas_hw is not None else inputs.canvas_hw)),
+                  "overridden on the command line"), notes
+
+
+# ----------------------------------------------------------------------------- the stage chain
+
+
+@dataclasses.dataclass
+class Chain:
+    """The stage models of a refinement chain.
+
+    Attributes:
+      model: the ``LCCNet`` shared by every stage.
+      variables: stacked stage variables (leading axis = stage), default device.
+      sources: one path per stage.
+      inputs: how the stages' inputs were prepared in training.
+    """
+
+    model: LCCNet
+    variables: dict
+    sources: list[str]
+    inputs: Inputs
+
+
+def load_chain(paths: Sequence[PathLike], *, repeat: int | None = None,
+               step: int | str | None = None) -> Chain:
+    """The stage chain: one checkpoint per stage (largest range first), or one stacked export.
+
+    Args:
+      paths: the checkpoints, in stage order; or a single stacked export.
+      repeat: with a single (non-stacked) checkpoint, use it for this many
+        stages (the original's single-range mode).
+      step: which training step of each workdir (see :func:`load`).
+
+    Raises:
+      CheckpointError: no path, stages whose model configs or training inputs
+        differ, a stacked export among several paths, or a misplaced ``repeat``.
+    """
+    paths = [pathlib.Path(p).expanduser() for p in paths]
+    if not paths:
+        raise CheckpointError("need at least one stage checkpoint")
+    if repeat is not None and (len(paths) != 1 or int(repeat) < 1):
+        raise CheckpointError(f"repeat={repeat} needs exactly one checkpoint and repeat >= 1, got {len(paths)} paths")
+    stacked = [p for p in paths if p.exists() and folders.is_stacked(p)]
+    if stacked:
+        if len(paths) > 1 or repeat not in (None, 1):
+            raise CheckpointError(f"{stacked[0]} is a stacked export of several stages: pass it alone, "
+                                  "without repeat / --single_range")
+        model, variables, meta = folders.read_stacked(paths[0])
+        return Chain(model, jax.device_put(variables), list(meta.get("sources", [])), read_inputs(paths[0]))
+    steps = [step if _form(_checked_path(p)) == "workdir" else None for p in paths]  # --step: workdirs only
+    loaded = [load(p, step=s) for p, s in zip(paths, steps)]
+    inputs = [read_inputs(p, step=s) for p, s in zip(paths, steps)]
+    model = loaded[0][0]
+    for p, (m, _), inp in zip(paths, loaded, inputs):
+        if not isinstance(m, LCCNet):
+            raise CheckpointError(f"stage checkpoint {p} holds a {type(m).__name__}, not an LCCNet")
+        if lccnet_config(m) != lccnet_config(model):
+            raise CheckpointError(f"stage checkpoint {p} has model config {lccnet_config(m)}, "
+                                  f"stage 1 ({paths[0]}) has {lccnet_config(model)}")
+        if inp.to_json() != inputs[0].to_json():
+            raise CheckpointError(f"stage checkpoint {p} was trained on inputs {inp.to_json()} ({inp.origin}), "
+                                  f"stage 1 on {inputs[0].to_json()} ({inputs[0].origin})")
+    variables = [v for _, v in loaded] * int(repeat or 1)
+    sources = [str(p) for p in paths] * int(repeat or 1)
+    return Chain(model, stack_variables(variables), sources, inputs[0])
+
+
+def save_stacked(out_dir: PathLike, chain: Chain, *, force: bool = False) -> pathlib.Path:
+    """Writes a chain as one stacked export (variables, model config, sources, inputs); read it with :func:`load_chain`."""
+    return folders.save_stacked(out_dir, chain.model, chain.variables, inputs=chain.inputs.to_json(),
+                                sources=chain.sources, force=force)
+
+
+__all__ = ["Chain", "Inputs", "load", "load_chain", "override", "read_inputs", "save_converted", "save_stacked"]

@@ -1,0 +1,176 @@
+"""Calibrating a rig: the stage chain on the rig's own image + scan pairs, combined over frames.
+
+Each frame is refined by the stage chain from the initial extrinsic; the
+result is the multi-frame median (:func:`lccnet_jax.refine.se3_median`) of the
+per-frame estimates after the last stage. :func:`calibrate` returns the 4x4,
+translation, quaternion (w, x, y, z), roll/pitch/yaw, the per-stage medians,
+every frame's estimate and its deviation from the median, and the spread;
+:func:`write_calibration` writes them to ``calibration.json`` with
+``overlay_<frame>.png`` (points under the initial and the refined extrinsic,
+stacked). The command line is ``python -m lccnet_jax.calibrate``.
+
+Scans lose the ego box ``|x|, |y| <= 3 m`` as in training; each frame becomes
+an example of :mod:`lccnet_jax.data.batch` with the chain's training inputs
+(points per cloud, canvas).
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import warnings
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lccnet_jax.data.batch import make_example, pad_batch, stack_examples
+from lccnet_jax.data.kitti import EGO_HALF_EXTENT_M, outside_ego_box
+from lccnet_jax.data.rig import check_extrinsic, check_intrinsics
+from lccnet_jax.errors import DataError
+from lccnet_jax.evaluation import report
+from lccnet_jax.evaluation.metrics import METRICS, MIN_VISIBLE_POINTS, error_metrics
+from lccnet_jax.evaluation.plots import save_overlay_panel
+from lccnet_jax.geometry import matrix_to_quat, roll_pitch_yaw
+from lccnet_jax.refine import multi_frame_median, refine
+
+PathLike = str | os.PathLike
+
+
+def _rotation_summary(T: np.ndarray) -> dict:
+    q = np.asarray(matrix_to_quat(jnp.asarray(T[:3, :3], jnp.float32)), np.float64)
+    rpy = np.rad2deg(np.asarray(roll_pitch_yaw(jnp.asarray(T, jnp.float32)), np.float64))
+    return {"T_cam_lidar": T.tolist(), "translation_m": T[:3, 3].tolist(), "quaternion_wxyz": q.tolist(),
+            "roll_pitch_yaw_deg": rpy.tolist()}
+
+
+def _deviation(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+    """``(..., 2)``: translation difference (cm) and rotation angle (deg) between extrinsics (axes broadcast)."""
+    angle_deg = error_metrics(T_a @ np.linalg.inv(T_b))[..., METRICS.index("ER_deg")]
+    return np.stack([np.linalg.norm(T_a[..., :3, 3] - T_b[..., :3, 3], axis=-1) * 100.0, angle_deg], axis=-1)
+
+
+def calibrate(
+    model,
+    stacked_variables: dict,
+    images: Sequence[np.ndarray],
+    scans: Sequence[np.ndarray],
+    K: np.ndarray,
+    T_init: np.ndarray,
+    *,
+    num_points: int,
+    canvas_hw: tuple[int, int],
+    names: Sequence[str] | None = None,
+    batch_size: int = 4,
+    seed: int = 0,
+) -> dict:
+    """Refines ``T_init`` on every frame and combines the estimates.
+
+    Args:
+      model, stacked_variables: the stage chain.
+      images: ``(H, W, 3)`` uint8 RGB per frame.
+      scans: ``(N_i, 3)`` LiDAR points per frame, metres.
+      K: ``(3, 3)`` intrinsics; T_init: ``(4, 4)`` initial ``T_cam_lidar``.
+      num_points, canvas_hw: the input preparation (the chain's training
+        inputs, :attr:`lccnet_jax.checkpoints.Chain.inputs`).
+      names: frame names for messages and the result.
+      batch_size: frames per compiled call.
+      seed: draws the kept points of clouds larger than ``num_points``.
+
+    Returns:
+      A JSON-able dict (see the module docstring) plus ``"_frames"``: the
+      kept frames' ``(name, image, points_lidar)`` for overlays.
+
+    Raises:
+      DataError: mismatched counts, a bad K / extrinsic, an image larger than
+        the canvas, a scan with every point behind the camera, or no frame with
+        more than 10 visible points.
+    """
+    if len(images) != len(scans):
+        raise DataError(f"got {len(images)} images but {len(scans)} scans; pass one scan per image")
+    if not images:
+        raise DataError("no image + scan pair given")
+    names = list(names) if names is not None else [str(i) for i in range(len(images))]
+    K = check_intrinsics(K, "intrinsics")
+    T_init = check_extrinsic(T_init, "initial extrinsic")
+    kept, skipped, examples = [], [], []
+    for name, image, scan in zip(names, images, scans):
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise DataError(f"frame {name}: image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
+        if image.shape[0] > canvas_hw[0] or image.shape[1] > canvas_hw[1]:
+            raise DataError(f"frame {name}: image {image.shape[1]}x{image.shape[0]} is larger than the "
+                             f"{canvas_hw[1]}x{canvas_hw[0]} canvas (resize it, or pass --canvas_hw)")
+        pts = np.asarray(scan, np.float64)[:, :3]
+        pts = pts[outside_ego_box(pts)]
+        cam = pts @ T_init[:3, :3].T + T_init[:3, 3]
+        if cam.shape[0] == 0 or not (cam[:, 2] > 0).any():
+            raise DataError(f"frame {name}: all {cam.shape[0]} points (outside the {EGO_HALF_EXTENT_M} m ego box) are "
+                             "behind the camera under the initial extrinsic; check T_cam_lidar's direction "
+                             "(LiDAR -> camera) and units")
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = cam @ K.T
+            u, v = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
+        visible = int(np.sum((cam[:, 2] > 0) & (u >= 0) & (u < image.shape[1]) & (v >= 0) & (v < image.shape[0])))
+        if visible <= MIN_VISIBLE_POINTS:
+            skipped.append({"frame": name, "visible_points": visible})
+            warnings.warn(f"frame {name}: only {visible} points project into the image under the initial extrinsic; skipped")
+            continue
+        examples.append(make_example(image, cam, K=K, T_cam_lidar=T_init, index=len(kept), num_points=num_points,
+                                     canvas_hw=canvas_hw, rng=np.random.default_rng([seed, len(kept)])))
+        kept.append((name, image, pts, visible))
+    if not kept:
+        raise DataError(f"no frame has more than {MIN_VISIBLE_POINTS} points in the image under the initial extrinsic")
+
+    T_hat = []
+    for chunk in stack_examples(examples, batch_size=batch_size):
+        batch, mask = pad_batch(chunk, batch_size)  # one compiled batch shape
+        out = refine(model, stacked_variables, image=jnp.asarray(batch["image"]),
+                     points_seen=jnp.asarray(batch["points_cam"]), K=jnp.asarray(batch["K"]),
+                     valid=jnp.asarray(batch["valid"]), native_hw=jnp.asarray(batch["native_hw"]),
+                     T_init=jnp.asarray(batch["T_cam_lidar"]))
+        T_hat.append(np.asarray(jax.device_get(out.T_cam_lidar), np.float64)[:, mask])
+    T_hat = np.concatenate(T_hat, axis=1)  # (K, F, 4, 4)
+    per_stage = np.asarray(multi_frame_median(jnp.asarray(T_hat, jnp.float32)), np.float64)
+    final = per_stage[-1]  # the last stage's multi-frame median
+    dev = _deviation(T_hat[-1], final)  # (F, 2)
+    frames = [
+        {"frame": name, "visible_points": vis, **_rotation_summary(T_hat[-1, i]),
+         "deviation_from_median_cm": dev[i, 0], "deviation_from_median_deg": dev[i, 1]}
+        for i, (name, _, _, vis) in enumerate(kept)
+    ]
+    spread = {
+        "num_frames": len(kept),
+        "translation_std_m": np.std(T_hat[-1, :, :3, 3], axis=0).tolist(),
+        "deviation_cm": {"mean": float(dev[:, 0].mean()), "median": float(np.median(dev[:, 0])), "max": float(dev[:, 0].max())},
+        "deviation_deg": {"mean": float(dev[:, 1].mean()), "median": float(np.median(dev[:, 1])), "max": float(dev[:, 1].max())},
+    }
+    change_cm, change_deg = map(float, _deviation(final, T_init))
+    return {
+        "calibrated": _rotation_summary(final),
+        "initial": _rotation_summary(T_init),
+        "change_from_initial": {"translation_cm": change_cm, "rotation_deg": change_deg},
+        "K": K.tolist(),
+        "inputs": {"num_points": int(num_points), "canvas_hw": [int(v) for v in canvas_hw]},
+        "per_stage_median": [_rotation_summary(T) for T in per_stage],
+        "spread": spread,
+        "frames": frames,
+        "skipped_frames": skipped,
+        "_frames": [(name, image, pts) for name, image, pts, _ in kept],
+    }
+
+
+def write_calibration(out_dir: PathLike, result: dict, *, num_overlays: int = 10) -> list[pathlib.Path]:
+    """Writes ``calibration.json`` and before/after overlay PNGs; returns the paths."""
+    out_dir = pathlib.Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = [report.write_json(out_dir / "calibration.json", {k: v for k, v in result.items() if not k.startswith("_")})]
+    K = np.asarray(result["K"])
+    T0, T1 = np.asarray(result["initial"]["T_cam_lidar"]), np.asarray(result["calibrated"]["T_cam_lidar"])
+    for name, image, pts in result["_frames"][:num_overlays]:
+        clouds = [pts @ T[:3, :3].T + T[:3, 3] for T in (T0, T1)]
+        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in str(name))
+        paths.append(save_overlay_panel(out_dir / f"overlay_{safe}.png", image, K, clouds,
+                                        ["initial extrinsic", "calibrated extrinsic (multi-frame median)"]))
+    return paths
