@@ -54,6 +54,11 @@ def _flags() -> flags.FlagValues:
     return fv
 
 
+def builder_config(dataset: str, given: str | None) -> str | None:
+    """``--builder_config``, defaulting to 'cpu' for lccnet_synthetic (what train.py's default trains on)."""
+    return given or ("cpu" if dataset == "lccnet_synthetic" else None)
+
+
 def _main(argv) -> int:
     fv = _flags()
     if cli.parse(fv, argv, prog=PROG, doc=__doc__) is None:
@@ -62,14 +67,13 @@ def _main(argv) -> int:
     from lccnet_jax.data import decal_csv
     from lccnet_jax.evaluation import run as ev
 
-    builder_config = fv.builder_config or ("cpu" if fv.dataset == "lccnet_synthetic" else None)  # train.py's default
     out_dir = pathlib.Path(fv.out_dir).expanduser()
     chain, inputs, overrides = cli.load_chain(fv)
     if fv.export_stacked:
         checkpoints.save_stacked(fv.export_stacked, chain, force=True)
     n, batches = ev.open_batches(
         dataset=fv.dataset, split=fv.split, batch_size=fv.batch_size, num_points=inputs.num_points,
-        canvas_hw=inputs.canvas_hw, seed=fv.seed, data_dir=fv.data_dir, builder_config=builder_config,
+        canvas_hw=inputs.canvas_hw, seed=fv.seed, data_dir=fv.data_dir, builder_config=builder_config(fv.dataset, fv.builder_config),
         manual_dir=fv.manual_dir, kitti_root=fv.kitti_root, sequence=fv.sequence, num_frames=fv.num_frames)
     csv_path = pathlib.Path(fv.decalibration_csv) if fv.decalibration_csv else out_dir / decal_csv.decalibration_filename(
         max_rotation_deg=fv.max_rotation_deg, max_translation_m=fv.max_translation_m)
@@ -80,7 +84,7 @@ def _main(argv) -> int:
                       max_frames=fv.num_frames, multi_frame_trials=fv.multi_frame_trials,
                       multi_frame_frames=fv.multi_frame_frames, num_overlays=fv.num_overlays,
                       timing_repeats=fv.timing_repeats)
-    config = dict(fv.flag_values_dict(), builder_config=builder_config, stage_sources=chain.sources,
+    config = dict(fv.flag_values_dict(), builder_config=builder_config(fv.dataset, fv.builder_config), stage_sources=chain.sources,
                   inputs=dict(inputs.to_json(), origin=inputs.origin), input_overrides=overrides,
                   decalibration_csv=str(csv_path), num_records=n)
     paths = ev.write_outputs(out_dir, run, config=config)

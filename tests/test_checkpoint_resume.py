@@ -31,7 +31,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from lccnet_jax.train.checkpoint import load_variables, resolve_step
+from lccnet_jax import checkpoints
+from lccnet_jax.checkpoints.workdir import resolve_step
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 STEPS = 12
@@ -123,8 +124,8 @@ def test_partial_save_is_ignored(tmp_path, uninterrupted):
     for f in sorted(p for p in partial.rglob("*") if p.is_file())[:3]:
         f.write_bytes(f.read_bytes()[: len(f.read_bytes()) // 2])
     assert resolve_step(workdir, "latest").name == str(STEPS)
-    variables, model_config = load_variables(workdir, step="latest")
-    assert model_config["width"] == 0.25 and tuple(model_config["input_hw"]) == (64, 128)
+    model, variables = checkpoints.load(workdir, step="latest")
+    assert model.width == 0.25 and tuple(model.input_hw) == (64, 128)
     want = restore_all(uninterrupted / "checkpoints" / str(STEPS))
     np.testing.assert_array_equal(variables["params"]["fc1"]["kernel"], want["['params']['fc1']['kernel']"])
     # What a resumed run opens: the last complete step; the partial folder is removed.
@@ -148,7 +149,7 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, cache_dir):
     assert 5 <= failed <= 8
     last = resolve_step(workdir, "latest")
     assert int(last.name) == 4 and str(last) in proc.stderr
-    variables, _ = load_variables(workdir, step="latest")
+    _, variables = checkpoints.load(workdir, step="latest")
     import jax
 
     leaves = jax.tree_util.tree_leaves(variables["params"])

@@ -79,10 +79,9 @@ def test_train_stack_evaluate_calibrate(tmp_path, capsys):
         assert (run / "learning_curve.png").is_file() and (run / "metrics.jsonl").is_file()
 
     out, export = tmp_path / "eval", tmp_path / "export"
-    argv = ["--checkpoints", str(r1), str(r2), "--export_stacked", str(export), "--dataset", "random",
-            "--num_frames", "6", "--canvas_hw", "64", "208", "--num_points", "4096", "--batch_size", "4",
-            "--multi_frame_trials", "2", "--multi_frame_frames", "4", "--num_overlays", "2", "--timing_repeats", "0",
-            "--out_dir", str(out)]
+    argv = [f"--checkpoints={r1}", f"--checkpoints={r2}", f"--export_stacked={export}", "--dataset=random",
+            "--num_frames=6", "--batch_size=4", "--multi_frame_trials=2", "--multi_frame_frames=4",
+            "--num_overlays=2", "--timing_repeats=0", f"--out_dir={out}"]  # inputs: the smoke config's
     assert _load_eval_entry().main(argv) == 0, capsys.readouterr().err
     printed = capsys.readouterr().out
     assert "## Single-frame errors (6 frames evaluated, 0 skipped" in printed and "| stage 2 |" in printed
@@ -93,6 +92,7 @@ def test_train_stack_evaluate_calibrate(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     per_frame = json.loads((out / "per_frame.json").read_text())
     assert summary["num_stages"] == 2 and len(per_frame) == 6
+    assert summary["config"]["inputs"]["num_points"] == 4096 and summary["config"]["inputs"]["canvas_hw"] == [64, 208]
     assert summary["timing"]["compile_s"] > 0  # latencies are tested in test_evaluate (repeats 0 here)
 
     # Per-frame metrics from the per-frame residuals (scipy), and the tables from the per-frame metrics (numpy).
@@ -127,25 +127,25 @@ def test_train_stack_evaluate_calibrate(tmp_path, capsys):
     assert summary["multi_frame"]["num_trials"] == 2
 
     # The stacked export holds the two trained stages.
-    from lccnet_jax.evaluation.checkpoints import load_stacked
-    from lccnet_jax.train.checkpoint import load_variables
+    from lccnet_jax import checkpoints
 
-    _, stacked, sources = load_stacked(export)
-    assert sources == [str(r1), str(r2)]
-    v2, _ = load_variables(r2)
-    np.testing.assert_array_equal(np.asarray(stacked["params"]["fc1"]["kernel"][1]), v2["params"]["fc1"]["kernel"])
+    chain = checkpoints.load_chain([export])
+    assert chain.sources == [str(r1), str(r2)] and chain.inputs.num_points == 4096
+    _, v2 = checkpoints.load(r2)
+    np.testing.assert_array_equal(np.asarray(chain.variables["params"]["fc1"]["kernel"][1]),
+                                  np.asarray(v2["params"]["fc1"]["kernel"]))
 
     # Calibrate a made-up rig from two frames with the export.
     from lccnet_jax import calibrate
 
     images, scans, calib = _write_rig_frames(tmp_path)
     cal_out = tmp_path / "calib"
-    rc = calibrate.main(["--images", *map(str, images), "--scans", *map(str, scans), "--calib", str(calib),
-                         "--checkpoints", str(export), "--canvas_hw", "64", "208", "--num_points", "4096",
-                         "--batch_size", "2", "--out_dir", str(cal_out)])
+    rc = calibrate.main([*(f"--images={p}" for p in images), *(f"--scans={p}" for p in scans), f"--calib={calib}",
+                         f"--checkpoints={export}", "--batch_size=2", f"--out_dir={cal_out}"])
     assert rc == 0, capsys.readouterr().err
     result = json.loads((cal_out / "calibration.json").read_text())
     T = np.asarray(result["calibrated"]["T_cam_lidar"])
     np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-5)
     assert len(result["frames"]) == 2 and len(result["per_stage_median"]) == 2
+    assert result["inputs"] == {"num_points": 4096, "canvas_hw": [64, 208]}  # carried by the export
     assert (cal_out / "overlay_f0.png").is_file() and (cal_out / "overlay_f1.png").is_file()

@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from lccnet_jax.errors import CheckpointError
 from lccnet_jax.models import (
     BatchNorm,
-    CheckpointError,
     LCCNet,
     LCCNetTiny,
     fold_batchnorm,
@@ -198,7 +198,7 @@ def test_init_with_pretrained_resnet18(tmp_path):
     path = tmp_path / "resnet18-test.pth"
     torch.save(net.state_dict(), path)
     model = LCCNetTiny()
-    original = init_lccnet(jax.random.key(0), model, resnet18_pth=path)
+    original = init_lccnet(jax.random.key(0), model, rgb_tower=load_torchvision_resnet18(path, width=0.25))
     scratch = tiny_variables(0)  # same key, same compiled init
     tower = load_torchvision_resnet18(path, width=0.25)
     kept = merge_rgb_tower(scratch, tower, keep_convs=True)

@@ -15,6 +15,7 @@ import shutil
 import numpy as np
 import pytest
 
+from lccnet_jax.data import batch as batch_lib
 from lccnet_jax.data import pipeline
 from lccnet_jax.data.kitti import KittiOdometry
 from lccnet_jax.data.tfds_kitti import KittiOdometryBuilder, KittiOdometryConfig
@@ -78,12 +79,12 @@ def _assert_batches_equal(a, b):
 
 def test_fit_points_pads_in_order_with_mask():
     points = np.random.default_rng(0).normal(size=(10, 3)).astype(np.float32)
-    out, valid = pipeline.fit_points(points, None, num_points=16)
+    out, valid = batch_lib.fit_points(points, None, num_points=16)
     assert out.shape == (16, 3) and out.dtype == np.float32 and valid.dtype == bool
     np.testing.assert_array_equal(out[:10], points)
     np.testing.assert_array_equal(out[10:], 0)
     np.testing.assert_array_equal(valid, np.arange(16) < 10)
-    out, valid = pipeline.fit_points(points, None, num_points=10)
+    out, valid = batch_lib.fit_points(points, None, num_points=10)
     np.testing.assert_array_equal(out, points)
     assert valid.all()
 
@@ -91,18 +92,18 @@ def test_fit_points_pads_in_order_with_mask():
 def test_fit_points_crops_to_a_seeded_subset_in_scan_order():
     n = 1000
     points = np.c_[np.arange(n), np.zeros((n, 2))].astype(np.float32)  # x = original row
-    out, valid = pipeline.fit_points(points, np.random.default_rng(1), num_points=100)
+    out, valid = batch_lib.fit_points(points, np.random.default_rng(1), num_points=100)
     rows = out[:, 0].astype(int)
     assert valid.all() and len(set(rows)) == 100  # distinct input rows
     assert (np.diff(rows) > 0).all()  # original order kept
     np.testing.assert_array_equal(out, points[rows])
-    again, _ = pipeline.fit_points(points, np.random.default_rng(1), num_points=100)
+    again, _ = batch_lib.fit_points(points, np.random.default_rng(1), num_points=100)
     np.testing.assert_array_equal(out, again)
-    other, _ = pipeline.fit_points(points, np.random.default_rng(2), num_points=100)
+    other, _ = batch_lib.fit_points(points, np.random.default_rng(2), num_points=100)
     assert not np.array_equal(out, other)
     # uniform: each half of the scan gets about half of the kept points
     counts = [
-        np.sum(pipeline.fit_points(points, np.random.default_rng(s), num_points=100)[0][:, 0] < n / 2)
+        np.sum(batch_lib.fit_points(points, np.random.default_rng(s), num_points=100)[0][:, 0] < n / 2)
         for s in range(50)
     ]
     assert 45 < np.mean(counts) < 55
@@ -110,11 +111,11 @@ def test_fit_points_crops_to_a_seeded_subset_in_scan_order():
 
 def test_place_on_canvas():
     image = np.random.default_rng(0).integers(1, 256, size=(5, 7, 3), dtype=np.uint8)
-    canvas = pipeline.place_on_canvas(image, canvas_hw=(8, 9))
+    canvas = batch_lib.place_on_canvas(image, canvas_hw=(8, 9))
     np.testing.assert_array_equal(canvas[:5, :7], image)
     assert not canvas[5:].any() and not canvas[:, 7:].any()
     with pytest.raises(ValueError, match="does not fit"):
-        pipeline.place_on_canvas(image, canvas_hw=(4, 9))
+        batch_lib.place_on_canvas(image, canvas_hw=(4, 9))
 
 
 def _reference_jitter(image, order, factors):

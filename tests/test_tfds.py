@@ -329,18 +329,19 @@ def _root(builder):
 def tiny_stages(tmp_path_factory):
     from model_fixtures import random_variables
 
-    from lccnet_jax.evaluation.checkpoints import save_stacked
+    from lccnet_jax import checkpoints
     from lccnet_jax.models import LCCNetTiny
     from lccnet_jax.refine import stack_variables
 
     model = LCCNetTiny()
     stacked = stack_variables([random_variables(model, 0), random_variables(model, 1)])
-    return save_stacked(tmp_path_factory.mktemp("stages") / "export", model, stacked, sources=["s0", "s1"])
+    chain = checkpoints.Chain(model, stacked, ["s0", "s1"], checkpoints.Inputs(8192, (384, 1280), "test"))
+    return checkpoints.save_stacked(tmp_path_factory.mktemp("stages") / "export", chain)
 
 
 def test_kitti_records_and_folder_give_the_same_eval_batches(kitti_builder, odometry_root):
     # The TFDS kitti_odometry path of eval.py and the direct-folder path feed identical batches.
-    from lccnet_jax import evaluate as ev
+    from lccnet_jax.evaluation import run as ev
 
     common = dict(split="test", batch_size=4, num_points=8192, seed=3)
     n_tfds, tfds_batches = ev.open_batches(dataset="kitti_odometry", data_dir=_root(kitti_builder),
@@ -358,19 +359,18 @@ def test_eval_cli_runs_on_real_sources(source, tmp_path, tiny_stages, synthetic_
     import json
 
     if source == "synthetic_tfds":  # the default dataset, from its TFDS records
-        data = ["--builder_config", "tiny", "--data_dir", str(_root(synthetic_builder)),
-                "--split", "test"]
+        data = ["--builder_config=tiny", f"--data_dir={_root(synthetic_builder)}", "--split=test"]
         n_frames = 4
     else:
-        data = ["--kitti_root", str(odometry_root), "--sequence", "90", "--num_frames", "6"]
+        data = [f"--kitti_root={odometry_root}", "--sequence=90", "--num_frames=6"]
         n_frames = 6
     out = tmp_path / "eval"
-    argv = ["--checkpoints", str(tiny_stages), *data, "--batch_size", "2", "--num_points", "8192",
-            "--multi_frame_trials", "1", "--multi_frame_frames", "3", "--num_overlays", "1",
-            "--timing_repeats", "1", "--out_dir", str(out)]
+    argv = [f"--checkpoints={tiny_stages}", *data, "--batch_size=2", "--multi_frame_trials=1",
+            "--multi_frame_frames=3", "--num_overlays=1", "--timing_repeats=1", f"--out_dir={out}"]
     assert _eval_entry().main(argv) == 0, capsys.readouterr().err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"]["total"] == n_frames
+    assert summary["config"]["inputs"]["num_points"] == 8192  # the stacked export's training inputs
     assert summary["frames"]["evaluated"] + summary["frames"]["skipped"] == n_frames
     assert summary["num_stages"] == 2 and len(summary["single_frame"]) == 3  # initial + 2 stages
     assert (out / "errors_per_stage.png").is_file() and list((out / "overlays").glob("*.png"))
@@ -380,6 +380,6 @@ def test_eval_cli_default_synthetic_config_is_train_defaults():
     from configs import common
 
     entry = _eval_entry()
-    assert entry.parse_args(["--checkpoints", "x"]).builder_config == common.get_config().data.builder_config == "cpu"
-    assert entry.parse_args(["--checkpoints", "x", "--dataset", "kitti_odometry"]).builder_config is None
-    assert entry.parse_args(["--checkpoints", "x", "--builder_config", "tiny"]).builder_config == "tiny"
+    assert entry.builder_config("lccnet_synthetic", None) == common.get_config().data.builder_config == "cpu"
+    assert entry.builder_config("kitti_odometry", None) is None
+    assert entry.builder_config("lccnet_synthetic", "tiny") == "tiny"
