@@ -111,12 +111,6 @@ def random_variables(model: LCCNet, seed: int = 0) -> dict:
     return jax.tree_util.tree_map_with_path(fill, shapes)
 
 
-def load_variables(path: str) -> dict:
-    from lccnet_jax.models import load_converted, load_lccnet_checkpoint
-
-    return load_lccnet_checkpoint(path) if pathlib.Path(path).is_file() else load_converted(path)
-
-
 def stage_inputs(batch: int, seed: int = 0) -> tuple[dict, str]:
     """Canvas image, 120k-point cloud in the camera frame, K, native size."""
     rng = np.random.default_rng(seed)
@@ -208,7 +202,12 @@ def time_torch(batch: int, *, runs: int, warmup: int, threads: int, device: str 
 
 def main(args: argparse.Namespace) -> dict:
     model = LCCNet()
-    variables = load_variables(args.checkpoint) if args.checkpoint else random_variables(model)
+    if args.checkpoint:
+        from lccnet_jax import checkpoints
+
+        model, variables = checkpoints.load(args.checkpoint)
+    else:
+        variables = random_variables(model)
     variables = jax.device_put(variables)
     fused = model.clone(fused_bn=True)
     fused_vars = jax.device_put(fold_batchnorm(variables))
