@@ -81,3 +81,13 @@ def run(prog: str, body: Callable[[], int]) -> int:
     except USER_ERRORS as err:
         print(f"{prog}: error: {err}", file=sys.stderr)
         return 1
+
+
+def entry_point(prog: str, body: Callable[[list[str] | None], int]) -> Callable[[list[str] | None], int]:
+    """``main(argv=None) -> exit status`` of a command whose ``body(argv)`` parses ``argv`` (no program name)."""
+
+    def main(argv: list[str] | None = None) -> int:
+        return run(prog, lambda: body(argv))
+
+    main.__doc__ = f"The command line {prog}; ``argv`` without the program name (default ``sys.argv[1:]``)."
+    return main

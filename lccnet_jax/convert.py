@@ -64,9 +64,7 @@ def _main(argv) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    """The command line; ``argv`` without the program name (default ``sys.argv[1:]``)."""
-    return cli.run(PROG, lambda: _main(argv))
+main = cli.entry_point(PROG, _main)
 
 
 if __name__ == "__main__":
