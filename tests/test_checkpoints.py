@@ -68,6 +68,9 @@ def test_workdir_step_choice(tiny, tmp_path):
         checkpoints.load(run, step=3)
     with pytest.raises(CheckpointError, match="step must be an int"):
         wd.resolve_step(run, step="first")
+    # A step folder without orbax's commit marker (a save cut short) is not a step.
+    (run / "checkpoints" / "4" / "commit_success.txt").unlink()
+    _same(checkpoints.load(run, step="latest")[1], v0)
 
 
 def test_chain_stacks_repeats_and_reads_training_inputs(tiny, tmp_path):

@@ -9,9 +9,10 @@ Layout (written by :class:`lccnet_jax.train.checkpoint.Checkpointer`)::
         config/  the config (JSON), so a checkpoint folder is self-describing
         meta/    {"step", "val_score", validation metrics}  (JSON)
 
-A folder whose name is a number is a complete step (orbax writes
-``<step>.orbax-checkpoint-tmp-*`` and renames it when done). The best step is
-the validated one with the lowest ``val_score``.
+A step is complete when its folder is named by the number and holds orbax's
+``commit_success.txt`` (orbax writes ``<step>.orbax-checkpoint-tmp-*``, the
+marker, then renames it). The best step is the validated one with the lowest
+``val_score``.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ PathLike = str | os.PathLike
 
 CHECKPOINTS = "checkpoints"
 CONFIG_JSON = "config.json"
+COMMIT_FILE = "commit_success.txt"  # orbax's marker of a complete save
 
 
 class _QuietOrbax(logging.Filter):
@@ -47,9 +49,9 @@ logging.getLogger("absl").addFilter(_QuietOrbax())
 
 
 def is_step_folder(path: PathLike) -> bool:
-    """True for one saved step (``<number>/state``)."""
+    """True for one completely saved step (``<number>/state`` and orbax's commit marker)."""
     path = pathlib.Path(path)
-    return path.name.isdigit() and (path / "state").is_dir()
+    return path.name.isdigit() and (path / "state").is_dir() and (path / COMMIT_FILE).is_file()
 
 
 def is_workdir(path: PathLike) -> bool:
