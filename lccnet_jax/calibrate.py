@@ -79,7 +79,7 @@ def _main(argv) -> int:
     chain, inputs, _ = cli.load_chain(fv)
     result = calibrate(chain.model, chain.variables, images, scans, K, T_init, names=[p.stem for p in image_paths],
                        num_points=inputs.num_points, canvas_hw=inputs.canvas_hw, batch_size=fv.batch_size)
-    paths = write_calibration(fv.out_dir, result, num_overlays=fv.num_overlays)
+    paths = write_calibration(pathlib.Path(fv.out_dir).expanduser(), result, num_overlays=fv.num_overlays)
     cal, spread, change = result["calibrated"], result["spread"], result["change_from_initial"]
     np.set_printoptions(precision=6, suppress=True)
     print("calibrated T_cam_lidar:\n" + str(np.asarray(cal["T_cam_lidar"])))
