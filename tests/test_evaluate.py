@@ -275,6 +275,47 @@ def test_frame_batches_pad_and_crop():
     assert not mask.any() and padded["index"].tolist() == [0, 0]
 
 
+def test_training_validation_scores_a_stage_as_eval_does():
+    """Training's validation pass and eval.py's chain (one stage) on the same frames and decalibrations.
+
+    Two different device paths (the train loop's eval step vs the refinement
+    scan) must give the same stage-1 and initial medians / means (float32:
+    1e-3 cm, 1e-3 deg); 5 frames at batch 2 also exercise the padding of the
+    last batch in both.
+    """
+    from configs import smoke
+    from lccnet_jax.data import decal_csv
+    from lccnet_jax.data.pipeline import make_dataset
+    from lccnet_jax.train import distributed
+    from lccnet_jax.train.loop import Validator
+    from lccnet_jax.train.random_data import RandomFrames
+    from lccnet_jax.train.step import make_eval_step
+
+    config = smoke.get_config()
+    config.val.num_examples, config.val.batch_size, config.val.num_overlays = 5, 2, 0
+    canvas = tuple(config.data.canvas_hw)
+    model = LCCNetTiny()
+    variables = random_variables(model, 3, head_scale=0.3)
+    source = RandomFrames(5, image_hw=canvas, num_points=config.data.num_points, seed=11, name="random/validation")
+    params = decal_csv.generate_decalibrations(5, max_translation_m=1.5, max_rotation_deg=20.0, seed=4)
+    validator = Validator(config, source, decalibrations=params, mesh=distributed.make_mesh(),
+                          eval_step=make_eval_step(model, canvas_hw=canvas))
+    val, _ = validator.run(variables)
+    batches = make_dataset(source, split="validation", batch_size=2, num_points=config.data.num_points,
+                           seed=config.seed, train=False, canvas_hw=canvas)
+    run = ev.evaluate(model, stack_variables([variables]), batches, params, batch_size=2, multi_frame_trials=0,
+                      num_overlays=0, timing_repeats=0)
+    assert run.summary["frames"]["evaluated"] == 5 and val["num_examples"] == 5
+    initial, stage = (row["metrics"] for row in run.summary["single_frame"])
+    assert val["err_t_cm_median"] == pytest.approx(stage["Et_cm"]["median"], abs=1e-3)
+    assert val["err_t_cm_mean"] == pytest.approx(stage["Et_cm"]["mean"], abs=1e-3)
+    assert val["err_r_deg_median"] == pytest.approx(stage["ER_deg"]["median"], abs=1e-3)
+    assert val["err_r_deg_mean"] == pytest.approx(stage["ER_deg"]["mean"], abs=1e-3)
+    assert val["init_t_cm_median"] == pytest.approx(initial["Et_cm"]["median"], abs=1e-3)
+    assert val["init_r_deg_median"] == pytest.approx(initial["ER_deg"]["median"], abs=1e-3)
+    assert abs(val["err_t_cm_median"] - val["init_t_cm_median"]) > 1.0  # the stage did move the estimate
+
+
 # ----------------------------------------------------------------------------- the command line
 
 
