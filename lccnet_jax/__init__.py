@@ -12,9 +12,9 @@ Layers, bottom to top; each imports only layers listed before it (and
 - ``refine``: the stage chain as one ``lax.scan``, the multi-frame median.
 - ``checkpoints``: one loader for every on-disk form (``load``,
   ``load_chain``) and the exports.
-- ``visualize``: points over images, depth colouring (numpy, OpenCV).
 - ``data``: KITTI and rig readers, synthetic scenes, TFDS builders, the grain
   pipeline, and ``data.batch``, the one builder of padded batches.
+- ``visualize``: points over images, depth colouring, overlay panels.
 - ``evaluation.metrics``: the one error rule of a stage's residual.
 - ``train``: state, sharded step, loop, training checkpoints, logging.
 - ``evaluation``: the chain over a split (``run``) or a rig's frames

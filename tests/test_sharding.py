@@ -34,7 +34,7 @@ def _child(out_path: str) -> None:
 
     from lccnet_jax.models import lccnet_from_config
     from lccnet_jax.train import distributed, state as state_lib, step as step_lib
-    from lccnet_jax.train.random_data import random_batch
+    from lccnet_jax.data.random_data import random_batch
 
     assert jax.device_count() == 4, jax.devices()
     canvas = (96, 320)
