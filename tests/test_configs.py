@@ -15,7 +15,7 @@ from absl import flags
 from ml_collections import config_flags
 
 from lccnet_jax.train.config import check_config
-from lccnet_jax.train.state import build_model
+from lccnet_jax.models import lccnet_from_config
 
 pytestmark = pytest.mark.filterwarnings("ignore:the load_module:DeprecationWarning")  # ml_collections
 
@@ -64,7 +64,7 @@ def test_gpu_config_builds_the_papers_network():
     import numpy as np
 
     c = _load("gpu.py")
-    model = build_model(c.model, compute_dtype=c.train.compute_dtype)
+    model = lccnet_from_config(c.model, compute_dtype=c.train.compute_dtype)
     h, w = model.input_hw
     shapes = jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros((1, h, w, 3)), jnp.zeros((1, h, w, 1))))
     count = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(shapes["params"]))
