@@ -24,6 +24,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from lccnet_jax.errors import ConfigError
+
 DATA_AXIS = "data"
 
 
@@ -35,7 +37,7 @@ def initialize(*, coordinator_address: str = "", num_processes: int = 0, process
     this is a no-op (one process). On CPU the collectives go through gloo.
 
     Raises:
-      ValueError: a coordinator address without a valid process count / id.
+      ConfigError: a coordinator address without a valid process count / id.
     """
     address = coordinator_address or os.environ.get("JAX_COORDINATOR_ADDRESS", "")
     if not address:
@@ -43,7 +45,7 @@ def initialize(*, coordinator_address: str = "", num_processes: int = 0, process
     n = int(num_processes or os.environ.get("JAX_NUM_PROCESSES", "0"))
     pid = int(process_id if process_id >= 0 else os.environ.get("JAX_PROCESS_ID", "-1"))
     if n < 1 or not 0 <= pid < n:
-        raise ValueError(
+        raise ConfigError(
             f"distributed: coordinator {address!r} needs num_processes >= 1 and 0 <= process_id < num_processes, "
             f"got num_processes={n}, process_id={pid} (set distributed.* or JAX_NUM_PROCESSES / JAX_PROCESS_ID)"
         )
@@ -72,11 +74,11 @@ def local_batch_size(global_batch_size: int, mesh: Mesh) -> int:
     """This process's share of the global batch.
 
     Raises:
-      ValueError: the batch does not split evenly over the devices.
+      ConfigError: the batch does not split evenly over the devices.
     """
     n_dev = mesh.devices.size
     if global_batch_size % n_dev:
-        raise ValueError(f"batch size {global_batch_size} is not divisible by the {n_dev} devices of the mesh")
+        raise ConfigError(f"batch size {global_batch_size} is not divisible by the {n_dev} devices of the mesh")
     return global_batch_size // jax.process_count()
 
 
