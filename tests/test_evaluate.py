@@ -294,10 +294,10 @@ def test_frame_batches_pad_and_crop():
     padded, mask = data_batch.pad_batch(batches[1], 2)
     assert mask.tolist() == [True, False] and padded["index"].tolist() == [2, 2]
     np.testing.assert_array_equal(padded["points_cam"][1], batches[1]["points_cam"][0])
-    # An empty batch (a process with no example left) repeats the template's first row.
+    # An empty batch (a process whose block of the last batch is empty): zero rows, all masked.
     empty = {k: v[:0] for k, v in b.items()}
-    padded, mask = data_batch.pad_batch(empty, 2, template=b)
-    assert not mask.any() and padded["index"].tolist() == [0, 0]
+    padded, mask = data_batch.pad_batch(empty, 2)
+    assert not mask.any() and padded["points_cam"].shape == (2, 500, 3) and not padded["points_cam"].any()
 
 
 def test_training_validation_scores_a_stage_as_eval_does():

@@ -118,13 +118,16 @@ def stack_examples(examples: Iterable[dict], *, batch_size: int) -> Iterator[dic
         yield {k: np.stack([e[k] for e in buf]) for k in buf[0]}
 
 
-def pad_batch(batch: dict, batch_size: int, *, template: dict | None = None) -> tuple[dict, np.ndarray]:
-    """A short batch brought to ``batch_size`` rows by repeating its last row (one compiled shape).
+def pad_batch(batch: dict, batch_size: int) -> tuple[dict, np.ndarray]:
+    """A short batch brought to ``batch_size`` rows (one compiled shape).
+
+    The last row is repeated; an empty batch (a process whose block of the
+    last evaluation batch is empty) gets zero rows. Padding rows are never
+    scored: use the mask.
 
     Args:
       batch: stacked arrays with a leading axis ``n <= batch_size`` (``n`` may be 0).
       batch_size: the compiled batch size.
-      template: a batch whose first row pads an empty ``batch``.
 
     Returns:
       ``(padded, mask)``; ``mask (batch_size,)`` is True on the ``n`` real rows.
@@ -132,15 +135,16 @@ def pad_batch(batch: dict, batch_size: int, *, template: dict | None = None) -> 
     n = len(next(iter(batch.values())))
     if n > batch_size:
         raise ValueError(f"batch of {n} examples exceeds batch_size {batch_size}")
-    source = batch if n else template
-    if source is None:
-        raise ValueError("an empty batch needs a template to pad from")
     mask = np.arange(batch_size) < n
     if n == batch_size:
         return batch, mask
-    fill = {k: np.asarray(v)[-1:] if n else np.asarray(v)[:1] for k, v in source.items()}
-    padded = {k: np.concatenate([np.asarray(batch[k]), np.repeat(fill[k], batch_size - n, axis=0)]) for k in source}
-    return padded, mask
+
+    def pad(v: np.ndarray) -> np.ndarray:
+        v = np.asarray(v)
+        fill = np.repeat(v[-1:], batch_size - n, axis=0) if n else np.zeros((batch_size,) + v.shape[1:], v.dtype)
+        return np.concatenate([v, fill])
+
+    return {k: pad(v) for k, v in batch.items()}, mask
 
 
 def frame_batches(

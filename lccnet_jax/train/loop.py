@@ -23,6 +23,7 @@ after a finite step).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import pathlib
@@ -119,7 +120,6 @@ class Validator:
         self.mesh = mesh
         self.global_bs = int(config.val.batch_size)
         self.local_bs = distributed.local_batch_size(self.global_bs, mesh)
-        self.num_steps = math.ceil(n / self.global_bs)
         self.eval_step = distributed.jit_eval_step(eval_step, mesh)
 
     def _batches(self):
@@ -130,18 +130,11 @@ class Validator:
             shard_index=jax.process_index(), shard_count=jax.process_count(),
             read_threads=self.config.data.read_threads,
         )
-        template = None
-        for _ in range(self.num_steps):  # the same number of steps on every process
-            local = next(it, None)
-            if local is not None:
-                local = dict(local)
-                local["index"] = np.asarray(local["index"], np.int64)
-                local["decalibration"] = self.decalibrations[local["index"]]
-                template = template or local
-            if template is None:
-                raise DataError(f"validation split {self.config.data.val_split!r} gave this process no example")
-            yield pad_batch(local if local is not None else {k: v[:0] for k, v in template.items()},
-                            self.local_bs, template=template)
+        for local in it:  # every process: the same number of batches, its block of each (maybe short or empty)
+            local = dict(local)
+            local["index"] = np.asarray(local["index"], np.int64)
+            local["decalibration"] = self.decalibrations[local["index"]]
+            yield pad_batch(local, self.local_bs)
 
     def run(self, variables) -> tuple[dict[str, float], dict[str, np.ndarray]]:
         """One pass. Returns the summary and (process 0) overlay images."""
@@ -253,12 +246,20 @@ class _Window:
 def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     """Trains one range model as configured; returns the last validation summary.
 
+    Multi-process, a process that loses another one ends itself within
+    ``config.distributed.peer_timeout_s`` (:class:`lccnet_jax.train.distributed.PeerWatchdog`).
+
     Raises:
       ConfigError / DataError / CheckpointError / FileNotFoundError: a bad
         config, data folder or checkpoint (before compiling).
       NonFiniteLossError: the loss became NaN or infinite.
     """
-    distributed.initialize(**config.distributed)
+    watchdog = distributed.initialize(**config.distributed)
+    with watchdog or contextlib.nullcontext():
+        return _train_and_evaluate(config)
+
+
+def _train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     mesh = distributed.make_mesh()
     check_config(config, num_devices=mesh.devices.size)
     workdir = pathlib.Path(config.workdir).expanduser().resolve()  # orbax wants absolute paths
@@ -297,7 +298,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
         jitter=config.data.jitter, read_threads=config.data.read_threads,
     )
     if data_state is not None:
-        train_iter.set_state(data_state)
+        try:
+            train_iter.set_state(data_state)
+        except ValueError as err:  # grain: another source, sampler or worker count than the saved position's
+            raise ValueError(
+                f"the data position saved in {checkpointer.workdir / 'checkpoints'} does not fit this input "
+                f"pipeline (another dataset, batch size, seed or data.worker_count?): {err}"
+            ) from None
     canvas_hw = tuple(config.data.canvas_hw)
     train_step = distributed.jit_train_step(
         make_train_step(
@@ -323,6 +330,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
         for step in range(start + 1, total + 1):
             t0 = time.perf_counter()
             lr = np.float32(schedule(step - 1))  # the rate of update number step - 1 (0-based)
+            if step == start + 1 and jax.process_count() > 1:
+                # Compile, then meet: gloo connects the processes inside the first collective and waits
+                # only about 30 s there, less than one process may lag the other in compiling under load.
+                train_step = train_step.lower(state, batch, lr).compile()
+                distributed.wait_for_all("train_step_compiled")
             state, metrics = train_step(state, batch, lr)
             last = step == total or time.perf_counter() > deadline
             validate = last or bool(config.val.every and step % config.val.every == 0)
