@@ -10,6 +10,8 @@ Layers, bottom to top; each imports only layers listed before it (and
   one dict -> model builder), the PyTorch weight import (``torch_import``).
 - ``losses``: the three loss terms. Pure jnp.
 - ``refine``: the stage chain as one ``lax.scan``, the multi-frame median.
+- ``align``: the pose-differentiable edge-alignment objective and the
+  multi-frame geometric refinement. Pure jnp.
 - ``checkpoints``: one loader for every on-disk form (``load``,
   ``load_chain``) and the exports.
 - ``data``: KITTI and rig readers, synthetic scenes, TFDS builders, the grain

@@ -16,7 +16,7 @@ PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "lccnet_jax"
 DATA = PACKAGE / "data"
 ALLOWED = ("lccnet_jax.data", "lccnet_jax.geometry", "lccnet_jax.ops", "lccnet_jax.errors")
 # Bottom to top, as the package docstring lists them; evaluation.metrics (the error rule) sits below train.
-LAYERS = ("errors", "geometry", "ops", "models", "losses", "refine", "checkpoints", "data", "visualize",
+LAYERS = ("errors", "geometry", "ops", "models", "losses", "refine", "align", "checkpoints", "data", "visualize",
           "evaluation.metrics", "train", "evaluation", "cli", "calibrate", "convert")
 
 
@@ -58,6 +58,8 @@ def _layer(name: str) -> str | None:
 
 def test_every_layer_imports_only_layers_below_it():
     """``from lccnet_jax.evaluation import metrics`` counts as evaluation.metrics (the package's __init__ imports only it)."""
+    assert set(LAYERS) >= {p.stem for p in PACKAGE.glob("*.py")} - {"__init__"}, "a module missing from LAYERS"
+    assert set(LAYERS) >= {p.name for p in PACKAGE.iterdir() if (p / "__init__.py").exists()}, "a package missing"
     upward = []
     for path in sorted(PACKAGE.rglob("*.py")):
         own = _layer(".".join(("lccnet_jax",) + path.relative_to(PACKAGE).with_suffix("").parts))
@@ -73,5 +75,3 @@ def test_every_layer_imports_only_layers_below_it():
             if other and other != own and LAYERS.index(other) > LAYERS.index(own):
                 upward.append(f"{path.relative_to(PACKAGE)} ({own}) imports {name} ({other})")
     assert upward == []
-    assert set(LAYERS) >= {p.stem for p in PACKAGE.glob("*.py")} - {"__init__"}
-    assert set(LAYERS) >= {p.name for p in PACKAGE.iterdir() if (p / "__init__.py").exists()}
