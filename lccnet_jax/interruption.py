@@ -23,10 +23,12 @@ import pathlib
 import shutil
 import time
 
+from lccnet_jax.errors import LccnetError
+
 PathLike = str | os.PathLike
 
 
-class LockTimeoutError(RuntimeError):
+class LockTimeoutError(LccnetError, RuntimeError):
     """Another live process holds the lock."""
 
 

@@ -178,9 +178,9 @@ def _wait(procs, logs_glob, *, timeout=600):
 
 def _final(workdir):
     """The last checkpoint's parameters and BatchNorm statistics (numpy) and data position (JSON)."""
-    from lccnet_jax.train.checkpoint import load_variables
+    from lccnet_jax import checkpoints
 
-    variables, _ = load_variables(workdir, step=STEPS)
+    _, variables = checkpoints.load(workdir, step=STEPS)
     data = json.loads((workdir / "checkpoints" / str(STEPS) / "data" / "metadata").read_text())
     return _leaves(variables), data
 
@@ -198,10 +198,11 @@ def _initial_variables():
     import jax
 
     from configs import smoke
-    from lccnet_jax.train.state import build_model, create_train_state, make_optimizer
+    from lccnet_jax.models import lccnet_from_config
+    from lccnet_jax.train.state import create_train_state, make_optimizer
 
     config = smoke.get_config()
-    model = build_model(config.model)
+    model = lccnet_from_config(config.model)
     tx, _ = make_optimizer(config.optim, total_steps=STEPS)
     state = jax.jit(lambda: create_train_state(jax.random.PRNGKey(config.seed), model, tx))()
     return _leaves(jax.device_get({"params": state.params, "batch_stats": state.batch_stats}))
