@@ -8,6 +8,10 @@ Usage::
     # a KITTI-layout folder (velodyne/*.bin + image_2/*.png, calib.txt)
     python -m lccnet_jax.calibrate --kitti_dir=~/kitti/odometry/sequences/00 --frames=0,10,20 \\
         --checkpoints=runs/synthetic_range_{1,2,3,4,5}
+    # the network chain, then the targetless edge alignment (lccnet_jax.align)
+    python -m lccnet_jax.calibrate ... --checkpoints=... --refine
+    # the edge alignment alone, from the initial extrinsic in --calib
+    python -m lccnet_jax.calibrate --kitti_dir=... --frames=0,1,2,3,4,5,6,7,8,9 --refine
 
 Inputs (readers: :mod:`lccnet_jax.data.rig`): scans as KITTI ``.bin`` or
 ``.npy``; images anything OpenCV reads, at most the canvas; ``--calib`` a JSON
@@ -15,8 +19,11 @@ Inputs (readers: :mod:`lccnet_jax.data.rig`): scans as KITTI ``.bin`` or
 its ``calib.txt``); ``--checkpoints`` the stage models, in any form
 :func:`lccnet_jax.checkpoints.load` reads. Points per cloud and the canvas are
 the checkpoints' training values unless ``--num_points`` / ``--canvas_hw``
-override them (logged). Writes ``calibration.json`` and
-``overlay_<frame>.png`` (see :mod:`lccnet_jax.evaluation.calibration`).
+override them (logged). ``--refine`` polishes the result (the network's, or
+without ``--checkpoints`` the initial extrinsic) by edge alignment over all
+frames; the scans must then be in scan order, as KITTI's ``.bin`` files are.
+Writes ``calibration.json`` and ``overlay_<frame>.png`` (see
+:mod:`lccnet_jax.evaluation.calibration`).
 """
 
 from __future__ import annotations
@@ -41,7 +48,9 @@ def _flags() -> flags.FlagValues:
     flags.DEFINE_list("frames", [], "with --kitti_dir: frame names or numbers", flag_values=fv)
     flags.DEFINE_string("calib", None, "JSON {K, T_cam_lidar} or KITTI calib file: K and the initial extrinsic",
                         flag_values=fv)
-    cli.define_chain_flags(fv)
+    cli.define_chain_flags(fv, required=False)
+    flags.DEFINE_bool("refine", False, "after the network chain (or from --calib's extrinsic alone, without "
+                      "--checkpoints), refine by targetless edge alignment over all frames", flag_values=fv)
     flags.DEFINE_integer("batch_size", 4, "frames per compiled call", flag_values=fv)
     flags.DEFINE_integer("num_overlays", 10, "overlay images written", flag_values=fv)
     flags.DEFINE_string("out_dir", "calib_out", "output folder", flag_values=fv)
@@ -71,26 +80,50 @@ def _main(argv) -> int:
         return 0
     from lccnet_jax.data.kitti import read_image_rgb
     from lccnet_jax.data.rig import read_calibration, read_scan
-    from lccnet_jax.evaluation.calibration import calibrate, write_calibration
+    from lccnet_jax.evaluation.calibration import calibrate, initial_result, refine_geometrically, write_calibration
 
+    if not fv.checkpoints and not fv.refine:
+        raise ConfigError("pass --checkpoints (the stage models), or --refine to refine the initial extrinsic by "
+                          "edge alignment alone")
     image_paths, scan_paths, calib = _pairs(fv)
     K, T_init = read_calibration(calib)
     images, scans = [read_image_rgb(p) for p in image_paths], [read_scan(p) for p in scan_paths]
-    chain, inputs, _ = cli.load_chain(fv)
-    result = calibrate(chain.model, chain.variables, images, scans, K, T_init, names=[p.stem for p in image_paths],
-                       num_points=inputs.num_points, canvas_hw=inputs.canvas_hw, batch_size=fv.batch_size)
-    paths = write_calibration(pathlib.Path(fv.out_dir).expanduser(), result, num_overlays=fv.num_overlays)
-    cal, spread, change = result["calibrated"], result["spread"], result["change_from_initial"]
+    names = [p.stem for p in image_paths]
     np.set_printoptions(precision=6, suppress=True)
-    print("calibrated T_cam_lidar:\n" + str(np.asarray(cal["T_cam_lidar"])))
-    print(f"translation (m): {np.round(cal['translation_m'], 4).tolist()}  quaternion (w,x,y,z): "
-          f"{np.round(cal['quaternion_wxyz'], 6).tolist()}  roll/pitch/yaw (deg): "
-          f"{np.round(cal['roll_pitch_yaw_deg'], 3).tolist()}")
+    if fv.checkpoints:
+        chain, inputs, _ = cli.load_chain(fv)
+        result = calibrate(chain.model, chain.variables, images, scans, K, T_init, names=names,
+                           num_points=inputs.num_points, canvas_hw=inputs.canvas_hw, batch_size=fv.batch_size)
+        _print_network(result)
+        T_start = np.asarray(result["calibrated"]["T_cam_lidar"])
+    else:
+        result = initial_result(images, scans, K, T_init, names=names)
+        T_start = T_init
+    if fv.refine:
+        geo = result["geometric_refinement"] = refine_geometrically(images, scans, K, T_start, names=names)
+        _print_pose("refined T_cam_lidar (edge alignment)", geo["refined"])
+        change = geo["change_from_start"]
+        print(f"refinement moved it {change['translation_cm']:.2f} cm, {change['rotation_deg']:.3f} deg; "
+              f"unused frames: {[u['frame'] for u in geo['unused_frames']] or 'none'}; Hessian eigenvalues "
+              f"(m, rad): {np.round(geo['observability']['eigenvalues'], 3).tolist()}")
+    paths = write_calibration(pathlib.Path(fv.out_dir).expanduser(), result, num_overlays=fv.num_overlays)
+    print(f"wrote {', '.join(p.name for p in paths)} to {fv.out_dir}")
+    return 0
+
+
+def _print_pose(title: str, pose: dict) -> None:
+    print(f"{title}:\n" + str(np.asarray(pose["T_cam_lidar"])))
+    print(f"translation (m): {np.round(pose['translation_m'], 4).tolist()}  quaternion (w,x,y,z): "
+          f"{np.round(pose['quaternion_wxyz'], 6).tolist()}  roll/pitch/yaw (deg): "
+          f"{np.round(pose['roll_pitch_yaw_deg'], 3).tolist()}")
+
+
+def _print_network(result: dict) -> None:
+    spread, change = result["spread"], result["change_from_initial"]
+    _print_pose("calibrated T_cam_lidar", result["calibrated"])
     print(f"change from initial: {change['translation_cm']:.2f} cm, {change['rotation_deg']:.3f} deg; spread over "
           f"{spread['num_frames']} frames: median deviation {spread['deviation_cm']['median']:.2f} cm / "
           f"{spread['deviation_deg']['median']:.3f} deg")
-    print(f"wrote {', '.join(p.name for p in paths)} to {fv.out_dir}")
-    return 0
 
 
 main = cli.entry_point(PROG, _main)

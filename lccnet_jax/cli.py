@@ -25,7 +25,7 @@ def new_flags() -> flags.FlagValues:
     return flags.FlagValues()
 
 
-def define_chain_flags(fv: flags.FlagValues) -> None:
+def define_chain_flags(fv: flags.FlagValues, *, required: bool = True) -> None:
     """The stage chain and its input preparation (default: as the checkpoints were trained)."""
     flags.DEFINE_multi_string("checkpoints", None, "stage checkpoint, once per stage (largest range first), "
                               "or one stacked export", flag_values=fv)
@@ -35,7 +35,8 @@ def define_chain_flags(fv: flags.FlagValues) -> None:
     flags.DEFINE_integer("num_points", None, "points per cloud after padding / cropping "
                          "(default: the checkpoint's training value)", flag_values=fv)
     flags.DEFINE_list("canvas_hw", None, "image canvas H,W (default: the checkpoint's training value)", flag_values=fv)
-    flags.mark_flag_as_required("checkpoints", flag_values=fv)
+    if required:
+        flags.mark_flag_as_required("checkpoints", flag_values=fv)
 
 
 def load_chain(fv: flags.FlagValues) -> tuple[checkpoints.Chain, checkpoints.Inputs, list[str]]:

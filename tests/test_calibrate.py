@@ -220,3 +220,47 @@ def test_cli_error_names_the_bad_checkpoint(kitti_dir, tmp_path, capsys):
     assert "--canvas_hw must be two positive ints" in capsys.readouterr().err
     assert cli.main([*base, "--checkpoints=x", "--bogus=1"]) == 1
     assert "bogus" in capsys.readouterr().err
+
+
+def test_cli_refine_alone_recovers_a_known_extrinsic(tmp_path, capsys):
+    """``--refine`` without ``--checkpoints``: the edge alignment from ``--calib``'s extrinsic.
+
+    Reference: the hand-built six-box scenes of tests/test_align.py, whose true
+    extrinsic is known; the start is 7 cm / 1.1 deg off it. Tolerance as that
+    file's recovery test (< 4 cm / 0.25 deg: two small frames pin depth to
+    about 3 cm). The overlays carry the initial and the refined extrinsic.
+    """
+    from test_align import K as K_SCENE, T_CAM_LIDAR, _scene  # noqa: E402  (tests/ is on sys.path)
+
+    args = []
+    for seed in (2, 3):
+        image, cloud = _scene(seed)
+        cv2.imwrite(str(tmp_path / f"f{seed}.png"), image)
+        np.save(tmp_path / f"f{seed}.npy", cloud)
+        args += [f"--images={tmp_path / f'f{seed}.png'}", f"--scans={tmp_path / f'f{seed}.npy'}"]
+    H = Rotation.from_rotvec(np.deg2rad([0.8, -0.6, 0.5])).as_matrix()
+    T_start = np.eye(4)
+    T_start[:3, :3], T_start[:3, 3] = H, [0.04, -0.03, 0.05]
+    T_start = T_start @ T_CAM_LIDAR
+    (tmp_path / "rig.json").write_text(json.dumps({"K": K_SCENE.tolist(), "T_cam_lidar": T_start.tolist()}))
+    out = tmp_path / "out"
+    assert cli.main([*args, f"--calib={tmp_path / 'rig.json'}", "--refine", f"--out_dir={out}"]) == 0
+    result = json.loads((out / "calibration.json").read_text())
+    assert "calibrated" not in result  # no network ran
+
+    def error(T):
+        E = np.asarray(T) @ np.linalg.inv(T_CAM_LIDAR)
+        return np.linalg.norm(E[:3, 3]) * 100, np.rad2deg(Rotation.from_matrix(E[:3, :3]).magnitude())
+
+    start, end = error(T_start), error(result["geometric_refinement"]["refined"]["T_cam_lidar"])
+    assert start[0] > 7.0 and start[1] > 1.0
+    assert end[0] < 4.0 and end[1] < 0.25, (start, end)
+    assert len(result["geometric_refinement"]["observability"]["eigenvalues"]) == 6
+    assert sorted(p.name for p in out.glob("overlay_*.png")) == ["overlay_f2.png", "overlay_f3.png"]
+    assert "refined T_cam_lidar (edge alignment)" in capsys.readouterr().out
+
+
+def test_cli_without_checkpoints_or_refine_is_one_error(tmp_path, capsys, kitti_dir):
+    seq = kitti_dir / "odometry" / "sequences" / "90"
+    assert cli.main([f"--kitti_dir={seq}", "--frames=0"]) == 1
+    assert "pass --checkpoints (the stage models), or --refine" in capsys.readouterr().err

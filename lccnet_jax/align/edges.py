@@ -19,6 +19,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from lccnet_jax.errors import DataError
+
 
 def beam_index(points_lidar: np.ndarray, *, restart_deg: float = 10.0) -> np.ndarray:
     """``(N,)`` int beam (ring) of each point of a scan in scan order.
@@ -112,7 +114,7 @@ def lidar_edge_points(
     """
     p = np.asarray(points_lidar, dtype=np.float64)
     if p.ndim != 2 or p.shape[-1] != 3:
-        raise ValueError(f"points_lidar must have shape (N, 3), got {p.shape}")
+        raise DataError(f"points_lidar must have shape (N, 3), got {p.shape}")
     n = len(p)
     r = np.linalg.norm(p, axis=1)
     az = np.arctan2(p[:, 1], p[:, 0])

@@ -30,6 +30,7 @@ import optax
 
 from lccnet_jax.align import objective as obj
 from lccnet_jax.align.edges import edge_distance_field, grey_image, lidar_edge_points
+from lccnet_jax.errors import ConfigError, DataError
 from lccnet_jax.geometry import project_points, transform_points, visible_mask
 
 AXES = ("tx", "ty", "tz", "rx", "ry", "rz")
@@ -88,11 +89,11 @@ class AlignResult:
 def _check_rigid(T_init) -> np.ndarray:
     T = np.asarray(T_init, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise ValueError(f"T_init must be a finite (4, 4) matrix, got shape {T.shape}")
+        raise DataError(f"T_init must be a finite (4, 4) matrix, got shape {T.shape}")
     R = T[:3, :3]
     err = np.abs(R.T @ R - np.eye(3)).max()
     if err > 1e-4 or np.linalg.det(R) < 0 or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9:
-        raise ValueError(
+        raise DataError(
             f"T_init must be rigid ([[R, t], [0, 0, 0, 1]], R a rotation): |R^T R - I| = {err:.2e}, "
             f"det R = {np.linalg.det(R):.4f}, last row {T[3].tolist()}"
         )
@@ -101,28 +102,28 @@ def _check_rigid(T_init) -> np.ndarray:
 
 def _check_inputs(images, clouds, K):
     if not isinstance(images, (list, tuple)) or not isinstance(clouds, (list, tuple)):
-        raise ValueError("images and clouds must be lists (one entry per frame)")
+        raise DataError("images and clouds must be lists (one entry per frame)")
     if len(images) != len(clouds):
-        raise ValueError(f"images and clouds must have the same length, got {len(images)} and {len(clouds)}")
+        raise DataError(f"images and clouds must have the same length, got {len(images)} and {len(clouds)}")
     if not images:
-        raise ValueError("images and clouds are empty: need at least one frame")
+        raise DataError("images and clouds are empty: need at least one frame")
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(f"K must be a finite (3, 3) pinhole matrix with positive focal lengths, got {K.tolist()}")
+        raise DataError(f"K must be a finite (3, 3) pinhole matrix with positive focal lengths, got {K.tolist()}")
     hw = None
     for i, (im, pc) in enumerate(zip(images, clouds)):
         im = np.asarray(im)
         if im.dtype != np.uint8 or im.ndim not in (2, 3) or (im.ndim == 3 and im.shape[2] != 3):
-            raise ValueError(f"images[{i}] must be (H, W, 3) or (H, W) uint8, got {im.shape} {im.dtype}")
+            raise DataError(f"images[{i}] must be (H, W, 3) or (H, W) uint8, got {im.shape} {im.dtype}")
         if hw is None:
             hw = im.shape[:2]
         elif im.shape[:2] != hw:
-            raise ValueError(f"images[{i}] is {im.shape[:2]}, images[0] is {hw}: one camera, one size")
+            raise DataError(f"images[{i}] is {im.shape[:2]}, images[0] is {hw}: one camera, one size")
         pc = np.asarray(pc)
         if pc.ndim != 2 or pc.shape[1] not in (3, 4):
-            raise ValueError(f"clouds[{i}] must be (N, 3) or (N, 4), got {pc.shape}")
+            raise DataError(f"clouds[{i}] must be (N, 3) or (N, 4), got {pc.shape}")
         if pc.shape[0] == 0:
-            raise ValueError(f"clouds[{i}] is empty")
+            raise DataError(f"clouds[{i}] is empty")
     return K, (int(hw[0]), int(hw[1]))
 
 
@@ -142,13 +143,13 @@ def _prepare_frame(i, cloud, K, T_init, hw, view_margin):
     pts = np.asarray(cloud, dtype=np.float32)[:, :3]
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if len(pts) == 0:
-        raise ValueError(f"clouds[{i}] has no finite points")
+        raise DataError(f"clouds[{i}] has no finite points")
     edges, kinds = lidar_edge_points(pts)
     if len(edges) == 0:
-        raise ValueError(f"clouds[{i}]: no depth-jump edge points (is the cloud in scan order?)")
+        raise DataError(f"clouds[{i}]: no depth-jump edge points (is the cloud in scan order?)")
     edge_near, edge_in = _views(edges, T_init, K, hw, view_margin)
     if not edge_in.any():
-        raise ValueError(f"clouds[{i}]: none of its {len(edges)} edge points projects into the image at T_init")
+        raise DataError(f"clouds[{i}]: none of its {len(edges)} edge points projects into the image at T_init")
     return edges[edge_near], kinds[edge_near], pts[_views(pts, T_init, K, hw, view_margin)[0]]
 
 
@@ -256,16 +257,18 @@ def refine_extrinsic(
       :class:`AlignResult`.
 
     Raises:
-      ValueError: mismatched or empty lists, bad shapes or dtypes, images of
+      DataError: mismatched or empty lists, bad shapes or dtypes, images of
         different sizes, a non-rigid ``T_init``, an empty scan, a scan
         without edge points or none of them in view, no usable frame.
+      ConfigError: a bad option (blur levels, trust region).
+      Both derive from ``ValueError``.
     """
     K, hw = _check_inputs(images, clouds, K)
     T_init = _check_rigid(T_init)
     if not blur_levels_px or min(blur_levels_px) <= 0:
-        raise ValueError(f"blur_levels_px must be positive pixel scales, got {blur_levels_px}")
+        raise ConfigError(f"blur_levels_px must be positive pixel scales, got {blur_levels_px}")
     if max_correction_m <= 0 or max_correction_deg <= 0:
-        raise ValueError(f"max_correction_m and max_correction_deg must be > 0, got {max_correction_m}, {max_correction_deg}")
+        raise ConfigError(f"max_correction_m and max_correction_deg must be > 0, got {max_correction_m}, {max_correction_deg}")
     prepared = [_prepare_frame(i, c, K, T_init, hw, view_margin) for i, c in enumerate(clouds)]
     edge_pts, edge_valid = _pad([p[0] for p in prepared], 512)
     onehot = np.zeros(edge_valid.shape + (2,), np.float32)
@@ -288,7 +291,7 @@ def refine_extrinsic(
                 unused[int(i)] = f"{int(counts[i])} active edge points (< min_points={min_points}) at blur {level:g} px"
             use = counts >= min_points
             if not use.any():
-                raise ValueError(f"no frame has >= {min_points} active edge points at blur {level:g} px; counts {counts.tolist()}")
+                raise DataError(f"no frame has >= {min_points} active edge points at blur {level:g} px; counts {counts.tolist()}")
             weights = jnp.asarray((active & use[:, None])[..., None] * onehot, jnp.float32)
             x, value = _optimise(
                 x, T_ref, edge_pts, weights, fields, K_j, jnp.float32(level), jnp.float32(0.003 * level), bound, free,

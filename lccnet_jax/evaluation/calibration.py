@@ -7,7 +7,9 @@ translation, quaternion (w, x, y, z), roll/pitch/yaw, the per-stage medians,
 every frame's estimate and its deviation from the median, and the spread;
 :func:`write_calibration` writes them to ``calibration.json`` with
 ``overlay_<frame>.png`` (points under the initial and the refined extrinsic,
-stacked). The command line is ``python -m lccnet_jax.calibrate``.
+stacked). :func:`refine_geometrically` polishes an extrinsic (the network's,
+or a user's initial one) with the targetless edge alignment of
+:mod:`lccnet_jax.align`. The command line is ``python -m lccnet_jax.calibrate``.
 
 Scans lose the ego box ``|x|, |y| <= 3 m`` as in training; each frame becomes
 an example of :mod:`lccnet_jax.data.batch` with the chain's training inputs
@@ -158,16 +160,77 @@ def calibrate(
     }
 
 
+def initial_result(images: Sequence[np.ndarray], scans: Sequence[np.ndarray], K: np.ndarray, T_init: np.ndarray,
+                   *, names: Sequence[str] | None = None) -> dict:
+    """The result of a calibration without the network: the initial extrinsic and the frames for overlays.
+
+    Args and checks as :func:`calibrate` (counts, ``K``, a rigid ``T_init``);
+    returns ``{"initial", "K", "_frames"}``, to which
+    :func:`refine_geometrically`'s output is added by the caller.
+    """
+    if len(images) != len(scans):
+        raise DataError(f"got {len(images)} images but {len(scans)} scans; pass one scan per image")
+    if not images:
+        raise DataError("no image + scan pair given")
+    names = list(names) if names is not None else [str(i) for i in range(len(images))]
+    K = check_intrinsics(K, "intrinsics")
+    T_init = check_extrinsic(T_init, "initial extrinsic")
+    frames = [(n, np.asarray(im), np.asarray(sc, np.float64)[:, :3]) for n, im, sc in zip(names, images, scans)]
+    return {"initial": _rotation_summary(T_init), "K": K.tolist(), "_frames": frames}
+
+
+def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarray], K: np.ndarray,
+                         T_start: np.ndarray, *, names: Sequence[str] | None = None) -> dict:
+    """Refines ``T_start`` by edge alignment over all frames (:func:`lccnet_jax.align.refine_extrinsic`).
+
+    Args:
+      images: ``(H, W, 3)`` or ``(H, W)`` uint8 per frame, one camera.
+      scans: ``(N_i, 3 | 4)`` LiDAR-frame points per frame, metres, in scan order.
+      K: ``(3, 3)`` intrinsics; T_start: ``(4, 4)`` ``T_cam_lidar`` to start from.
+      names: frame names for the per-frame residuals and the unused frames.
+
+    Returns:
+      A JSON-able dict: ``"refined"`` (4x4, translation, quaternion,
+      roll/pitch/yaw), ``"change_from_start"`` (cm, deg), per-frame median
+      edge distance (px) and active edge points, ``"unused_frames"`` with
+      their reasons, and ``"observability"`` (the Hessian's eigenvalues and
+      its weakest direction, in metres / radians).
+
+    Raises:
+      DataError: see :func:`lccnet_jax.align.refine_extrinsic`.
+    """
+    from lccnet_jax import align
+
+    names = list(names) if names is not None else [str(i) for i in range(len(images))]
+    T_start = check_extrinsic(T_start, "starting extrinsic")
+    res = align.refine_extrinsic(list(images), [np.asarray(s, np.float32) for s in scans], check_intrinsics(K, "intrinsics"),
+                                 T_start)
+    T = np.asarray(res.T_cam_lidar, np.float64)
+    change_cm, change_deg = map(float, _deviation(T, T_start))
+    return {
+        "refined": _rotation_summary(T),
+        "change_from_start": {"translation_cm": change_cm, "rotation_deg": change_deg},
+        "frames": [{"frame": n, "median_edge_distance_px": float(px), "edge_points": int(c)}
+                   for n, px, c in zip(names, res.frame_median_px, res.frame_points)],
+        "unused_frames": [{"frame": names[i], "reason": reason} for i, reason in res.unused_frames],
+        "observability": {"eigenvalues": np.asarray(res.observability.eigenvalues).tolist(),
+                          "weakest_direction": {k: float(v) for k, v in res.observability.weakest_direction.items()}},
+    }
+
+
 def write_calibration(out_dir: PathLike, result: dict, *, num_overlays: int = 10) -> list[pathlib.Path]:
-    """Writes ``calibration.json`` and before/after overlay PNGs; returns the paths."""
+    """Writes ``calibration.json`` and overlay PNGs (initial, network, refined: those present); returns the paths."""
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [report.write_json(out_dir / "calibration.json", {k: v for k, v in result.items() if not k.startswith("_")})]
     K = np.asarray(result["K"])
-    T0, T1 = np.asarray(result["initial"]["T_cam_lidar"]), np.asarray(result["calibrated"]["T_cam_lidar"])
+    panels = [("initial extrinsic", result["initial"])]
+    if "calibrated" in result:
+        panels.append(("calibrated extrinsic (multi-frame median)", result["calibrated"]))
+    if "geometric_refinement" in result:
+        panels.append(("refined extrinsic (edge alignment)", result["geometric_refinement"]["refined"]))
     for name, image, pts in result["_frames"][:num_overlays]:
-        clouds = [pts @ T[:3, :3].T + T[:3, 3] for T in (T0, T1)]
+        clouds = [pts @ T[:3, :3].T + T[:3, 3] for T in (np.asarray(p["T_cam_lidar"]) for _, p in panels)]
         safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in str(name))
-        paths.append(save_overlay_panel(out_dir / f"overlay_{safe}.png", image, K, clouds,
-                                        ["initial extrinsic", "calibrated extrinsic (multi-frame median)"]))
+        paths.append(save_overlay_panel(out_dir / f"overlay_{safe}.png", image, K, clouds, [label for label, _ in panels]))
     return paths
