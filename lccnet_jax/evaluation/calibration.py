@@ -53,6 +53,16 @@ def _deviation(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
     return np.stack([np.linalg.norm(T_a[..., :3, 3] - T_b[..., :3, 3], axis=-1) * 100.0, angle_deg], axis=-1)
 
 
+def _check_frames(images, scans, K, T_init, names) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Frame names, checked ``K`` and rigid ``T_init``; DataError on mismatched or empty lists."""
+    if len(images) != len(scans):
+        raise DataError(f"got {len(images)} images but {len(scans)} scans; pass one scan per image")
+    if not images:
+        raise DataError("no image + scan pair given")
+    names = list(names) if names is not None else [str(i) for i in range(len(images))]
+    return names, check_intrinsics(K, "intrinsics"), check_extrinsic(T_init, "initial extrinsic")
+
+
 def calibrate(
     model,
     stacked_variables: dict,
@@ -89,13 +99,7 @@ def calibrate(
         the canvas, a scan with every point behind the camera, or no frame with
         more than 10 visible points.
     """
-    if len(images) != len(scans):
-        raise DataError(f"got {len(images)} images but {len(scans)} scans; pass one scan per image")
-    if not images:
-        raise DataError("no image + scan pair given")
-    names = list(names) if names is not None else [str(i) for i in range(len(images))]
-    K = check_intrinsics(K, "intrinsics")
-    T_init = check_extrinsic(T_init, "initial extrinsic")
+    names, K, T_init = _check_frames(images, scans, K, T_init, names)
     kept, skipped, examples = [], [], []
     for name, image, scan in zip(names, images, scans):
         image = np.asarray(image)
@@ -168,13 +172,7 @@ def initial_result(images: Sequence[np.ndarray], scans: Sequence[np.ndarray], K:
     returns ``{"initial", "K", "_frames"}``, to which
     :func:`refine_geometrically`'s output is added by the caller.
     """
-    if len(images) != len(scans):
-        raise DataError(f"got {len(images)} images but {len(scans)} scans; pass one scan per image")
-    if not images:
-        raise DataError("no image + scan pair given")
-    names = list(names) if names is not None else [str(i) for i in range(len(images))]
-    K = check_intrinsics(K, "intrinsics")
-    T_init = check_extrinsic(T_init, "initial extrinsic")
+    names, K, T_init = _check_frames(images, scans, K, T_init, names)
     frames = [(n, np.asarray(im), np.asarray(sc, np.float64)[:, :3]) for n, im, sc in zip(names, images, scans)]
     return {"initial": _rotation_summary(T_init), "K": K.tolist(), "_frames": frames}
 
