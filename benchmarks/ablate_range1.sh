@@ -18,8 +18,9 @@ declare -A VARIANTS=(
   [aa_wide]="$AA --config.model.input_hw=(128,416)"
   [aa_fs16]="$AA --config.model.feature_stride=16"
   [aa_nopc_lr]="$AA --config.loss.point_cloud_weight=0.0 --config.optim.learning_rate=1e-3 --config.optim.schedule=cosine --config.optim.warmup_steps=50"
+  [aa_nopc_rotwarm]="$AA --config.loss.point_cloud_weight=0.0 --config.range.rotation_warmup_steps=400"
 )
-ORDER=(base aa aa_nopc aa_lr aa_rotwarm aa_wide aa_fs16 aa_nopc_lr)
+ORDER=(base aa aa_nopc aa_lr aa_rotwarm aa_wide aa_fs16 aa_nopc_lr aa_nopc_rotwarm)
 [ $# -gt 0 ] && ORDER=("$@")
 for name in "${ORDER[@]}"; do
   [ -v "VARIANTS[$name]" ] || { echo "unknown variant $name (known: ${!VARIANTS[*]})" >&2; exit 2; }
