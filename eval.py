@@ -19,6 +19,7 @@ import sys
 from absl import flags
 
 from lccnet_jax import cli
+from lccnet_jax.errors import ConfigError
 
 PROG = "eval.py"
 
@@ -47,8 +48,12 @@ def _flags() -> flags.FlagValues:
         ("multi_frame_frames", 100, "frames per multi-frame trial"),
         ("num_overlays", 3, "overlay images written"),
         ("timing_repeats", 5, "calls per latency median (0: compile time only)"),
+        ("refine_frames", 10, "with --refine: frames of each multi-frame trial given to the edge alignment"),
     ):
         flags.DEFINE_integer(name, default, help_, flag_values=fv)
+    flags.DEFINE_bool("refine", False, "add a 'refined' row: the targetless edge alignment (lccnet_jax.align) after "
+                      "the last stage, each frame alone and over each multi-frame trial's first --refine_frames "
+                      "frames", flag_values=fv)
     flags.DEFINE_float("max_translation_m", 1.5, "range of a generated decalibration file", flag_values=fv)
     flags.DEFINE_float("max_rotation_deg", 20.0, "range of a generated decalibration file", flag_values=fv)
     return fv
@@ -67,6 +72,8 @@ def _main(argv) -> int:
     from lccnet_jax.data import decal_csv
     from lccnet_jax.evaluation import run as ev
 
+    if fv.refine and fv.refine_frames < 1:
+        raise ConfigError(f"--refine_frames must be >= 1, got {fv.refine_frames}")
     out_dir = pathlib.Path(fv.out_dir).expanduser()
     chain, inputs, overrides = cli.load_chain(fv)
     if fv.export_stacked:
@@ -83,7 +90,8 @@ def _main(argv) -> int:
     run = ev.evaluate(chain.model, chain.variables, batches, params, batch_size=fv.batch_size,
                       max_frames=fv.num_frames, multi_frame_trials=fv.multi_frame_trials,
                       multi_frame_frames=fv.multi_frame_frames, num_overlays=fv.num_overlays,
-                      timing_repeats=fv.timing_repeats, resample=inputs.resample)
+                      timing_repeats=fv.timing_repeats, resample=inputs.resample,
+                      refine={} if fv.refine else None, refine_frames=fv.refine_frames)
     config = dict(fv.flag_values_dict(), builder_config=builder_config(fv.dataset, fv.builder_config), stage_sources=chain.sources,
                   inputs=dict(inputs.to_json(), origin=inputs.origin), input_overrides=overrides,
                   decalibration_csv=str(csv_path), num_records=n)

@@ -452,3 +452,44 @@ def test_stacked_export_round_trip_and_errors(tmp_path):
         checkpoints.load_chain([])
     with pytest.raises(ValueError, match="stacked export"):
         checkpoints.load_chain([out], repeat=3)
+
+
+def test_refine_adds_the_edge_alignment_row_that_recovers_a_known_extrinsic(tmp_path):
+    """``refine={}``: a ``refined`` row after the last stage, in every table, the slopes and the overlays.
+
+    Reference: the hand-built six-box scenes of tests/test_align.py (true
+    extrinsic known) and a tiny LCCNet whose last layers are zero, so that it
+    predicts the identity and the stage row equals the initial row. Every
+    frame starts 7 cm / 1.1 deg off; tolerances as the alignment's own
+    recovery test: two frames together end < 4 cm / 0.25 deg; a frame alone
+    removes at least 40 % of its start error (one small frame leaves roll weakly pinned).
+    """
+    from test_align import K as K_SCENE, T_CAM_LIDAR, _scene  # noqa: E402  (tests/ is on sys.path)
+    from test_calibrate import _constant_variables  # noqa: E402
+
+    model = LCCNetTiny()
+    stacked = stack_variables([_constant_variables(model, [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])])
+    examples = []
+    for i, seed in enumerate((2, 3)):
+        grey, cloud = _scene(seed)
+        points_cam = cloud[:, :3] @ T_CAM_LIDAR[:3, :3].T + T_CAM_LIDAR[:3, 3]
+        examples.append(data_batch.make_example(np.repeat(grey[..., None], 3, axis=-1), points_cam, K=K_SCENE,
+                                                T_cam_lidar=T_CAM_LIDAR, index=i, num_points=len(cloud),
+                                                canvas_hw=(208, 320), rng=np.random.default_rng(i)))
+    batch = data_batch.stack_batch(examples)
+    params = np.tile([[0.04, -0.03, 0.05, *np.deg2rad([0.8, -0.6, 0.5])]], (2, 1))
+    run = ev.evaluate(model, stacked, [batch], params, batch_size=2, multi_frame_trials=1, multi_frame_frames=2,
+                      num_overlays=1, timing_repeats=0, refine={}, refine_frames=2)
+    assert run.names == ["initial", "stage 1", "refined"]
+    initial, stage, refined = run.errors  # (3, frames, metrics)
+    np.testing.assert_allclose(stage, initial, atol=1e-3)  # the identity chain
+    assert initial[:, 0].min() > 7.0 and initial[:, 4].min() > 1.0
+    assert (refined[:, 0] < 0.6 * initial[:, 0]).all() and (refined[:, 4] < 0.6 * initial[:, 4]).all(), refined
+    mf = {row["name"]: row["metrics"] for row in run.summary["multi_frame"]["table"]}
+    assert mf["refined"]["Et_cm"]["median"] < 4.0 and mf["refined"]["ER_deg"]["median"] < 0.25, mf["refined"]
+    assert [r["name"] for r in run.summary["single_frame"]] == run.names
+    assert [r["name"] for r in run.summary["correction_slopes"]] == run.names
+    assert run.summary["refined"]["failed_frames"] == []
+    assert run.overlays[0][4] == ["initial extrinsic", "estimated extrinsic", "refined extrinsic", "ground truth"]
+    paths = ev.write_outputs(tmp_path, run)
+    assert "| refined |" in paths["table_md"].read_text()

@@ -113,6 +113,8 @@ class EvalRun:
       T_cam_lidar_hat: ``(K, N, 4, 4)`` estimated extrinsic after each stage.
       summary: JSON-able summary (tables, counts, multi-frame, timing, config).
       overlays: ``[(index, image, K, [clouds], [labels])]`` for the first frames.
+      names: row labels of ``residuals`` / ``errors`` (``initial``, ``stage k``,
+        and ``refined`` when the edge alignment ran).
     """
 
     indices: np.ndarray
@@ -122,6 +124,7 @@ class EvalRun:
     T_cam_lidar_hat: np.ndarray
     summary: dict
     overlays: list
+    names: list
 
 
 def _device_args(batch: dict, G: np.ndarray) -> dict:
@@ -201,6 +204,7 @@ def _multi_frame_batch(compiled, stacked_variables, args: dict, batch: dict, n: 
             mf[j]["T_hat"].append(np.asarray(out_j.T_cam_lidar, np.float64)[:, :n][:, in_mf])
             mf[j]["T_true"].append(batch["T_cam_lidar"][:n][in_mf].astype(np.float64))
             mf[j]["visible"].append(np.asarray(vis_j)[:n][in_mf])
+            mf[j]["index"].append(batch["index"][:n][in_mf])
 
 
 def evaluate(
@@ -216,6 +220,8 @@ def evaluate(
     num_overlays: int = 3,
     timing_repeats: int = 5,
     resample: str = "original",
+    refine: dict | None = None,
+    refine_frames: int = 10,
 ) -> EvalRun:
     """Runs the chain over the batches and scores every stage.
 
@@ -232,6 +238,12 @@ def evaluate(
       timing_repeats: calls per latency median (0: compile time only, no latency).
       resample: the input preparation the stages were trained with
         (:attr:`lccnet_jax.checkpoints.Inputs.resample`).
+      refine: options of :func:`lccnet_jax.align.refine_extrinsic` (``{}``:
+        its defaults) to add a ``refined`` row: the edge alignment after the
+        last stage, each frame alone from its own estimate and, for the
+        multi-frame table, over a trial's first ``refine_frames`` frames from
+        the trial's multi-frame estimate. None: no alignment.
+      refine_frames: frames of each multi-frame trial given to the alignment.
 
     Returns:
       :class:`EvalRun`.
@@ -242,7 +254,8 @@ def evaluate(
     G_trials = _decalibrations(params[:trials]) if trials else np.zeros((0, 4, 4))
     compiled, timing, loop_ms = None, {}, []
     idx, vis, res, T_hat, overlays = [], [], [], [], []
-    mf = [{"T_hat": [], "T_true": [], "visible": []} for _ in range(trials)]
+    mf = [{"T_hat": [], "T_true": [], "visible": [], "index": []} for _ in range(trials)]
+    frames = {}  # record index -> (image, LiDAR-frame cloud, K, T_true), for the edge alignment
     wall0 = time.perf_counter()
     for batch in batches:
         selected = _select_records(batch, params, max_frames=max_frames, batch_size=batch_size)
@@ -266,6 +279,8 @@ def evaluate(
             if len(overlays) < num_overlays and visible[b] > M.MIN_VISIBLE_POINTS:
                 overlays.append(_overlay_item(batch, b, G[b], np.asarray(out.G_hat[-1, b], np.float64)))
         _multi_frame_batch(compiled, stacked_variables, args, batch, n, G_trials, mf, frames=multi_frame_frames)
+        if refine is not None:
+            frames.update((int(batch["index"][b]), _frame_data(batch, b)) for b in range(n))
     if compiled is None:
         raise DataError("no frame to evaluate (empty split or max_frames excludes every record)")
     timing["eval_wall_s"] = time.perf_counter() - wall0
@@ -273,37 +288,95 @@ def evaluate(
 
     indices, visible = np.concatenate(idx), np.concatenate(vis)
     residuals = np.concatenate(res, axis=1)
+    T_hat = np.concatenate(T_hat, axis=1)
+    names = M.stage_names(k)
+    refined_info = None
+    if refine is not None:
+        t0 = time.perf_counter()
+        E_refined, refined_info = _refine_each_frame(frames, indices, visible, T_hat[-1], refine)
+        residuals = np.concatenate([residuals, E_refined[None]], axis=0)
+        names = names + [REFINED]
+        timing["refine_wall_s"] = time.perf_counter() - t0
+        overlays = [_with_refined(item, frames[item[0]], E_refined[list(indices).index(item[0])]) for item in overlays]
     errors = M.error_metrics(residuals)
-    summary = _summary(indices, visible, residuals, errors, k, multi_frame=_multi_frame_summary(
-        mf, G_trials, frames=multi_frame_frames), timing=timing)
-    return EvalRun(indices, visible, residuals, errors, np.concatenate(T_hat, axis=1), summary, overlays)
+    multi_frame = _multi_frame_summary(mf, G_trials, frames=multi_frame_frames, names=names,
+                                       refine=refine, frame_data=frames, refine_frames=refine_frames)
+    summary = _summary(indices, visible, residuals, errors, names, multi_frame=multi_frame, timing=timing)
+    if refined_info is not None:
+        summary["refined"] = refined_info
+    return EvalRun(indices, visible, residuals, errors, T_hat, summary, overlays, names)
 
 
-def _summary(indices, visible, residuals, errors, num_stages: int, *, multi_frame: dict, timing: dict) -> dict:
+REFINED = "refined"  # the row label of the edge alignment after the last stage
+
+
+def _frame_data(batch: dict, b: int) -> tuple:
+    """Frame ``b``'s native image, its cloud in the LiDAR frame (scan order), ``K`` and true ``T_cam_lidar``."""
+    h, w = batch["native_hw"][b]
+    T_true = batch["T_cam_lidar"][b].astype(np.float64)
+    points_cam = batch["points_cam"][b][batch["valid"][b]]
+    cloud = visualize.clouds_under(points_cam, [np.linalg.inv(T_true)])[0].astype(np.float32)
+    return batch["image"][b, :h, :w], cloud, batch["K"][b].astype(np.float64), T_true
+
+
+def _refine_each_frame(frames: dict, indices, visible, T_start: np.ndarray, options: dict):
+    """Edge alignment of every evaluated frame alone from the chain's estimate.
+
+    Returns:
+      ``(E (N, 4, 4), info)``: the residuals ``T_true @ inv(T_refined)`` (the
+      chain's own where a frame is skipped or the alignment cannot run) and
+      the frames the alignment could not take, with the reason.
+    """
+    from lccnet_jax.align import refine_extrinsic
+
+    E, failed = [], []
+    for i, index in enumerate(indices):
+        image, cloud, K, T_true = frames[int(index)]
+        T = T_start[i]
+        if visible[i] > M.MIN_VISIBLE_POINTS:
+            try:
+                T = refine_extrinsic([image], [cloud], K, T, **options).T_cam_lidar
+            except DataError as err:  # e.g. no silhouette of the scan in view of the chain's estimate
+                failed.append({"index": int(index), "reason": str(err)})
+        E.append(M.residual_from_extrinsics(T_true, T))
+    return np.stack(E), {"options": dict(options), "failed_frames": failed}
+
+
+def _with_refined(item, frame, E_refined: np.ndarray):
+    """An overlay item with the calibrated cloud under the refined extrinsic added (``inv(E) @ p``)."""
+    index, image, K, clouds, labels = item
+    refined = visualize.clouds_under(clouds[-1], [np.linalg.inv(E_refined)])[0]
+    return index, image, K, clouds[:-1] + [refined, clouds[-1]], labels[:-1] + ["refined extrinsic", labels[-1]]
+
+
+def _summary(indices, visible, residuals, errors, names: list[str], *, multi_frame: dict, timing: dict) -> dict:
     """The JSON-able summary of an evaluation (frames skipped, per-stage tables, slopes, multi-frame, timing)."""
     ok = visible > M.MIN_VISIBLE_POINTS
     return {
         "frames": {"total": int(indices.size), "evaluated": int(ok.sum()), "skipped": int((~ok).sum()),
                    "skipped_indices": indices[~ok].tolist(), "min_visible_points": M.MIN_VISIBLE_POINTS},
-        "num_stages": num_stages,
-        "single_frame": M.stage_table(errors[:, ok]),
-        "correction_slopes": _slopes_table(residuals[:, ok], num_stages),
+        "num_stages": len([n for n in names[1:] if n != REFINED]),
+        "single_frame": M.stage_table(errors[:, ok], names=names),
+        "correction_slopes": _slopes_table(residuals[:, ok], names),
         "multi_frame": multi_frame,
         "timing": timing,
     }
 
 
-def _slopes_table(residuals: np.ndarray, num_stages: int) -> list[dict]:
+def _slopes_table(residuals: np.ndarray, names: list[str]) -> list[dict]:
     """Rows of :func:`metrics.correction_slopes` (empty with fewer than two frames)."""
     if residuals.shape[1] < 2:
         return []
     slopes = M.correction_slopes(residuals)
     return [{"stage": k, "name": name, "slopes": dict(zip(M.AXES, map(float, slopes[k])))}
-            for k, name in enumerate(M.stage_names(num_stages))]
+            for k, name in enumerate(names)]
 
 
-def _multi_frame_summary(mf: list[dict], G_trials: np.ndarray, *, frames: int) -> dict:
-    rows, left_out = [], []
+def _multi_frame_summary(mf: list[dict], G_trials: np.ndarray, *, frames: int, names: list[str],
+                         refine: dict | None = None, frame_data: dict | None = None, refine_frames: int = 10) -> dict:
+    """The multi-frame table; with ``refine``, a last row: the edge alignment over each trial's first
+    ``refine_frames`` visible frames, from the trial's multi-frame estimate after the last stage."""
+    rows, left_out, failed = [], [], []
     for j, trial in enumerate(mf):
         if not trial["T_hat"]:
             continue
@@ -315,9 +388,29 @@ def _multi_frame_summary(mf: list[dict], G_trials: np.ndarray, *, frames: int) -
             continue
         median = np.asarray(multi_frame_median(jnp.asarray(T_hat[:, ok], jnp.float32)), np.float64)
         E = np.concatenate([np.linalg.inv(G_trials[j])[None], M.residual_from_extrinsics(T_true[ok][0], median)])
+        if refine is not None:
+            chosen = np.concatenate(trial["index"])[ok][: int(refine_frames)]
+            T_refined, reason = _refine_trial([frame_data[int(i)] for i in chosen], median[-1], refine)
+            if reason:
+                failed.append({"trial": j, "reason": reason})
+            E = np.concatenate([E, M.residual_from_extrinsics(T_true[ok][0], T_refined)[None]])
         rows.append(M.error_metrics(E))
-    table = M.stage_table(np.stack(rows, axis=1)) if rows else []
-    return {"num_trials": len(rows), "num_frames": int(frames), "left_out_trials": left_out, "table": table}
+    table = M.stage_table(np.stack(rows, axis=1), names=names) if rows else []
+    out = {"num_trials": len(rows), "num_frames": int(frames), "left_out_trials": left_out, "table": table}
+    if refine is not None:
+        out.update(refine_frames=int(refine_frames), refine_failed_trials=failed)
+    return out
+
+
+def _refine_trial(frames: list[tuple], T_start: np.ndarray, options: dict) -> tuple[np.ndarray, str]:
+    """One extrinsic for the frames of a trial by edge alignment from ``T_start``; ``(T, reason it failed or "")``."""
+    from lccnet_jax.align import refine_extrinsic
+
+    try:
+        return refine_extrinsic([f[0] for f in frames], [f[1] for f in frames], frames[0][2], T_start,
+                                **options).T_cam_lidar, ""
+    except DataError as err:
+        return T_start, str(err)
 
 
 def _overlay_item(batch: dict, b: int, G: np.ndarray, G_hat: np.ndarray):
@@ -357,7 +450,7 @@ def write_outputs(out_dir: PathLike, run: EvalRun, *, config: dict | None = None
         "tables_csv": report.write_table_csv(out_dir / "tables.csv", tables),
         "per_frame_csv": report.write_per_frame_csv(out_dir / "per_frame.csv", run.indices, run.errors, skipped=~ok),
         "errors_png": plots.plot_error_distributions(
-            out_dir / "errors_per_stage.png", run.errors[:, ok], stage_labels=M.stage_names(run.errors.shape[0] - 1),
+            out_dir / "errors_per_stage.png", run.errors[:, ok], stage_labels=run.names,
             title=f"{int(ok.sum())} frames"),
     }
     paths["table_md"].write_text(report.markdown_report(summary), encoding="utf-8")
