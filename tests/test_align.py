@@ -11,8 +11,9 @@ point; the objective's pose gradient against float64 central differences
 (1e-6); the observability report against float64 second differences of the
 objective written out in numpy, with a direction known to be unobservable
 (1e-3 of the largest entry); the refinement recovers a known perturbation of a
-hand-built scene (7 cm / 1.1 deg in, < 4 cm / 0.25 deg out); the bad-input
-errors name the argument.
+hand-built scene (7 cm / 1.1 deg in, < 4 cm / 0.25 deg out); a frame that
+comes into view during the refinement is used, not listed as unused (its
+edge points in view counted by hand); the bad-input errors name the argument.
 """
 
 from __future__ import annotations
@@ -36,8 +37,13 @@ T_CAM_LIDAR = np.array([[0.0, -1.0, 0.0, 0.05], [0.0, 0.0, -1.0, -0.08], [1.0, 0
 def _scene(seed: int):
     """Six boxes in front of a far wall: a ray-traced image and a beam-major scan."""
     rng = np.random.default_rng(seed)
-    boxes = [(2.5 + 1.2 * k + rng.uniform(0, 0.5), (-1) ** k * rng.uniform(0.2, 0.3 + 0.35 * k), rng.uniform(-1.0, 0.3),
-              rng.uniform(0.6, 1.2), rng.uniform(0.8, 1.6)) for k in range(6)]
+    return _render([(2.5 + 1.2 * k + rng.uniform(0, 0.5), (-1) ** k * rng.uniform(0.2, 0.3 + 0.35 * k),
+                     rng.uniform(-1.0, 0.3), rng.uniform(0.6, 1.2), rng.uniform(0.8, 1.6)) for k in range(6)])
+
+
+def _render(boxes):
+    """Boxes ``(x, y, z, width, height)`` (LiDAR frame, metres) before a wall at 25 m: the grey image at
+    ``T_CAM_LIDAR`` and a 64-beam scan, both ray-traced."""
     wall = 25.0
 
     def depth_along(dirs):  # dirs (M, 3) LiDAR frame; range to the first box face or the wall
@@ -363,6 +369,42 @@ def test_refinement_recovers_a_known_perturbation():
     assert start[0] > 7.0 and start[1] > 1.0
     assert end[0] < 4.0 and end[1] < 0.25, (start, end)
     assert res.observability.eigenvalues.shape == (6,) and res.frame_points.shape == (2,)
+
+
+def test_unused_frames_are_those_without_weight_in_the_final_round():
+    """A frame out of view at the start but in view at the end is used, not listed.
+
+    Frame 1 holds one narrow 0.4 m box whose 48 silhouette points all
+    project into the image at the true pose, 8 px from the left border; the
+    start, 2.5 deg of yaw off, leaves 18 of them in view, fewer than
+    ``min_points=30``, so the coarsest round leaves the frame out. Frame 0
+    (six boxes) turns the pose back and the frame is used from then on: it
+    must not be listed and its loss is finite. With ``min_points=49`` it is
+    never used: listed, NaN loss.
+    """
+    x_box = 3.0  # u = cx + fx * (-y + t_x) / (x - 0.27): the box centre at u = 8 px
+    y_box = -((8.0 - K[0, 2]) / K[0, 0] * (x_box + T_CAM_LIDAR[2, 3]) - T_CAM_LIDAR[0, 3])
+    frames = [_scene(2), _render([(x_box, y_box, -0.3, 0.1, 0.4)])]
+    images, clouds = [f[0] for f in frames], [f[1] for f in frames]
+    dx = np.array([0.02, -0.02, 0.03, 0.0, np.deg2rad(-2.5), 0.0])
+    T_init = Rotation.from_rotvec(dx[3:]).as_matrix()
+    H = np.eye(4)
+    H[:3, :3], H[:3, 3] = T_init, dx[:3]
+    T_init = H @ T_CAM_LIDAR
+
+    def in_view(T):
+        edges, _ = align.lidar_edge_points(clouds[1])
+        p = edges @ T[:3, :3].T + T[:3, 3]
+        u = p[:, 0] / p[:, 2] * K[0, 0] + K[0, 2]
+        return int(((u > 0) & (u < HW[1]) & (p[:, 2] > 0)).sum()), len(edges)
+
+    assert in_view(T_init)[0] < 30 <= in_view(T_CAM_LIDAR)[0] == in_view(T_CAM_LIDAR)[1]
+    res = align.refine_extrinsic(images, clouds, K, T_init)
+    assert res.unused_frames == (), res.unused_frames
+    assert np.isfinite(res.frame_loss).all() and res.frame_points[1] >= 30, (res.frame_loss, res.frame_points)
+    never = align.refine_extrinsic(images, clouds, K, T_init, min_points=in_view(T_CAM_LIDAR)[1] + 1)
+    assert [i for i, _ in never.unused_frames] == [1] and "min_points" in never.unused_frames[0][1]
+    assert np.isnan(never.frame_loss[1]) and np.isfinite(never.frame_loss[0])
 
 
 def test_observability_is_the_hessian_of_the_objective():

@@ -75,7 +75,8 @@ class AlignResult:
       frame_median_px: ``(F,)`` median distance, pixels, of each frame's
         active edge points to the nearest image edge.
       frame_points: ``(F,)`` active edge points per frame at the end.
-      unused_frames: ``((index, reason), ...)`` frames given no weight.
+      unused_frames: ``((index, reason), ...)`` frames given no weight in
+        the final round (their ``frame_loss`` is NaN).
       objective: ``(levels * rounds,)`` objective after each round.
       observability: :class:`Observability`.
     """
@@ -222,11 +223,13 @@ def _prepare_frames(clouds, K, T_init, hw, view_margin) -> _Frames:
 def _active_weights(x, T_ref, frames: _Frames, K_j, hw, level, min_points, unused):
     """Per-point weights of one round (the active points of the frames that have enough) and the used frames.
 
-    Records the frames left out in ``unused``; raises when none is left.
+    Records the frames this round leaves out in ``unused`` (cleared first);
+    raises when none is left.
     """
     active = np.asarray(_active(x, T_ref, frames.edge_pts, frames.edge_valid, frames.cloud, frames.cloud_valid, K_j,
                                 image_hw=hw))
     counts = active.sum(axis=1)
+    unused.clear()
     for i in np.flatnonzero(counts < min_points):
         unused[int(i)] = f"{int(counts[i])} active edge points (< min_points={min_points}) at blur {level:g} px"
     use = counts >= min_points
@@ -241,7 +244,9 @@ def _coarse_to_fine(frames: _Frames, greys, T_ref, K_j, hw, bound, *, blur_level
 
     Returns ``(x, weights, fields, use, history, unused)``: the final
     correction; the last round's weights, edge fields and used frames; the
-    objective after each round; ``{frame: reason}`` of the unused frames.
+    objective after each round; ``{frame: reason}`` of the frames the last
+    round gave no weight (a frame left out at a coarse level and used later
+    is not among them).
     """
     x = jnp.zeros(6, jnp.float32)
     history, unused = [], {}
