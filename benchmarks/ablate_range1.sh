@@ -8,6 +8,9 @@ set -u
 R=${1:-$HOME/lccnet_runs}; shift || true
 mkdir -p "$R"
 CSV=$R/test_decalibrations_1.5m_20deg.csv
+# Every variant starts from the original's recipe (configs/common.py: use_paper_recipe), pinned here so that the
+# table does not move with the defaults; a later flag overrides an earlier one.
+PAPER="--config.data.resample=original --config.loss.point_cloud_weight=0.5 --config.range.rotation_warmup_steps=0"
 AA=--config.data.resample=antialias
 declare -A VARIANTS=(
   [base]=""
@@ -27,7 +30,7 @@ for name in "${ORDER[@]}"; do
   echo "$(date -Is) start $name" >> "$R/ablate.log"
   # shellcheck disable=SC2086  # the variant's flags are words
   python train.py --config.workdir="$R/abl_$name" --config.train.steps=800 --config.train.time_limit_min=240 \
-    --config.train.progress_bar=False ${VARIANTS[$name]} >> "$R/abl_$name.log" 2>&1 || exit 1
+    --config.train.progress_bar=False $PAPER ${VARIANTS[$name]} >> "$R/abl_$name.log" 2>&1 || exit 1
   if [ ! -f "$R/eval_abl_$name/summary.json" ]; then
     python eval.py --checkpoints="$R/abl_$name" --step=latest --builder_config=cpu --split=test \
       --decalibration_csv="$CSV" --out_dir="$R/eval_abl_$name" --multi_frame_trials=0 --num_overlays=2 \

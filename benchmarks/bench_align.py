@@ -21,6 +21,7 @@ as a PNG. ``--json PATH`` writes the figures.
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import os
 import time
@@ -96,11 +97,21 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--levels", type=float, nargs="+", default=None, help="blur_levels_px (default: the library's)")
     ap.add_argument("--edge-percentile", type=float, default=None, help="edge_percentile (default: the library's)")
+    ap.add_argument("--opt", action="append", default=[], metavar="NAME=VALUE",
+                    help="any other refine_extrinsic option, a Python literal (repeatable): --opt max_correction_deg=12")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     opts = {"blur_levels_px": tuple(a.levels)} if a.levels else {}
     if a.edge_percentile is not None:
         opts["edge_percentile"] = a.edge_percentile
+    for item in a.opt:
+        name, sep, value = item.partition("=")
+        if not sep:
+            ap.error(f"--opt {item!r}: expected NAME=VALUE")
+        try:
+            opts[name] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            ap.error(f"--opt {item!r}: {value!r} is not a Python literal")
     rng = np.random.default_rng(a.seed)
     if a.mode == "kitti":
         data = _kitti(a.kitti_dir)

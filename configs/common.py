@@ -3,10 +3,13 @@
 Synthetic scenes (the ``cpu`` config of ``lccnet_synthetic``: 400 / 50 / 50
 KITTI-size scenes, built on first use in a few minutes), range 1
 (+-1.5 m, +-20 deg), and a CPU-sized network: half-width towers at a
-128x256 input (the paper's is full width at 256x512), batch 8, at most 30
-minutes, so that a 2-core CPU shows learning within minutes. The other configs override
-only what differs; any field can be overridden on the command line, an
-unknown one is an error::
+128x256 input (the paper's is full width at 256x512), 1600 steps at batch 8
+(about 30 minutes on a 2-core CPU). The training recipe is the CPU one: three
+departures from the original's (antialiased inputs, no point-cloud loss term,
+a rotation warm-up; each measured in docs/RESULTS.md), which
+:func:`use_paper_recipe` undoes and the KITTI and GPU configs use. The other
+configs override only what differs; any field can be overridden on the
+command line, an unknown one is an error::
 
     python train.py                                    # this config
     python train.py --config configs/common.py --config.train.steps=200
@@ -37,7 +40,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.range.index = 1  # 1..5 (RANGES; max_* below must match) or 0 for a custom range
     c.range.max_translation_m = 1.5
     c.range.max_rotation_deg = 20.0
-    c.range.rotation_warmup_steps = 0  # angles ramp from 0 to the full range over these steps (0 = off)
+    c.range.rotation_warmup_steps = 800  # angles ramp from 0 to the full range over these steps (0 = off; paper: 0)
 
     c.data = ml_collections.ConfigDict()
     c.data.dataset = "lccnet_synthetic"  # or "kitti_odometry", or "random" (noise frames, smoke tests)
@@ -48,7 +51,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.data.val_split = "validation"
     c.data.canvas_hw = (384, 1280)  # images are placed top-left on this canvas
     c.data.num_points = 65536  # points per cloud after padding / cropping (KITTI: 131072 keeps every point)
-    c.data.resample = "original"  # canvas -> input: "original" (the original's resize) or "antialias"
+    c.data.resample = "antialias"  # canvas -> input: "antialias" or "original" (the original's resize)
     c.data.jitter = 0.1  # colour jitter strength (train only)
     c.data.worker_count = 0  # grain worker processes (0 = in-process)
     c.data.read_threads = 4
@@ -63,7 +66,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.loss = ml_collections.ConfigDict()
     c.loss.translation_scale = 2.0
     c.loss.rotation_scale = 1.0
-    c.loss.point_cloud_weight = 0.5
+    c.loss.point_cloud_weight = 0.0  # paper: 0.5 (at +-20 deg the term is in effect a rotation loss)
 
     c.optim = ml_collections.ConfigDict()
     c.optim.learning_rate = 3e-4
@@ -78,8 +81,8 @@ def get_config() -> ml_collections.ConfigDict:
 
     c.train = ml_collections.ConfigDict()
     c.train.batch_size = 8  # global (all processes and devices)
-    c.train.steps = 2000
-    c.train.time_limit_min = 30.0  # stop (validate, save) after this many minutes; 0 = no limit
+    c.train.steps = 1600
+    c.train.time_limit_min = 90.0  # a safety net: stop (validate, save) after this many minutes; 0 = no limit
     c.train.compute_dtype = "float32"  # or "bfloat16" (params stay float32; for accelerators)
     c.train.log_every = 10
     c.train.checkpoint_every = 200
@@ -111,8 +114,22 @@ def set_range(c: ml_collections.ConfigDict, index: int) -> ml_collections.Config
     return c
 
 
+def use_paper_recipe(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """The original's training choices where the CPU recipe departs from them.
+
+    The CPU recipe (the defaults above, measured in docs/RESULTS.md, "Range-1
+    ablation"): antialiased inputs, no point-cloud loss term, the rotation
+    range ramped up over the first 800 steps of range 1.
+    """
+    c.data.resample = "original"
+    c.loss.point_cloud_weight = 0.5
+    c.range.rotation_warmup_steps = 0
+    return c
+
+
 def use_kitti(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-    """KITTI odometry at the paper's scale (full network input, batch 120, constant lr)."""
+    """KITTI odometry at the paper's scale and with its recipe (full network input, batch 120, constant lr)."""
+    use_paper_recipe(c)
     c.data.dataset = "kitti_odometry"
     c.data.builder_config = "default"  # train 01-21 except 06, validation 06, test 00
     c.data.manual_dir = "~/data/kitti/odometry"
@@ -135,8 +152,9 @@ def range_config(index: int, source: str) -> ml_collections.ConfigDict:
     """Range model ``index`` on ``source`` ("kitti" or "synthetic").
 
     Range 1 starts from scratch; range k > 1 from ``runs/<source>_range_<k-1>``
-    (the previous range's workdir) and, on KITTI, trains about 50 epochs
-    instead of 120, as the paper does.
+    (the previous range's workdir), without the rotation warm-up and, on
+    KITTI, for about 50 epochs instead of 120, as the paper does; on
+    synthetic scenes for 800 steps (range 1: 1600).
     """
     if source not in ("kitti", "synthetic"):
         raise ValueError(f"config source must be 'kitti' or 'synthetic', got {source!r}")
@@ -148,6 +166,9 @@ def range_config(index: int, source: str) -> ml_collections.ConfigDict:
     c.workdir = f"runs/{c.name}"
     if index > 1:
         c.init_from = f"runs/{source}_range_{index - 1}"
+        c.range.rotation_warmup_steps = 0
         if source == "kitti":
             c.train.steps = 16250  # about 50 epochs of 39k frames at batch 120
+        else:
+            c.train.steps = 800  # fine-tuning: half of range 1's steps
     return c

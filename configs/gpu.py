@@ -6,7 +6,8 @@
 Full-width ResNet-18 towers at the paper's 256x512 input, batch 32, bfloat16
 compute (float32 parameters), 131,072 points per cloud, on the ``cpu`` config
 of ``lccnet_synthetic`` (400 / 50 / 50 scenes, built on first use; the renderer
-runs on the accelerator). Validation every 100 steps. Used by
+runs on the accelerator), with the original's recipe
+(``common.use_paper_recipe``). Validation every 100 steps. Used by
 ``benchmarks/device/gpu_run.sh`` for the GPU learning curve.
 """
 
@@ -14,7 +15,7 @@ from configs import common
 
 
 def get_config():
-    c = common.range_config(1, "synthetic")
+    c = common.use_paper_recipe(common.range_config(1, "synthetic"))
     c.name = "gpu_synthetic_range_1"
     c.workdir = "runs/gpu_synthetic_range_1"
     c.model.input_hw = (256, 512)
