@@ -54,6 +54,9 @@ def _flags() -> flags.FlagValues:
     flags.DEFINE_bool("refine", False, "add a 'refined' row: the targetless edge alignment (lccnet_jax.align) after "
                       "the last stage, each frame alone and over each multi-frame trial's first --refine_frames "
                       "frames", flag_values=fv)
+    flags.DEFINE_enum("refine_start", "chain", ["chain", "initial"], "with --refine: start the alignment from the "
+                      "chain's estimate (row 'refined') or from the initial decalibrated extrinsic, the network unused "
+                      "(row 'aligned': the alignment alone from the same starts)", flag_values=fv)
     flags.DEFINE_float("max_translation_m", 1.5, "range of a generated decalibration file", flag_values=fv)
     flags.DEFINE_float("max_rotation_deg", 20.0, "range of a generated decalibration file", flag_values=fv)
     return fv
@@ -91,7 +94,8 @@ def _main(argv) -> int:
                       max_frames=fv.num_frames, multi_frame_trials=fv.multi_frame_trials,
                       multi_frame_frames=fv.multi_frame_frames, num_overlays=fv.num_overlays,
                       timing_repeats=fv.timing_repeats, resample=inputs.resample,
-                      refine={} if fv.refine else None, refine_frames=fv.refine_frames)
+                      refine={} if fv.refine else None, refine_frames=fv.refine_frames,
+                      refine_start=fv.refine_start)
     config = dict(fv.flag_values_dict(), builder_config=builder_config(fv.dataset, fv.builder_config), stage_sources=chain.sources,
                   inputs=dict(inputs.to_json(), origin=inputs.origin), input_overrides=overrides,
                   decalibration_csv=str(csv_path), num_records=n)

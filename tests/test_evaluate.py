@@ -20,6 +20,7 @@ from scipy.spatial.transform import Rotation
 from lccnet_jax import checkpoints
 from lccnet_jax.data import batch as data_batch
 from lccnet_jax.data.record import Frame
+from lccnet_jax.errors import ConfigError
 from lccnet_jax.evaluation import metrics as M
 from lccnet_jax.evaluation import run as ev
 from lccnet_jax.evaluation import plots, report
@@ -454,6 +455,26 @@ def test_stacked_export_round_trip_and_errors(tmp_path):
         checkpoints.load_chain([out], repeat=3)
 
 
+def _two_box_scenes(chain_translation_m):
+    """The six-box scenes of tests/test_align.py (seeds 2, 3; true extrinsic known) as one batch, each
+    7 cm / 1.1 deg off, and a one-stage tiny LCCNet whose last layers are zero: it predicts the constant
+    correction ``(chain_translation_m, identity rotation)``."""
+    from test_align import K as K_SCENE, T_CAM_LIDAR, _scene  # noqa: E402  (tests/ is on sys.path)
+    from test_calibrate import _constant_variables  # noqa: E402
+
+    model = LCCNetTiny()
+    stacked = stack_variables([_constant_variables(model, chain_translation_m, [1.0, 0.0, 0.0, 0.0])])
+    examples = []
+    for i, seed in enumerate((2, 3)):
+        grey, cloud = _scene(seed)
+        points_cam = cloud[:, :3] @ T_CAM_LIDAR[:3, :3].T + T_CAM_LIDAR[:3, 3]
+        examples.append(data_batch.make_example(np.repeat(grey[..., None], 3, axis=-1), points_cam, K=K_SCENE,
+                                                T_cam_lidar=T_CAM_LIDAR, index=i, num_points=len(cloud),
+                                                canvas_hw=(208, 320), rng=np.random.default_rng(i)))
+    params = np.tile([[0.04, -0.03, 0.05, *np.deg2rad([0.8, -0.6, 0.5])]], (2, 1))
+    return model, stacked, data_batch.stack_batch(examples), params
+
+
 def test_refine_adds_the_edge_alignment_row_that_recovers_a_known_extrinsic(tmp_path):
     """``refine={}``: a ``refined`` row after the last stage, in every table, the slopes and the overlays.
 
@@ -464,20 +485,7 @@ def test_refine_adds_the_edge_alignment_row_that_recovers_a_known_extrinsic(tmp_
     recovery test: two frames together end < 4 cm / 0.25 deg; a frame alone
     removes at least 40 % of its start error (one small frame leaves roll weakly pinned).
     """
-    from test_align import K as K_SCENE, T_CAM_LIDAR, _scene  # noqa: E402  (tests/ is on sys.path)
-    from test_calibrate import _constant_variables  # noqa: E402
-
-    model = LCCNetTiny()
-    stacked = stack_variables([_constant_variables(model, [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])])
-    examples = []
-    for i, seed in enumerate((2, 3)):
-        grey, cloud = _scene(seed)
-        points_cam = cloud[:, :3] @ T_CAM_LIDAR[:3, :3].T + T_CAM_LIDAR[:3, 3]
-        examples.append(data_batch.make_example(np.repeat(grey[..., None], 3, axis=-1), points_cam, K=K_SCENE,
-                                                T_cam_lidar=T_CAM_LIDAR, index=i, num_points=len(cloud),
-                                                canvas_hw=(208, 320), rng=np.random.default_rng(i)))
-    batch = data_batch.stack_batch(examples)
-    params = np.tile([[0.04, -0.03, 0.05, *np.deg2rad([0.8, -0.6, 0.5])]], (2, 1))
+    model, stacked, batch, params = _two_box_scenes([0.0, 0.0, 0.0])
     run = ev.evaluate(model, stacked, [batch], params, batch_size=2, multi_frame_trials=1, multi_frame_frames=2,
                       num_overlays=1, timing_repeats=0, refine={}, refine_frames=2)
     assert run.names == ["initial", "stage 1", "refined"]
@@ -493,3 +501,24 @@ def test_refine_adds_the_edge_alignment_row_that_recovers_a_known_extrinsic(tmp_
     assert run.overlays[0][4] == ["initial extrinsic", "estimated extrinsic", "refined extrinsic", "ground truth"]
     paths = ev.write_outputs(tmp_path, run)
     assert "| refined |" in paths["table_md"].read_text()
+
+
+def test_refine_from_the_initial_extrinsic_is_the_alignment_alone():
+    """``refine_start="initial"``: the ``aligned`` row starts from the decalibrated extrinsic, not the chain's.
+
+    The chain here moves every estimate 1 m away (a constant prediction), far
+    outside the alignment's trust region (0.6 m); started from the initial
+    extrinsic (7 cm / 1.1 deg off) the two frames together still end
+    < 4 cm / 0.25 deg from the true one, as in the test above.
+    """
+    model, stacked, batch, params = _two_box_scenes([1.0, 0.0, 0.0])
+    run = ev.evaluate(model, stacked, [batch], params, batch_size=2, multi_frame_trials=1, multi_frame_frames=2,
+                      num_overlays=1, timing_repeats=0, refine={}, refine_frames=2, refine_start="initial")
+    assert run.names == ["initial", "stage 1", "aligned"]
+    assert run.errors[1, :, 0].min() > 90.0  # the chain's estimate is about 1 m off
+    mf = {row["name"]: row["metrics"] for row in run.summary["multi_frame"]["table"]}
+    assert mf["aligned"]["Et_cm"]["median"] < 4.0 and mf["aligned"]["ER_deg"]["median"] < 0.25, mf["aligned"]
+    assert run.summary["refined"]["start"] == "initial" and run.summary["num_stages"] == 1
+    assert run.overlays[0][4][2] == "aligned extrinsic"
+    with pytest.raises(ConfigError, match="refine_start"):
+        ev.evaluate(model, stacked, [batch], params, batch_size=2, refine={}, refine_start="network")

@@ -43,7 +43,7 @@ import numpy as np
 
 from lccnet_jax import visualize
 from lccnet_jax.data.batch import BATCH_KEYS, frame_batches, pad_batch
-from lccnet_jax.errors import DataError
+from lccnet_jax.errors import ConfigError, DataError
 from lccnet_jax.evaluation import metrics as M
 from lccnet_jax.evaluation import plots, report
 from lccnet_jax.geometry import CANVAS_HW, decalibration_from_params
@@ -222,6 +222,7 @@ def evaluate(
     resample: str = "original",
     refine: dict | None = None,
     refine_frames: int = 10,
+    refine_start: str = "chain",
 ) -> EvalRun:
     """Runs the chain over the batches and scores every stage.
 
@@ -244,6 +245,10 @@ def evaluate(
         multi-frame table, over a trial's first ``refine_frames`` frames from
         the trial's multi-frame estimate. None: no alignment.
       refine_frames: frames of each multi-frame trial given to the alignment.
+      refine_start: ``"chain"``: the alignment starts from the chain's
+        estimate (row ``refined``); ``"initial"``: from the initial
+        decalibrated extrinsic, the network unused (row ``aligned``: the
+        alignment alone, from the same starts).
 
     Returns:
       :class:`EvalRun`.
@@ -251,6 +256,8 @@ def evaluate(
     params = np.asarray(decalibration_params, np.float64)
     k = num_stages(stacked_variables)
     trials = min(int(multi_frame_trials), params.shape[0])
+    if refine_start not in ALIGNMENT_ROWS:
+        raise ConfigError(f"refine_start must be one of {sorted(ALIGNMENT_ROWS)}, got {refine_start!r}")
     G_trials = _decalibrations(params[:trials]) if trials else np.zeros((0, 4, 4))
     compiled, timing, loop_ms = None, {}, []
     idx, vis, res, T_hat, overlays = [], [], [], [], []
@@ -293,14 +300,17 @@ def evaluate(
     refined_info = None
     if refine is not None:
         t0 = time.perf_counter()
-        E_refined, refined_info = _refine_each_frame(frames, indices, visible, T_hat[-1], refine)
+        T_start = T_hat[-1] if refine_start == "chain" else _initial_extrinsics(frames, indices, residuals[0])
+        E_refined, refined_info = _refine_each_frame(frames, indices, visible, T_start, refine)
+        refined_info["start"] = refine_start
         residuals = np.concatenate([residuals, E_refined[None]], axis=0)
-        names = names + [REFINED]
+        names = names + [ALIGNMENT_ROWS[refine_start]]
         timing["refine_wall_s"] = time.perf_counter() - t0
-        overlays = [_with_refined(item, frames[item[0]], E_refined[list(indices).index(item[0])]) for item in overlays]
+        overlays = [_with_refined(item, E_refined[list(indices).index(item[0])], f"{names[-1]} extrinsic")
+                    for item in overlays]
     errors = M.error_metrics(residuals)
-    multi_frame = _multi_frame_summary(mf, G_trials, frames=multi_frame_frames, names=names,
-                                       refine=refine, frame_data=frames, refine_frames=refine_frames)
+    multi_frame = _multi_frame_summary(mf, G_trials, frames=multi_frame_frames, names=names, refine=refine,
+                                       frame_data=frames, refine_frames=refine_frames, refine_start=refine_start)
     summary = _summary(indices, visible, residuals, errors, names, multi_frame=multi_frame, timing=timing)
     if refined_info is not None:
         summary["refined"] = refined_info
@@ -308,6 +318,12 @@ def evaluate(
 
 
 REFINED = "refined"  # the row label of the edge alignment after the last stage
+ALIGNMENT_ROWS = {"chain": REFINED, "initial": "aligned"}  # refine_start -> the alignment's row label
+
+
+def _initial_extrinsics(frames: dict, indices, E_initial: np.ndarray) -> np.ndarray:
+    """``(N, 4, 4)`` the decalibrated extrinsics the chain started from, ``inv(E_0) @ T_true``."""
+    return np.stack([np.linalg.inv(E) @ frames[int(i)][3] for i, E in zip(indices, E_initial)])
 
 
 def _frame_data(batch: dict, b: int) -> tuple:
@@ -342,11 +358,11 @@ def _refine_each_frame(frames: dict, indices, visible, T_start: np.ndarray, opti
     return np.stack(E), {"options": dict(options), "failed_frames": failed}
 
 
-def _with_refined(item, frame, E_refined: np.ndarray):
-    """An overlay item with the calibrated cloud under the refined extrinsic added (``inv(E) @ p``)."""
+def _with_refined(item, E_refined: np.ndarray, label: str):
+    """An overlay item with the calibrated cloud under the alignment's extrinsic added (``inv(E) @ p``)."""
     index, image, K, clouds, labels = item
     refined = visualize.clouds_under(clouds[-1], [np.linalg.inv(E_refined)])[0]
-    return index, image, K, clouds[:-1] + [refined, clouds[-1]], labels[:-1] + ["refined extrinsic", labels[-1]]
+    return index, image, K, clouds[:-1] + [refined, clouds[-1]], labels[:-1] + [label, labels[-1]]
 
 
 def _summary(indices, visible, residuals, errors, names: list[str], *, multi_frame: dict, timing: dict) -> dict:
@@ -355,7 +371,7 @@ def _summary(indices, visible, residuals, errors, names: list[str], *, multi_fra
     return {
         "frames": {"total": int(indices.size), "evaluated": int(ok.sum()), "skipped": int((~ok).sum()),
                    "skipped_indices": indices[~ok].tolist(), "min_visible_points": M.MIN_VISIBLE_POINTS},
-        "num_stages": len([n for n in names[1:] if n != REFINED]),
+        "num_stages": len([n for n in names[1:] if n not in ALIGNMENT_ROWS.values()]),
         "single_frame": M.stage_table(errors[:, ok], names=names),
         "correction_slopes": _slopes_table(residuals[:, ok], names),
         "multi_frame": multi_frame,
@@ -373,9 +389,11 @@ def _slopes_table(residuals: np.ndarray, names: list[str]) -> list[dict]:
 
 
 def _multi_frame_summary(mf: list[dict], G_trials: np.ndarray, *, frames: int, names: list[str],
-                         refine: dict | None = None, frame_data: dict | None = None, refine_frames: int = 10) -> dict:
+                         refine: dict | None = None, frame_data: dict | None = None, refine_frames: int = 10,
+                         refine_start: str = "chain") -> dict:
     """The multi-frame table; with ``refine``, a last row: the edge alignment over each trial's first
-    ``refine_frames`` visible frames, from the trial's multi-frame estimate after the last stage."""
+    ``refine_frames`` visible frames, from the trial's multi-frame estimate after the last stage
+    (``refine_start="chain"``) or from the trial's initial extrinsic (``"initial"``)."""
     rows, left_out, failed = [], [], []
     for j, trial in enumerate(mf):
         if not trial["T_hat"]:
@@ -390,7 +408,8 @@ def _multi_frame_summary(mf: list[dict], G_trials: np.ndarray, *, frames: int, n
         E = np.concatenate([np.linalg.inv(G_trials[j])[None], M.residual_from_extrinsics(T_true[ok][0], median)])
         if refine is not None:
             chosen = np.concatenate(trial["index"])[ok][: int(refine_frames)]
-            T_refined, reason = _refine_trial([frame_data[int(i)] for i in chosen], median[-1], refine)
+            start = median[-1] if refine_start == "chain" else G_trials[j] @ T_true[ok][0]
+            T_refined, reason = _refine_trial([frame_data[int(i)] for i in chosen], start, refine)
             if reason:
                 failed.append({"trial": j, "reason": reason})
             E = np.concatenate([E, M.residual_from_extrinsics(T_true[ok][0], T_refined)[None]])
