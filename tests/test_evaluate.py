@@ -377,6 +377,9 @@ def test_training_validation_against_the_stage_applied_by_hand(resample):
     assert val["init_r_deg_median"] == pytest.approx(np.median(r0_deg), abs=1e-3)
     assert val["val_score"] == pytest.approx(np.median(t_cm) / 100.0 + np.deg2rad(np.median(r_deg)), abs=1e-4)
     assert abs(val["err_t_cm_median"] - val["init_t_cm_median"]) > 1.0  # the stage did move the estimate
+    for k, axis in enumerate(("X_cm", "Y_cm", "Z_cm")):  # per axis: |t| of the residual, camera frame
+        assert val[f"err_{axis}_median"] == pytest.approx(np.median(np.abs((H_init @ T_pred)[:, k, 3])) * 100, abs=1e-3)
+        assert val[f"init_{axis}_median"] == pytest.approx(np.median(np.abs(H_init[:, k, 3])) * 100, abs=1e-3)
 
 
 # ----------------------------------------------------------------------------- the command line

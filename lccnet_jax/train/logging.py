@@ -138,7 +138,8 @@ def read_metrics(path: PathLike) -> list[dict]:
 
 
 def plot_learning_curve(metrics_jsonl: PathLike, out_png: PathLike, *, title: str = "") -> pathlib.Path:
-    """Validation median translation (cm) and rotation (deg) errors vs step, with the initial spread.
+    """Validation median translation (cm) and rotation (deg) errors vs step, with the initial spread,
+    and the median translation error per axis (X lateral, Y vertical, Z forward; camera frame).
 
     Args:
       metrics_jsonl: a run's ``metrics.jsonl``.
@@ -157,7 +158,7 @@ def plot_learning_curve(metrics_jsonl: PathLike, out_png: PathLike, *, title: st
     if not val:
         raise ValueError(f"{metrics_jsonl}: no validation rows to plot")
     steps = [r["step"] for r in val]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
     for ax, key, unit in ((axes[0], "err_t", "cm"), (axes[1], "err_r", "deg")):
         init = key.replace("err", "init")
         ax.plot(steps, [r[f"{key}_{unit}_median"] for r in val], "o-", label="median after one stage")
@@ -168,6 +169,18 @@ def plot_learning_curve(metrics_jsonl: PathLike, out_png: PathLike, *, title: st
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
+    for axis, colour in (("X", "C0"), ("Y", "C1"), ("Z", "C2")):
+        rows = [r for r in val if f"err_{axis}_cm_median" in r]  # runs logged before the per-axis rows have none
+        if rows:
+            axes[2].plot([r["step"] for r in rows], [r[f"err_{axis}_cm_median"] for r in rows], "o-", color=colour,
+                         label=f"{axis} after")
+            axes[2].plot([r["step"] for r in rows], [r[f"init_{axis}_cm_median"] for r in rows], ":", color=colour,
+                         label=f"{axis} before")
+    axes[2].set_xlabel("train step")
+    axes[2].set_ylabel("translation error per axis, median (cm)")
+    axes[2].set_ylim(bottom=0)
+    axes[2].grid(alpha=0.3)
+    axes[2].legend(fontsize=8, ncol=3)
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()

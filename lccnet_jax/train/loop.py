@@ -188,6 +188,9 @@ class Validator:
             "init_t_cm_median": initial["Et_cm"]["median"], "init_r_deg_median": initial["ER_deg"]["median"],
             "num_examples": float(len(cat["RT"])),
         }
+        for axis in ("X_cm", "Y_cm", "Z_cm", "roll_deg", "pitch_deg", "yaw_deg"):  # |error| per axis, medians
+            summary[f"err_{axis}_median"] = final[axis]["median"]
+            summary[f"init_{axis}_median"] = initial[axis]["median"]
         # The score that picks the best checkpoint: median translation (m) + median rotation (rad).
         summary["val_score"] = float(summary["err_t_cm_median"] / 100.0 + np.deg2rad(summary["err_r_deg_median"]))
         return summary, overlays
