@@ -6,7 +6,8 @@
 Default: random noise frames fed through the real pipeline (nothing to build,
 nothing to learn). ``:synthetic`` reads the ``tiny`` config of the
 ``lccnet_synthetic`` TFDS builder instead (64x208 images, 16-beam LiDAR; built
-on first use). The network is the quarter-width LCCNet at 64x128.
+on first use). The network is the quarter-width LCCNet at 64x128, trained with
+the original's recipe (``common.use_paper_recipe``).
 """
 
 from configs import common
@@ -15,7 +16,7 @@ from configs import common
 def get_config(source: str = "random"):
     if source not in ("random", "synthetic"):
         raise ValueError(f"configs/smoke.py: argument must be 'random' or 'synthetic', got {source!r}")
-    c = common.get_config()
+    c = common.use_paper_recipe(common.get_config())
     c.name = f"smoke_{source}"
     c.workdir = f"runs/{c.name}"
     c.data.dataset = "random" if source == "random" else "lccnet_synthetic"

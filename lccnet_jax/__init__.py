@@ -32,8 +32,8 @@ which.
     losses              jnp         the three loss terms
     refine              jnp         the stage chain as one lax.scan, the multi-frame median
     align               jnp host    the pose-differentiable edge-alignment objective is pure
-                                    jnp; edge extraction (numpy, OpenCV) and the multi-frame
-                                    refinement driver are host
+                                    jnp; edge extraction (numpy, OpenCV), the edge-alignment
+                                    score and the multi-frame refinement driver are host
     checkpoints         host        one loader for every on-disk form (load, load_chain), exports
     visualize           host        points over images, depth colouring, overlay panels
     evaluation.metrics  host        the one error rule of a stage's residual

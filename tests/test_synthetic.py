@@ -8,8 +8,9 @@ References, none of them the generator's own code path:
   equations for every LiDAR point;
 - camera/LiDAR agreement: points re-projected here with ``K`` and
   ``T_cam_lidar`` (numpy) against the rendered primitive-id image;
-- edge score: scipy.ndimage Sobel / maximum filters and a plain loop over
-  scan-line neighbours.
+- edge score: scipy.ndimage Sobel / maximum filters and explicit pixel
+  floors, at the silhouette points of ``align.lidar_edge_points`` (tested
+  on hand-built scans in tests/test_align.py).
 Most tests use a 125x414 image (K scaled); one determinism/contract test and
 the alignment tests run at the full 375x1242.
 """
@@ -25,7 +26,7 @@ import pytest
 from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
-from lccnet_jax.data import alignment
+from lccnet_jax.align import edge_alignment_score, lidar_edge_points
 from lccnet_jax.geometry import NEAR_PLANE_M
 from lccnet_jax.data.synthetic import (
     CATEGORY_NAMES,
@@ -354,49 +355,44 @@ def test_vmap_over_seeds_matches_single_scenes():
 # --------------------------------------------------------------------------- edge alignment
 
 
-def _reference_score(image, points, K, T):
-    """The documented score, recomputed with scipy filters and a loop over neighbours."""
-    p = points.astype(np.float64)
-    r = np.linalg.norm(p, axis=1)
-    az = np.degrees(np.arctan2(p[:, 1], p[:, 0]))
-    el = np.degrees(np.arcsin(p[:, 2] / r))
-    edge = np.zeros(len(p), bool)
-    for i in range(len(p) - 1):
-        d_az = abs((az[i + 1] - az[i] + 180) % 360 - 180)
-        if d_az <= 1.0 and abs(el[i + 1] - el[i]) <= 0.3 and abs(r[i + 1] - r[i]) >= max(1.0, 0.1 * min(r[i], r[i + 1])):
-            edge[i if r[i] < r[i + 1] else i + 1] = True
+def _reference_score(image, edge_points, K, T):
+    """The documented score at given silhouette points, recomputed with scipy filters and explicit pixel floors."""
     grey = image.astype(np.float64) @ np.array([0.299, 0.587, 0.114])
     mag = np.hypot(ndimage.sobel(grey, axis=1, mode="mirror"), ndimage.sobel(grey, axis=0, mode="mirror"))
     mag = ndimage.maximum_filter(mag, size=3, mode="nearest")
-    q = p[edge] @ T[:3, :3].T + T[:3, 3]
+    q = edge_points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
     q = q[q[:, 2] > NEAR_PLANE_M]
     u = np.floor(K[0, 0] * q[:, 0] / q[:, 2] + K[0, 2]).astype(int)
     v = np.floor(K[1, 1] * q[:, 1] / q[:, 2] + K[1, 2]).astype(int)
     ok = (u >= 0) & (u < image.shape[1]) & (v >= 0) & (v < image.shape[0])
-    return mag[v[ok], u[ok]].mean() / mag.mean(), edge
+    return mag[v[ok], u[ok]].mean() / mag.mean()
 
 
 def test_edge_alignment_score_matches_its_definition(small_frames):
+    """The score against scipy's filters, at the silhouette points of the project's one rule
+    (``align.lidar_edge_points``, tested on hand-built scans in tests/test_align.py)."""
     frame, _ = small_frames[2]
-    expected, edge = _reference_score(frame.image, frame.points_lidar, frame.K, frame.T_cam_lidar)
-    np.testing.assert_array_equal(alignment.scanline_edges(frame.points_lidar), edge)
-    got = alignment.edge_alignment_score(frame.image, frame.points_lidar, frame.K, frame.T_cam_lidar)
+    edge_points, _ = lidar_edge_points(frame.points_lidar)
+    expected = _reference_score(frame.image, edge_points, frame.K, frame.T_cam_lidar)
+    got = edge_alignment_score(frame.image, frame.points_lidar, frame.K, frame.T_cam_lidar)
     np.testing.assert_allclose(got, expected, rtol=1e-4)
     behind = frame.T_cam_lidar.copy()
     behind[2, 3] -= 1000.0  # every point 1 km behind the camera
     with pytest.raises(ValueError, match="projects into"):
-        alignment.edge_alignment_score(frame.image, frame.points_lidar, frame.K, behind)
+        edge_alignment_score(frame.image, frame.points_lidar, frame.K, behind)
+    with pytest.raises(ValueError, match="edge_points must be"):
+        edge_alignment_score(frame.image, frame.points_lidar, frame.K, frame.T_cam_lidar, edge_points=edge_points[:, :2])
 
 
 def _scores(frames):
     out = []
     for f in frames:
-        edges = alignment.scanline_edges(f.points_lidar)
-        row = [alignment.edge_alignment_score(f.image, f.points_lidar, f.K, f.T_cam_lidar, edges=edges)]
+        edges, _ = lidar_edge_points(f.points_lidar)
+        row = [edge_alignment_score(f.image, f.points_lidar, f.K, f.T_cam_lidar, edge_points=edges)]
         for axis in range(3):
             for deg in (-1.0, 1.0):
                 T = _rotated(f.T_cam_lidar, axis, deg)
-                row.append(alignment.edge_alignment_score(f.image, f.points_lidar, f.K, T, edges=edges))
+                row.append(edge_alignment_score(f.image, f.points_lidar, f.K, T, edge_points=edges))
         out.append(row)
     return np.array(out)
 

@@ -26,7 +26,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from lccnet_jax.geometry import IMAGENET_MEAN, IMAGENET_STD, sample_decalibration
+from lccnet_jax.geometry import (IMAGENET_MEAN, IMAGENET_STD, decalibration_from_params, sample_decalibration,
+                                 sample_decalibration_params)
 from lccnet_jax.losses import lccnet_loss
 from lccnet_jax.models import lccnet_from_config
 from lccnet_jax.train import distributed, state as state_lib, step as step_lib
@@ -214,6 +215,31 @@ def test_train_step_against_direct_computation(tiny):
     assert float(metrics3["learning_rate"]) == 0.0
     for got, want in zip(jax.tree_util.tree_leaves(state3.params), jax.tree_util.tree_leaves(params2)):
         np.testing.assert_array_equal(np.asarray(got), want)
+
+
+def test_rotation_warmup_scales_the_sampled_angles(tiny):
+    """``rotation_warmup_steps=N``: at step ``s`` the decalibration is the step's draw with its three angles
+    times ``min(1, (s + 1) / N)`` and its translation untouched; the loss is the direct loss on that
+    decalibration (numpy inputs, 1e-5), and from step ``N - 1`` on the draw is used as it is."""
+    model, tx, mesh, fresh, _, batch = tiny
+    warm = distributed.jit_train_step(
+        step_lib.make_train_step(model, tx, canvas_hw=CANVAS, rotation_warmup_steps=4, **RANGE), mesh,
+        jax.eval_shape(fresh))
+    b = distributed.global_batch({k: batch[k] for k in step_lib.TRAIN_KEYS}, mesh)
+    state = fresh()
+    for s in range(5):
+        params0 = jax.tree_util.tree_map(lambda x: np.array(x, copy=True), state.params)
+        stats0 = jax.tree_util.tree_map(lambda x: np.array(x, copy=True), state.batch_stats)
+        draw = np.asarray(sample_decalibration_params(jax.random.fold_in(state.key, s), batch_shape=(4,), **RANGE))
+        ramped = draw.copy()
+        ramped[:, 3:] *= min(1.0, (s + 1) / 4)
+        G = decalibration_from_params(jnp.asarray(ramped, jnp.float32))
+        rgb, depth = reference_inputs(batch, np.asarray(G, np.float64))
+        (t, q), _ = model.apply({"params": params0, "batch_stats": stats0}, jnp.asarray(rgb, jnp.float32),
+                                jnp.asarray(depth, jnp.float32), train=True, mutable=["batch_stats"])
+        want = float(lccnet_loss(t, q, G, jnp.asarray(batch["points_cam"]), jnp.asarray(batch["valid"]))[0])
+        state, metrics = warm(state, b, LR)
+        np.testing.assert_allclose(float(metrics["loss"]), want, rtol=1e-5, err_msg=f"step {s}")
 
 
 def test_bfloat16_compute_keeps_float32_params(tiny):

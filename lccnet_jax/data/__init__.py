@@ -12,8 +12,10 @@ renderer, which is pure jnp below its host wrapper
   :mod:`~lccnet_jax.data.tfds_writer`: the TFDS builders and their writer;
 - :mod:`~lccnet_jax.data.pipeline`, :mod:`~lccnet_jax.data.batch`,
   :mod:`~lccnet_jax.data.random_data`: the grain pipeline, the one builder of
-  padded batches, random data with the same contracts;
-- :mod:`~lccnet_jax.data.alignment`: an edge-alignment score (numpy, OpenCV).
+  padded batches, random data with the same contracts.
+
+The edge-alignment score that checks the synthetic scenes' realism is
+:func:`lccnet_jax.align.edge_alignment_score`.
 """
 
 from lccnet_jax.data.kitti import (

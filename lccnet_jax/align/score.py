@@ -1,0 +1,96 @@
+"""A calibration-quality score that needs no ground truth (host: numpy + OpenCV).
+
+At a correct extrinsic, LiDAR silhouettes project onto image edges. The
+score is the mean image-gradient magnitude at the projected silhouette
+points divided by the mean over the whole image: 1 is "no better than a
+random pixel", larger is better aligned. It is the realism check of the
+synthetic scenes (higher at the true extrinsic than 1 deg off about any
+axis, on synthetic and on real KITTI frames) and a quick check of a user's
+calibration; the refinement (:func:`lccnet_jax.align.refine_extrinsic`)
+minimises a smooth relative of it.
+
+Definitions (what the functions compute, exactly):
+
+- Silhouette points: :func:`lccnet_jax.align.edges.lidar_edge_points`, the
+  one rule for LiDAR depth jumps in the project (along and across beams).
+- Gradient: grey = 0.299 R + 0.587 G + 0.114 B; 3x3 Sobel in x and y
+  (border reflected without repeating the edge pixel, OpenCV's default);
+  magnitude ``sqrt(gx^2 + gy^2)``; then a 3x3 maximum filter (border
+  replicated) so that a point one pixel off an edge still counts.
+- Projection: ``p_cam = R p + t``, then the project's visibility rule
+  (:func:`lccnet_jax.geometry.visible_mask`: beyond the near plane, pixel
+  ``(floor(u), floor(v))`` inside the image).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from lccnet_jax.align.edges import lidar_edge_points
+from lccnet_jax.errors import DataError
+from lccnet_jax.geometry import check_extrinsic, check_intrinsics, project_points, visible_mask
+
+
+def gradient_magnitude(image_rgb: np.ndarray) -> np.ndarray:
+    """Sobel gradient magnitude of the grey image, widened by a 3x3 maximum filter.
+
+    Args:
+      image_rgb: ``(H, W, 3)`` uint8 RGB.
+
+    Returns:
+      ``(H, W)`` float32, grey levels per pixel.
+    """
+    image_rgb = np.asarray(image_rgb)
+    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+        raise DataError(f"image_rgb must be (H, W, 3), got shape {image_rgb.shape}")
+    rgb = image_rgb.astype(np.float32)
+    grey = 0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2]
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REFLECT_101)
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REFLECT_101)
+    magnitude = np.sqrt(gx * gx + gy * gy)
+    return cv2.dilate(magnitude, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
+
+
+def edge_alignment_score(
+    image_rgb: np.ndarray,
+    points_lidar: np.ndarray,
+    K: np.ndarray,
+    T_cam_lidar: np.ndarray,
+    *,
+    edge_points: np.ndarray | None = None,
+) -> float:
+    """Mean gradient at the projected LiDAR silhouette points over the image mean.
+
+    Args:
+      image_rgb: ``(H, W, 3)`` uint8 RGB.
+      points_lidar: ``(N, 3)`` LiDAR-frame points in scan order, metres.
+      K: ``(3, 3)`` intrinsics, pixels.
+      T_cam_lidar: ``(4, 4)`` extrinsic to score.
+      edge_points: ``(M, 3)`` silhouette points of the scan
+        (:func:`lidar_edge_points`), computed when None. They do not depend
+        on the extrinsic: pass them when scoring many extrinsics.
+
+    Returns:
+      The score (> 1 when silhouettes sit on image edges more than a random
+      pixel does).
+
+    Raises:
+      DataError: bad shapes, or no silhouette point projects into the image.
+    """
+    K = check_intrinsics(K, name="K")
+    T = check_extrinsic(T_cam_lidar, name="T_cam_lidar")
+    if edge_points is None:
+        edge_points, _ = lidar_edge_points(np.asarray(points_lidar, dtype=np.float64)[:, :3])
+    edge_points = np.asarray(edge_points, dtype=np.float64)
+    if edge_points.ndim != 2 or edge_points.shape[1] != 3:
+        raise DataError(f"edge_points must be (M, 3), got shape {edge_points.shape}")
+    grad = gradient_magnitude(image_rgb)
+    H, W = grad.shape
+    uv, z = project_points(edge_points @ T[:3, :3].T + T[:3, 3], K)
+    inside = visible_mask(uv, z, image_hw=(H, W))
+    if not inside.any():
+        raise DataError(f"edge_alignment_score: none of the {len(edge_points)} silhouette points projects into the "
+                        f"{H}x{W} image")
+    u, v = np.floor(uv[inside]).astype(np.int64).T
+    return float(grad[v, u].mean() / max(float(grad.mean()), 1e-12))
