@@ -154,7 +154,7 @@ def range_config(index: int, source: str) -> ml_collections.ConfigDict:
     Range 1 starts from scratch; range k > 1 from ``runs/<source>_range_<k-1>``
     (the previous range's workdir), without the rotation warm-up and, on
     KITTI, for about 50 epochs instead of 120, as the paper does; on
-    synthetic scenes for 800 steps (range 1: 1600).
+    synthetic scenes for 400 steps (range 1: 1600).
     """
     if source not in ("kitti", "synthetic"):
         raise ValueError(f"config source must be 'kitti' or 'synthetic', got {source!r}")
@@ -170,5 +170,5 @@ def range_config(index: int, source: str) -> ml_collections.ConfigDict:
         if source == "kitti":
             c.train.steps = 16250  # about 50 epochs of 39k frames at batch 120
         else:
-            c.train.steps = 800  # fine-tuning: half of range 1's steps
+            c.train.steps = 400  # fine-tuning: a quarter of range 1's steps
     return c
