@@ -101,7 +101,8 @@ def _main(argv) -> int:
         result = initial_result(images, scans, K, T_init, names=names)
         T_start = T_init
     if fv.refine:
-        geo = result["geometric_refinement"] = refine_geometrically(images, scans, K, T_start, names=names)
+        geo = result["geometric_refinement"] = refine_geometrically(
+            images, scans, K, T_start, names=names, progress=lambda line: print(line, file=sys.stderr, flush=True))
         _print_pose("refined T_cam_lidar (edge alignment)", geo["refined"])
         change = geo["change_from_start"]
         print(f"refinement moved it {change['translation_cm']:.2f} cm, {change['rotation_deg']:.3f} deg; "

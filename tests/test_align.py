@@ -358,7 +358,8 @@ def test_refinement_recovers_a_known_perturbation():
     dx = np.array([0.04, -0.03, 0.05, np.deg2rad(0.8), np.deg2rad(-0.6), np.deg2rad(0.5)])
     H = np.asarray(obj.pose_from_params(jnp.asarray(dx / np.r_[[0.1] * 3, [obj.ROTATION_UNIT_RAD] * 3]), jnp.eye(4)))
     T_init = H.astype(np.float64) @ T_CAM_LIDAR
-    res = align.refine_extrinsic(images, clouds, K, T_init)
+    lines = []
+    res = align.refine_extrinsic(images, clouds, K, T_init, progress=lines.append)
     def error(T):
         E = T @ np.linalg.inv(T_CAM_LIDAR)
         return np.linalg.norm(E[:3, 3]) * 100, np.rad2deg(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
@@ -369,6 +370,8 @@ def test_refinement_recovers_a_known_perturbation():
     assert start[0] > 7.0 and start[1] > 1.0
     assert end[0] < 4.0 and end[1] < 0.25, (start, end)
     assert res.observability.eigenvalues.shape == (6,) and res.frame_points.shape == (2,)
+    assert len(lines) == 5 * 2 and lines[0].startswith("align: level 1/5 (32 px), round 1/2") and "2/2 frames" in lines[-1]
+    assert [float(line.split("objective ")[1].split(",")[0]) for line in lines] == pytest.approx(res.objective, abs=1e-4)
 
 
 def test_unused_frames_are_those_without_weight_in_the_final_round():

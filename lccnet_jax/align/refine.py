@@ -25,7 +25,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import NamedTuple
+import time
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -239,7 +240,7 @@ def _active_weights(x, T_ref, frames: _Frames, K_j, hw, level, min_points, unuse
 
 
 def _coarse_to_fine(frames: _Frames, greys, T_ref, K_j, hw, bound, *, blur_levels_px, translation_below_px, rounds,
-                    min_points, edge_percentile, adam_steps, lbfgs_steps):
+                    min_points, edge_percentile, adam_steps, lbfgs_steps, progress=None):
     """Runs every level's rounds from the zero correction.
 
     Returns ``(x, weights, fields, use, history, unused)``: the final
@@ -250,7 +251,8 @@ def _coarse_to_fine(frames: _Frames, greys, T_ref, K_j, hw, bound, *, blur_level
     """
     x = jnp.zeros(6, jnp.float32)
     history, unused = [], {}
-    for level in blur_levels_px:
+    t0 = time.perf_counter()
+    for k, level in enumerate(blur_levels_px):
         free = jnp.asarray([float(level < translation_below_px)] * 3 + [1.0] * 3, jnp.float32)
         fields = jnp.asarray(np.stack([edge_distance_field(g, blur_px=level / 4.0, edge_percentile=edge_percentile) for g in greys]))
         for _ in range(rounds):
@@ -260,6 +262,10 @@ def _coarse_to_fine(frames: _Frames, greys, T_ref, K_j, hw, bound, *, blur_level
                 adam_steps=adam_steps, lbfgs_steps=lbfgs_steps,
             )
             history.append(float(value))
+            if progress is not None:
+                progress(f"align: level {k + 1}/{len(blur_levels_px)} ({level:g} px), round {len(history) - k * rounds}/"
+                         f"{rounds}: objective {history[-1]:.4f}, {int(use.sum())}/{len(use)} frames, "
+                         f"{time.perf_counter() - t0:.1f} s")
     return x, weights, fields, use, history, unused
 
 
@@ -313,6 +319,7 @@ def refine_extrinsic(
     view_margin: float = 0.25,
     edge_percentile: float = 85.0,
     translation_below_px: float = 10.0,
+    progress: Callable[[str], None] | None = None,
 ) -> AlignResult:
     """Refines one extrinsic shared by all frames from image and LiDAR edges.
 
@@ -338,6 +345,8 @@ def refine_extrinsic(
       edge_percentile: image gradient percentile of the Canny high threshold
         (:func:`lccnet_jax.align.edges.edge_distance_field`); higher keeps
         fewer, stronger image edges.
+      progress: called with one line after every round (level, round,
+        objective, frames used, seconds so far); None: silent.
 
     Returns:
       :class:`AlignResult`.
@@ -363,6 +372,6 @@ def refine_extrinsic(
     x, weights, fields, use, history, unused = _coarse_to_fine(
         frames, greys, T_ref, K_j, hw, bound, blur_levels_px=blur_levels_px, translation_below_px=translation_below_px,
         rounds=rounds, min_points=min_points, edge_percentile=edge_percentile, adam_steps=adam_steps,
-        lbfgs_steps=lbfgs_steps,
+        lbfgs_steps=lbfgs_steps, progress=progress,
     )
     return _result(x, T_ref, T_init, frames, weights, fields, K_j, use, blur_levels_px[-1], history, unused)

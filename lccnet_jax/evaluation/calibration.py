@@ -214,7 +214,7 @@ def initial_result(images: Sequence[np.ndarray], scans: Sequence[np.ndarray], K:
 
 
 def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarray], K: np.ndarray,
-                         T_start: np.ndarray, *, names: Sequence[str] | None = None) -> dict:
+                         T_start: np.ndarray, *, names: Sequence[str] | None = None, progress=None) -> dict:
     """Refines ``T_start`` by edge alignment over all frames (:func:`lccnet_jax.align.refine_extrinsic`).
 
     Args:
@@ -222,6 +222,7 @@ def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarra
       scans: ``(N_i, 3 | 4)`` LiDAR-frame points per frame, metres, in scan order.
       K: ``(3, 3)`` intrinsics; T_start: ``(4, 4)`` ``T_cam_lidar`` to start from.
       names: frame names for the per-frame residuals and the unused frames.
+      progress: called with one line per optimisation round (None: silent).
 
     Returns:
       A JSON-able dict: ``"refined"`` (4x4, translation, quaternion,
@@ -238,7 +239,7 @@ def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarra
     names = list(names) if names is not None else [str(i) for i in range(len(images))]
     T_start = check_extrinsic(T_start, "starting extrinsic")
     res = align.refine_extrinsic(list(images), [np.asarray(s, np.float32) for s in scans], check_intrinsics(K, "intrinsics"),
-                                 T_start)
+                                 T_start, progress=progress)
     T = np.asarray(res.T_cam_lidar, np.float64)
     change_cm, change_deg = map(float, _deviation(T, T_start))
     return {

@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import pathlib
+import sys
 import time
 from typing import Any, Iterable, Iterator
 
@@ -346,7 +347,10 @@ def _refine_each_frame(frames: dict, indices, visible, T_start: np.ndarray, opti
     from lccnet_jax.align import refine_extrinsic
 
     E, failed = [], []
+    t0 = time.perf_counter()
     for i, index in enumerate(indices):
+        if i and i % 10 == 0:
+            print(f"edge alignment: {i}/{len(indices)} frames, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
         image, cloud, K, T_true = frames[int(index)]
         T = T_start[i]
         if visible[i] > M.MIN_VISIBLE_POINTS:
