@@ -1,0 +1,94 @@
+"""Network chain + edge alignment end to end on real frames, from gross starting guesses.
+
+Usage:
+  python benchmarks/bench_end_to_end.py --checkpoints runs/chain/synthetic_range_{1,2,3,4,5} \\
+      [--kitti-dir ../shared/kitti] [--starts 10] [--max-cm 150] [--max-deg 20] [--seed 0] [--json PATH]
+
+For each start ``T_init = H @ T_true`` (``H = T(t) @ R_xyz(r)`` drawn per axis
+uniformly within ``+-max-cm`` / ``+-max-deg``, as benchmarks/bench_align.py)
+on the 11 frames of KITTI odometry sequence 90: the chain's multi-frame
+estimate (``evaluation.calibration.calibrate``), then the edge alignment
+over all frames from it (``refine_geometrically``), and the alignment alone
+from ``T_init``. Prints each start's error (``E = T_est @ inv(T_true)``:
+``|t|`` cm, rotation angle deg) after the network, after network +
+alignment and after the alignment alone, and the share within
+5 cm / 0.3 deg of the official calibration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+
+from lccnet_jax import checkpoints
+from lccnet_jax.evaluation.calibration import calibrate, refine_geometrically
+from lccnet_jax.geometry import init_from_params
+
+SUCCESS_CM, SUCCESS_DEG = 5.0, 0.3
+
+
+def _error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    E = np.asarray(T_est, np.float64) @ np.linalg.inv(T_true)
+    angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+    return float(np.linalg.norm(E[:3, 3]) * 100.0), float(angle)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoints", nargs="+", required=True, help="the stages, largest range first")
+    ap.add_argument("--kitti-dir", default=os.path.join(os.path.dirname(__file__), "..", "..", "shared", "kitti"))
+    ap.add_argument("--starts", type=int, default=10)
+    ap.add_argument("--max-cm", type=float, default=150.0)
+    ap.add_argument("--max-deg", type=float, default=20.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-align-alone", action="store_true", help="skip the alignment-alone row")
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args()
+
+    from lccnet_jax.data import KittiOdometry
+
+    frames = list(KittiOdometry(os.path.join(a.kitti_dir, "odometry"), 90))
+    images, scans = [f.image for f in frames], [f.points_lidar[:, :3] for f in frames]
+    K, T_true = frames[0].K, frames[0].T_cam_lidar
+    chain = checkpoints.load_chain(a.checkpoints)
+    rng = np.random.default_rng(a.seed)
+    u = rng.uniform(-1.0, 1.0, size=(a.starts, 6)) * np.r_[[a.max_cm / 100.0] * 3, [np.radians(a.max_deg)] * 3]
+    rows = []
+    for k, p in enumerate(u):
+        T_init = np.asarray(init_from_params(p), np.float64) @ T_true
+        t0 = time.perf_counter()
+        result = calibrate(chain.model, chain.variables, images, scans, K, T_init, num_points=chain.inputs.num_points,
+                           canvas_hw=chain.inputs.canvas_hw, resample=chain.inputs.resample)
+        T_net = np.asarray(result["calibrated"]["T_cam_lidar"])
+        t1 = time.perf_counter()
+        T_both = np.asarray(refine_geometrically(images, scans, K, T_net)["refined"]["T_cam_lidar"])
+        t2 = time.perf_counter()
+        row = {"start": _error(T_init, T_true), "network": _error(T_net, T_true), "network+align": _error(T_both, T_true),
+               "network_s": t1 - t0, "align_s": t2 - t1}
+        if not a.no_align_alone:
+            row["align alone"] = _error(refine_geometrically(images, scans, K, T_init)["refined"]["T_cam_lidar"], T_true)
+        rows.append(row)
+        print(f"start {k:2d}: " + "  ".join(f"{name} {row[name][0]:6.1f} cm {row[name][1]:6.2f} deg"
+                                          for name in ("start", "network", "network+align", "align alone") if name in row)
+              + f"  ({row['network_s']:.0f} + {row['align_s']:.0f} s)", flush=True)
+    out = {"starts": a.starts, "max_cm": a.max_cm, "max_deg": a.max_deg, "seed": a.seed, "frames": len(frames),
+           "checkpoints": a.checkpoints, "rows": rows}
+    for name in ("network", "network+align", "align alone"):
+        if name in rows[0]:
+            e = np.array([r[name] for r in rows])
+            ok = (e[:, 0] <= SUCCESS_CM) & (e[:, 1] <= SUCCESS_DEG)
+            out[name] = {"median_cm": float(np.median(e[:, 0])), "median_deg": float(np.median(e[:, 1])),
+                         "success_rate": float(ok.mean())}
+            print(f"{name}: median {out[name]['median_cm']:.1f} cm / {out[name]['median_deg']:.2f} deg, "
+                  f"{100 * ok.mean():.0f} % within {SUCCESS_CM:g} cm / {SUCCESS_DEG:g} deg")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
