@@ -199,8 +199,27 @@ def run(prog: str, body: Callable[[], int]) -> int:
     try:
         return body()
     except USER_ERRORS as err:
-        print(f"{prog}: error: {err}", file=sys.stderr)
+        _write_error_line(f"{prog}: error: {err}\n")
         return 1
+
+
+def _write_error_line(line: str) -> None:
+    """Writes ``line`` to stderr in one piece.
+
+    On the process's own stderr it is one ``os.write`` to file descriptor 2,
+    past the line buffer: a background thread that has half-written a line
+    of its own (orbax's asyncio shutdown prints tracebacks there) cannot
+    split the error line or start it mid-line. A replaced ``sys.stderr``
+    (a capture) gets an ordinary write.
+    """
+    if sys.stderr is sys.__stderr__ and sys.__stderr__ is not None:
+        try:
+            if sys.stderr.fileno() == 2:
+                os.write(2, line.encode("utf-8", "replace"))
+                return
+        except (OSError, ValueError):  # no usable descriptor: fall back to the stream
+            pass
+    sys.stderr.write(line)
 
 
 def entry_point(prog: str, body: Callable[[list[str] | None], int]) -> Callable[[list[str] | None], int]:
