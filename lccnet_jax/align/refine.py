@@ -221,22 +221,18 @@ def _prepare_frames(clouds, K, T_init, hw, view_margin) -> _Frames:
     return _Frames(edge_pts, edge_valid, onehot, cloud, cloud_valid)
 
 
-def _active_weights(x, T_ref, frames: _Frames, K_j, hw, level, min_points, unused):
-    """Per-point weights of one round (the active points of the frames that have enough) and the used frames.
-
-    Records the frames this round leaves out in ``unused`` (cleared first);
-    raises when none is left.
-    """
+def _active_weights(x, T_ref, frames: _Frames, K_j, hw, level, min_points):
+    """Per-point weights of one round (the active points of the frames that have enough), the used frames and
+    ``{frame: reason}`` of the frames this round leaves out; raises when none is left."""
     active = np.asarray(_active(x, T_ref, frames.edge_pts, frames.edge_valid, frames.cloud, frames.cloud_valid, K_j,
                                 image_hw=hw))
     counts = active.sum(axis=1)
-    unused.clear()
-    for i in np.flatnonzero(counts < min_points):
-        unused[int(i)] = f"{int(counts[i])} active edge points (< min_points={min_points}) at blur {level:g} px"
+    unused = {int(i): f"{int(counts[i])} active edge points (< min_points={min_points}) at blur {level:g} px"
+              for i in np.flatnonzero(counts < min_points)}
     use = counts >= min_points
     if not use.any():
         raise DataError(f"no frame has >= {min_points} active edge points at blur {level:g} px; counts {counts.tolist()}")
-    return jnp.asarray((active & use[:, None])[..., None] * frames.onehot, jnp.float32), use
+    return jnp.asarray((active & use[:, None])[..., None] * frames.onehot, jnp.float32), use, unused
 
 
 def _coarse_to_fine(frames: _Frames, greys, T_ref, K_j, hw, bound, *, blur_levels_px, translation_below_px, rounds,
@@ -250,13 +246,13 @@ def _coarse_to_fine(frames: _Frames, greys, T_ref, K_j, hw, bound, *, blur_level
     is not among them).
     """
     x = jnp.zeros(6, jnp.float32)
-    history, unused = [], {}
+    history = []
     t0 = time.perf_counter()
     for k, level in enumerate(blur_levels_px):
         free = jnp.asarray([float(level < translation_below_px)] * 3 + [1.0] * 3, jnp.float32)
         fields = jnp.asarray(np.stack([edge_distance_field(g, blur_px=level / 4.0, edge_percentile=edge_percentile) for g in greys]))
         for _ in range(rounds):
-            weights, use = _active_weights(x, T_ref, frames, K_j, hw, level, min_points, unused)
+            weights, use, unused = _active_weights(x, T_ref, frames, K_j, hw, level, min_points)
             x, value = _optimise(
                 x, T_ref, frames.edge_pts, weights, fields, K_j, jnp.float32(level), jnp.float32(0.003 * level), bound, free,
                 adam_steps=adam_steps, lbfgs_steps=lbfgs_steps,
