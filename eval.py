@@ -35,7 +35,7 @@ def _flags() -> flags.FlagValues:
         ("manual_dir", None, "kitti_odometry: the folder holding sequences/ (to build)"),
         ("split", "test", "split to evaluate"),
         ("kitti_root", None, "read a KITTI odometry folder directly instead of a TFDS dataset"),
-        ("sequence", "00", "with --kitti_root: the sequence"),
+        ("sequence", "00", "with --kitti_root: the sequence (--kitti_layout=object: the split, training or testing)"),
         ("decalibration_csv", None, "id,tx,ty,tz,rx,ry,rz file (created with --seed when absent)"),
         ("out_dir", "eval_out", "output folder"),
     ):
@@ -49,6 +49,7 @@ def _flags() -> flags.FlagValues:
         ("num_overlays", 3, "overlay images written"),
         ("timing_repeats", 5, "calls per latency median (0: compile time only)"),
         ("refine_frames", 10, "with --refine: frames of each multi-frame trial given to the edge alignment"),
+        ("image_shift", 7, "with --image_source=shifted: record i gets record i + this's image"),
     ):
         flags.DEFINE_integer(name, default, help_, flag_values=fv)
     flags.DEFINE_bool("refine", False, "add a 'refined' row: the targetless edge alignment (lccnet_jax.align) after "
@@ -57,6 +58,12 @@ def _flags() -> flags.FlagValues:
     flags.DEFINE_enum("refine_start", "chain", ["chain", "initial"], "with --refine: start the alignment from the "
                       "chain's estimate (row 'refined') or from the initial decalibrated extrinsic, the network unused "
                       "(row 'aligned': the alignment alone from the same starts)", flag_values=fv)
+    flags.DEFINE_enum("kitti_layout", "odometry", ["odometry", "object"], "with --kitti_root: an odometry folder "
+                      "(sequences/) or a 3D-object folder (training/, testing/; a calibration per frame)",
+                      flag_values=fv)
+    flags.DEFINE_enum("image_source", "own", ["own", "shifted", "blank"], "the image each frame carries: its own, "
+                      "another frame's (--image_shift) or a blank one; the cloud and decalibration stay the frame's "
+                      "(the image-reliance check, docs/EVALUATION.md)", flag_values=fv)
     flags.DEFINE_float("max_translation_m", 1.5, "range of a generated decalibration file", flag_values=fv)
     flags.DEFINE_float("max_rotation_deg", 20.0, "range of a generated decalibration file", flag_values=fv)
     return fv
@@ -84,7 +91,8 @@ def _main(argv) -> int:
     n, batches = ev.open_batches(
         dataset=fv.dataset, split=fv.split, batch_size=fv.batch_size, num_points=inputs.num_points,
         canvas_hw=inputs.canvas_hw, seed=fv.seed, data_dir=fv.data_dir, builder_config=builder_config(fv.dataset, fv.builder_config),
-        manual_dir=fv.manual_dir, kitti_root=fv.kitti_root, sequence=fv.sequence, num_frames=fv.num_frames)
+        manual_dir=fv.manual_dir, kitti_root=fv.kitti_root, sequence=fv.sequence, kitti_layout=fv.kitti_layout, num_frames=fv.num_frames,
+        image_source=fv.image_source, image_shift=fv.image_shift)
     csv_path = pathlib.Path(fv.decalibration_csv) if fv.decalibration_csv else out_dir / decal_csv.decalibration_filename(
         max_rotation_deg=fv.max_rotation_deg, max_translation_m=fv.max_translation_m)
     params = decal_csv.load_or_create_decalibrations(

@@ -21,6 +21,13 @@ Configs (:class:`SyntheticBuilderConfig`):
 
 - ``default``: KITTI size 1242x375, full 64-beam LiDAR, 2000 / 200 / 200 scenes.
 - ``cpu``: the same sensors, 400 / 50 / 50 scenes (a CPU-sized run).
+- ``randomized``: KITTI size, the HDL-64E beam layout, and per-scene sensor
+  poses (:data:`RANDOMIZED_SENSORS`: the camera's mount on the LiDAR, the
+  LiDAR's height, attitude and heading in the street), 2000 / 200 / 200.
+  With a fixed rig and a fixed sensor height the depth image of a
+  decalibrated cloud gives the decalibration away without the camera
+  (docs/RESULTS.md, "Does the network need the camera?"); here it cannot.
+- ``cpu_randomized``: the same, 1600 / 50 / 50.
 - ``tiny``: 64x208 image, 16 beams at 0.64 deg, 8 / 4 / 4 scenes (tests).
 
 A scene whose cloud is empty after the ego-box filter is skipped, logged and
@@ -44,6 +51,13 @@ from lccnet_jax.errors import ConfigError
 _log = logging.getLogger(__name__)
 
 SPLIT_SEED_OFFSETS = {"train": 0, "validation": 1_000_000, "test": 2_000_000}
+# Sensor fields of the randomized configs (SyntheticConfig's names and units).
+RANDOMIZED_SENSORS = dict(
+    beam_layout="hdl64e", lidar_height_spread_m=0.3, ego_tilt_deg=3.0, ego_yaw_deg=15.0,
+    rig_translation_m=0.5, rig_rotation_deg=8.0,
+)
+_SENSOR_FIELDS = ("beam_layout", "lidar_height_spread_m", "ego_tilt_deg", "ego_yaw_deg", "rig_translation_m",
+                  "rig_rotation_deg")
 MAX_SCENES_PER_SPLIT = 1_000_000
 
 
@@ -55,6 +69,9 @@ class SyntheticBuilderConfig(tfds.core.BuilderConfig):
       image_hw: image ``(height, width)`` in pixels.
       num_beams: LiDAR beams.
       azimuth_step_deg: LiDAR horizontal step, degrees.
+      beam_layout, lidar_height_spread_m, ego_tilt_deg, ego_yaw_deg,
+        rig_translation_m, rig_rotation_deg: the per-scene sensor draws
+        (:class:`~lccnet_jax.data.synthetic.SyntheticConfig`'s fields).
       num_train: scenes in the train split.
       num_validation: scenes in the validation split.
       num_test: scenes in the test split.
@@ -63,6 +80,12 @@ class SyntheticBuilderConfig(tfds.core.BuilderConfig):
     image_hw: tuple[int, int] = KITTI_IMAGE_HW
     num_beams: int = SyntheticConfig.num_beams  # the generator's defaults: one place to change them
     azimuth_step_deg: float = SyntheticConfig.azimuth_step_deg
+    beam_layout: str = SyntheticConfig.beam_layout
+    lidar_height_spread_m: float = SyntheticConfig.lidar_height_spread_m
+    ego_tilt_deg: float = SyntheticConfig.ego_tilt_deg
+    ego_yaw_deg: float = SyntheticConfig.ego_yaw_deg
+    rig_translation_m: float = SyntheticConfig.rig_translation_m
+    rig_rotation_deg: float = SyntheticConfig.rig_rotation_deg
     num_train: int = 2000
     num_validation: int = 200
     num_test: int = 200
@@ -81,7 +104,8 @@ class SyntheticBuilderConfig(tfds.core.BuilderConfig):
 
     def synthetic_config(self) -> SyntheticConfig:
         """The generator options of this config."""
-        return SyntheticConfig(image_hw=self.image_hw, num_beams=self.num_beams, azimuth_step_deg=self.azimuth_step_deg)
+        return SyntheticConfig(image_hw=self.image_hw, num_beams=self.num_beams, azimuth_step_deg=self.azimuth_step_deg,
+                               **{field: getattr(self, field) for field in _SENSOR_FIELDS})
 
     @property
     def splits(self) -> dict[str, int]:
@@ -95,6 +119,7 @@ class SyntheticBuilderConfig(tfds.core.BuilderConfig):
             "image_hw": list(self.image_hw),
             "num_beams": self.num_beams,
             "azimuth_step_deg": self.azimuth_step_deg,
+            **{field: getattr(self, field) for field in _SENSOR_FIELDS},
             "splits": self.splits,
             "seed_offsets": {split: SPLIT_SEED_OFFSETS[split] for split in self.splits},
         }
@@ -112,16 +137,26 @@ class LccnetSyntheticBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuild
     """Procedural street scenes seen by a KITTI-like camera and LiDAR."""
 
     name = "lccnet_synthetic"
-    VERSION = tfds.core.Version("1.1.0")
+    VERSION = tfds.core.Version("1.2.0")
     RELEASE_NOTES = {
         "1.0.0": "First release.",
         "1.1.0": "Renderer: cast shadows, optics blur, triangular sensor noise at the configured level, "
         "LiDAR dropouts and retro-reflective intensities; faster on CPU.",
+        "1.2.0": "Configs randomized and cpu_randomized: per-scene camera mount and LiDAR pose, HDL-64E beams; "
+        "the other configs' records are unchanged.",
     }
     BUILDER_CONFIGS = [
         SyntheticBuilderConfig(name="default", description="KITTI-size scenes, 2000 / 200 / 200"),
         SyntheticBuilderConfig(
             name="cpu", description="KITTI-size scenes, 400 / 50 / 50", num_train=400, num_validation=50, num_test=50
+        ),
+        SyntheticBuilderConfig(
+            name="randomized", description="KITTI-size scenes, per-scene sensor poses, 2000 / 200 / 200",
+            **RANDOMIZED_SENSORS,
+        ),
+        SyntheticBuilderConfig(
+            name="cpu_randomized", description="KITTI-size scenes, per-scene sensor poses, 1600 / 50 / 50",
+            num_train=1600, num_validation=50, num_test=50, **RANDOMIZED_SENSORS,
         ),
         SyntheticBuilderConfig(
             name="tiny",

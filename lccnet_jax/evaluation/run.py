@@ -69,19 +69,33 @@ def open_batches(
     manual_dir: PathLike | None = None,
     kitti_root: PathLike | None = None,
     sequence: str = "00",
+    kitti_layout: str = "odometry",
     num_frames: int = 0,
+    image_source: str = "own",
+    image_shift: int = 7,
 ) -> tuple[int, Iterator[dict]]:
     """``(number of records, batch iterator)`` of an evaluation source, in record order.
 
-    Sources: a KITTI odometry folder read directly (``kitti_root`` + ``sequence``),
+    Sources: a KITTI folder read directly (``kitti_root``; ``kitti_layout``
+    ``"odometry"`` with ``sequence`` the sequence, or ``"object"`` with
+    ``sequence`` the split, ``training`` or ``testing``, each frame with its own calibration),
     ``dataset="random"`` (noise frames of :mod:`lccnet_jax.data.random_data`,
     ``num_frames`` of them, default 16; for smoke tests), or a TFDS builder
     (``lccnet_synthetic``, ``kitti_odometry``) through the evaluation pipeline.
+    ``image_source`` / ``image_shift``: each record's own image, the image of
+    the record ``image_shift`` further on, or a blank one
+    (:class:`lccnet_jax.data.image_source.ImageSource`, the image-reliance check).
     """
-    if kitti_root:
-        from lccnet_jax.data import KittiOdometry
+    from lccnet_jax.data.image_source import ImageSource
 
-        frames = KittiOdometry(pathlib.Path(kitti_root).expanduser(), sequence)
+    if kitti_root:
+        from lccnet_jax.data import KittiObject, KittiOdometry
+
+        readers = {"odometry": KittiOdometry, "object": KittiObject}
+        if kitti_layout not in readers:
+            raise ConfigError(f"kitti_layout must be one of {', '.join(readers)}, got {kitti_layout!r}")
+        frames = readers[kitti_layout](pathlib.Path(kitti_root).expanduser(), sequence)
+        frames = ImageSource(frames, image_source, shift=image_shift)
         return len(frames), frame_batches(frames, batch_size=batch_size, num_points=num_points,
                                           canvas_hw=canvas_hw, seed=seed)
     from lccnet_jax.data.pipeline import make_dataset, open_source
@@ -94,6 +108,7 @@ def open_batches(
     else:
         source = open_source(dataset, data_dir=pathlib.Path(data_dir).expanduser(), config=builder_config,
                              split=split, manual_dir=pathlib.Path(manual_dir).expanduser() if manual_dir else None)
+    source = ImageSource(source, image_source, shift=image_shift)
     batches = make_dataset(source, split=split, batch_size=batch_size, num_points=num_points, seed=seed,
                            train=False, canvas_hw=canvas_hw)
     return len(source), batches

@@ -59,6 +59,14 @@ KITTI_T_CAM2_VELO.setflags(write=False)
 KITTI_K.setflags(write=False)
 
 
+# Velodyne HDL-64E beam elevations as commonly tabulated for the sensor (its
+# manual's nominal layout): an upper block of 32 lasers from +2.0 deg down in
+# 1/3-deg steps and a lower block of 32 from -8.83 deg down in 1/2-deg steps.
+HDL64E_ELEVATIONS_DEG = np.concatenate([2.0 - np.arange(32) / 3.0, -8.83 - 0.5 * np.arange(32)])
+HDL64E_ELEVATIONS_DEG.setflags(write=False)
+BEAM_LAYOUTS = ("uniform", "hdl64e")
+
+
 @dataclasses.dataclass(frozen=True)
 class SyntheticConfig:
     """Static (hashable) options of the generator; one compilation per config.
@@ -79,6 +87,18 @@ class SyntheticConfig:
       lidar_height_m: LiDAR origin above the road before the ego tilt, metres.
       image_noise: standard deviation of the per-pixel sensor noise, in 8-bit
         grey levels.
+      beam_layout: ``"uniform"`` (``num_beams`` evenly spaced between the two
+        elevations) or ``"hdl64e"`` (the HDL-64E's two blocks,
+        :data:`HDL64E_ELEVATIONS_DEG`; needs ``num_beams = 64`` and ignores
+        the elevation fields).
+      lidar_height_spread_m: per-scene LiDAR height ``lidar_height_m +- this``.
+      ego_tilt_deg: per-scene ego pitch and roll, each ``+- this``, degrees.
+      ego_yaw_deg: per-scene heading relative to the street, ``+- this``, degrees.
+      rig_translation_m: per-scene camera offset from KITTI's mount, each
+        camera axis ``+- this``, metres (0: every scene has KITTI's
+        ``T_cam2_velo``).
+      rig_rotation_deg: per-scene camera rotation from KITTI's mount about
+        each camera axis, ``+- this``, degrees.
     """
 
     image_hw: tuple[int, int] = KITTI_IMAGE_HW
@@ -91,6 +111,12 @@ class SyntheticConfig:
     range_noise_m: float = 0.02
     lidar_height_m: float = 1.73
     image_noise: float = 2.0
+    beam_layout: str = "uniform"
+    lidar_height_spread_m: float = 0.0
+    ego_tilt_deg: float = 1.0
+    ego_yaw_deg: float = 3.0
+    rig_translation_m: float = 0.0
+    rig_rotation_deg: float = 0.0
 
     def __post_init__(self):
         hw = tuple(self.image_hw)
@@ -116,6 +142,20 @@ class SyntheticConfig:
             raise ValueError(f"SyntheticConfig.lidar_height_m must be in [0.5, 5] metres, got {self.lidar_height_m}")
         if not (0.0 <= self.image_noise <= 50.0):
             raise ValueError(f"SyntheticConfig.image_noise must be in [0, 50] grey levels, got {self.image_noise}")
+        if self.beam_layout not in BEAM_LAYOUTS:
+            raise ValueError(f"SyntheticConfig.beam_layout must be one of {BEAM_LAYOUTS}, got {self.beam_layout!r}")
+        if self.beam_layout == "hdl64e" and self.num_beams != HDL64E_ELEVATIONS_DEG.size:
+            raise ValueError(f"SyntheticConfig.beam_layout='hdl64e' has 64 beams, got num_beams={self.num_beams}")
+        for field, hi in (("lidar_height_spread_m", 1.0), ("ego_tilt_deg", 10.0), ("ego_yaw_deg", 180.0),
+                          ("rig_translation_m", 2.0), ("rig_rotation_deg", 30.0)):
+            value = getattr(self, field)
+            if not (0.0 <= value <= hi):
+                raise ValueError(f"SyntheticConfig.{field} must be in [0, {hi}], got {value}")
+        if self.lidar_height_m - self.lidar_height_spread_m < 0.5:
+            raise ValueError(
+                "SyntheticConfig: lidar_height_m - lidar_height_spread_m must be >= 0.5 m, got "
+                f"{self.lidar_height_m} - {self.lidar_height_spread_m}"
+            )
 
     @property
     def num_azimuths(self) -> int:
@@ -136,11 +176,22 @@ class SyntheticConfig:
 
     @property
     def T_cam_lidar(self) -> np.ndarray:
-        """``(4, 4)`` float64 ground-truth extrinsic, KITTI ``T_cam2_velo``."""
+        """``(4, 4)`` float64 KITTI ``T_cam2_velo``: every scene's extrinsic without a rig spread, the mean mount with one."""
         return KITTI_T_CAM2_VELO.copy()
+
+    @property
+    def pose_spread(self):
+        """The per-scene pose draws as the scene sampler takes them (:class:`scene.PoseSpread`)."""
+        from lccnet_jax.data.synthetic.scene import PoseSpread
+
+        return PoseSpread(lidar_height_m=self.lidar_height_spread_m, tilt_deg=self.ego_tilt_deg,
+                          yaw_deg=self.ego_yaw_deg, rig_translation_m=self.rig_translation_m,
+                          rig_rotation_deg=self.rig_rotation_deg)
 
     def beam_elevations_rad(self) -> np.ndarray:
         """``(num_beams,)`` float64 beam elevations, top beam first, radians."""
+        if self.beam_layout == "hdl64e":
+            return np.deg2rad(HDL64E_ELEVATIONS_DEG.astype(np.float64))
         return np.deg2rad(np.linspace(self.elevation_max_deg, self.elevation_min_deg, self.num_beams))
 
     def azimuths_rad(self) -> np.ndarray:

@@ -69,12 +69,21 @@ def _render(seed, config, keys=None) -> dict:
     return jax.device_get(out if keys is None else {k: out[k] for k in keys})
 
 
+def scene_extrinsic(scene, config: SyntheticConfig) -> np.ndarray:
+    """``(4, 4)`` float64 ``T_cam_lidar`` of a rendered scene: its rig perturbation times KITTI's mount."""
+    delta = np.asarray(scene.rig_delta, np.float64)
+    if np.array_equal(delta, np.eye(4)):
+        return config.T_cam_lidar
+    return delta @ config.T_cam_lidar
+
+
 def _frame(seed: int, out: dict, config: SyntheticConfig) -> tuple[Frame, np.ndarray, np.ndarray]:
     """The frame, the rays with a return and the ego-box mask over those rays' points."""
     hit = out["lidar_hit"]
     points = out["lidar_points"][hit]
     scan = np.concatenate([points, out["lidar_reflectance"][hit, None]], axis=1).astype(np.float32)
-    frame = make_frame(out["image"], scan, config.K, config.T_cam_lidar, sequence=SEQUENCE, frame_id=str(seed))
+    frame = make_frame(out["image"], scan, config.K, scene_extrinsic(out["scene"], config), sequence=SEQUENCE,
+                       frame_id=str(seed))
     return frame, hit, outside_ego_box(points)
 
 
@@ -107,5 +116,5 @@ def synthetic_frame_and_labels(seed: int, *, config: SyntheticConfig = Synthetic
 
 def synthetic_frame(seed: int, *, config: SyntheticConfig = SyntheticConfig()) -> Frame:
     """Renders scene ``seed`` as a :class:`Frame`, without the labels of :func:`synthetic_frame_and_labels`."""
-    out = _render(seed, config, keys=("image", "lidar_hit", "lidar_points", "lidar_reflectance"))
+    out = _render(seed, config, keys=("image", "lidar_hit", "lidar_points", "lidar_reflectance", "scene"))
     return _frame(seed, out, config)[0]

@@ -125,10 +125,16 @@ def _blur3(ch: jax.Array) -> jax.Array:
     return 0.25 * p[:, :-2] + 0.5 * p[:, 1:-1] + 0.25 * p[:, 2:]
 
 
+def _rigid_inverse(T):
+    """Inverse of a ``(4, 4)`` rigid transform; exactly the identity for the identity."""
+    R_t = T[:3, :3].T
+    return jnp.eye(4, dtype=T.dtype).at[:3, :3].set(R_t).at[:3, 3].set(-(R_t @ T[:3, 3]))
+
+
 def _render_camera(key, scene, config):
     H, W = config.image_hw
     T_lidar_cam = jnp.asarray(np.linalg.inv(config.T_cam_lidar), jnp.float32)
-    T_world_cam = scene.T_world_lidar @ T_lidar_cam
+    T_world_cam = scene.T_world_lidar @ T_lidar_cam @ _rigid_inverse(scene.rig_delta)
     d_cam = camera_rays(config)
     dirs = _rotate(T_world_cam[:3, :3], d_cam)
     origin = T_world_cam[:3, 3]
@@ -193,7 +199,7 @@ def _render_lidar(key, scene, config):
 
 def _render_one(key: jax.Array, config: SyntheticConfig) -> dict:
     k_scene, k_cam, k_lidar = jax.random.split(key, 3)
-    scene = scene_lib.sample_scene(k_scene, lidar_height_m=config.lidar_height_m)
+    scene = scene_lib.sample_scene(k_scene, lidar_height_m=config.lidar_height_m, spread=config.pose_spread)
     image, pixel_id, depth = _render_camera(k_cam, scene, config)
     out = {"image": image, "pixel_id": pixel_id, "pixel_depth": depth}
     out.update(_render_lidar(k_lidar, scene, config))

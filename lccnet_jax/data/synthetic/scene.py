@@ -32,7 +32,14 @@ cars along the curbs and 2 in traffic (random size, colour, van shape);
 poles (some carrying signs), trees and pedestrians on the sidewalks, a few
 pedestrians crossing ahead; sun elevation 20-65 deg at any azimuth, a quarter
 of the scenes overcast. The ego LiDAR sits ``lidar_height_m`` above the road
-in the right-hand lane, with yaw +-3 deg and pitch/roll +-1 deg.
+in the right-hand lane, with yaw +-3 deg and pitch/roll +-1 deg by default.
+
+:class:`PoseSpread` widens what stays fixed by default, so that the depth
+image of a decalibrated cloud cannot tell the decalibration without the
+camera image: the LiDAR height over the road, its attitude and heading in
+the street, and the camera's mount on the LiDAR (``T_cam_lidar`` per scene,
+a perturbation of KITTI's). With every spread zero but the defaults, scenes
+are those of the fixed KITTI rig.
 """
 
 from __future__ import annotations
@@ -102,6 +109,27 @@ _SIGN_COLOURS = np.array(
 )
 
 
+class PoseSpread(NamedTuple):
+    """Half-ranges of the uniform per-scene draws of the sensor poses (static).
+
+    Attributes:
+      lidar_height_m: the LiDAR origin's height over the road is
+        ``lidar_height_m +- this``, metres.
+      tilt_deg: ego pitch and roll, each ``+- this``, degrees.
+      yaw_deg: ego heading relative to the street, ``+- this``, degrees.
+      rig_translation_m: the camera's offset from its KITTI mount, each
+        camera axis ``+- this``, metres.
+      rig_rotation_deg: the camera's rotation from its KITTI mount, about
+        each camera axis ``+- this``, degrees.
+    """
+
+    lidar_height_m: float = 0.0
+    tilt_deg: float = 1.0
+    yaw_deg: float = 3.0
+    rig_translation_m: float = 0.0
+    rig_rotation_deg: float = 0.0
+
+
 class Scene(NamedTuple):
     """One street scene; every field has a fixed shape (leading batch axes allowed).
 
@@ -120,6 +148,8 @@ class Scene(NamedTuple):
       sky: ``(2, 3)`` float32 zenith and horizon colours.
       T_world_lidar: ``(4, 4)`` float32 LiDAR pose in the world.
       texture_seed: ``()`` uint32 seed of the procedural textures.
+      rig_delta: ``(4, 4)`` float32 camera mount relative to KITTI's:
+        ``T_cam_lidar = rig_delta @ T_cam2_velo`` (identity with no rig spread).
     """
 
     geom: jax.Array
@@ -135,6 +165,7 @@ class Scene(NamedTuple):
     sky: jax.Array
     T_world_lidar: jax.Array
     texture_seed: jax.Array
+    rig_delta: jax.Array
 
 
 class _Draws:
@@ -416,26 +447,37 @@ def _road(r: _Draws, half_width, sidewalk, curb):
     return road, asphalt
 
 
-def _lidar_pose(r: _Draws, ego_y, lidar_height_m):
-    """``T_world_lidar``: the ego lane position and height, with a small yaw, pitch and roll."""
-    yaw = jnp.deg2rad(r.uniform(-3.0, 3.0))
-    pitch = jnp.deg2rad(r.uniform(-1.0, 1.0))
-    roll = jnp.deg2rad(r.uniform(-1.0, 1.0))
+def _lidar_pose(r: _Draws, ego_y, spread: PoseSpread):
+    """``T_world_lidar`` at height 0: the ego lane position with a yaw, pitch and roll."""
+    yaw = jnp.deg2rad(r.uniform(-spread.yaw_deg, spread.yaw_deg))
+    pitch = jnp.deg2rad(r.uniform(-spread.tilt_deg, spread.tilt_deg))
+    roll = jnp.deg2rad(r.uniform(-spread.tilt_deg, spread.tilt_deg))
     R = _rot(2, yaw) @ _rot(1, pitch) @ _rot(0, roll)
-    return jnp.eye(4).at[:3, :3].set(R).at[:3, 3].set(jnp.stack([0.0, ego_y, lidar_height_m]))
+    return jnp.eye(4).at[:3, :3].set(R).at[:3, 3].set(jnp.stack([0.0, ego_y, 0.0]))
 
 
-def sample_scene(key: jax.Array, *, lidar_height_m: float = 1.73) -> Scene:
+def _rig_delta(r: _Draws, spread: PoseSpread):
+    """``(4, 4)`` camera-frame perturbation of the camera mount (``Rz Ry Rx``, then the offset)."""
+    angles = jnp.deg2rad(r.uniform(-spread.rig_rotation_deg, spread.rig_rotation_deg, (3,)))
+    offset = r.uniform(-spread.rig_translation_m, spread.rig_translation_m, (3,))
+    R = _rot(2, angles[2]) @ _rot(1, angles[1]) @ _rot(0, angles[0])
+    return jnp.eye(4).at[:3, :3].set(R).at[:3, 3].set(offset)
+
+
+def sample_scene(key: jax.Array, *, lidar_height_m: float = 1.73, spread: PoseSpread = PoseSpread()) -> Scene:
     """Draws one random street scene.
 
     The parts are drawn in a fixed order from one stream of uniforms
     (:class:`_Draws`), so a key always gives the same scene: the street,
     sidewalks, buildings, cars, poles and signs, trees, pedestrians, the
-    light, the road markings, the LiDAR pose, the texture seed.
+    light, the road markings, the LiDAR pose, the texture seed, then the
+    height and rig draws of ``spread`` (last, so that a zero spread leaves
+    every earlier draw, hence the scene, as it was).
 
     Args:
       key: a JAX PRNG key.
       lidar_height_m: LiDAR origin above the road before the ego tilt, metres.
+      spread: the per-scene pose draws (:class:`PoseSpread`).
 
     Returns:
       The :class:`Scene` (fixed shapes: ``P = N_PRIMITIVES`` rows).
@@ -454,8 +496,11 @@ def sample_scene(key: jax.Array, *, lidar_height_m: float = 1.73) -> Scene:
     geom, active, color, color2, params = _primitive_tables(sidewalks, buildings, cars, poles, signs, trees, peds)
     sun_dir, light, sky = _lighting(r)
     road, asphalt = _road(r, half_width, sidewalk, curb)
-    T_world_lidar = _lidar_pose(r, ego_y, lidar_height_m)
+    T_world_lidar = _lidar_pose(r, ego_y, spread)
     texture_seed = jnp.floor(r.uniform(0.0, 2.0**24)).astype(jnp.uint32)
+    height = lidar_height_m + r.uniform(-spread.lidar_height_m, spread.lidar_height_m)
+    T_world_lidar = T_world_lidar.at[2, 3].set(height)
+    rig_delta = _rig_delta(r, spread)
 
     # Materialise the tables: the casts read each entry as a scalar, and an
     # unmaterialised concatenation would be re-evaluated per ray and entry.
@@ -465,7 +510,7 @@ def sample_scene(key: jax.Array, *, lidar_height_m: float = 1.73) -> Scene:
         color=table(jnp.clip(color, 0.0, 1.0)), color2=table(jnp.clip(color2, 0.0, 1.0)),
         params=table(params), road=table(road), asphalt=table(asphalt),
         sun_dir=table(sun_dir), light=table(light), sky=table(sky),
-        T_world_lidar=table(T_world_lidar), texture_seed=texture_seed,
+        T_world_lidar=table(T_world_lidar), texture_seed=texture_seed, rig_delta=table(rig_delta),
     )
 
 
