@@ -67,6 +67,8 @@ def get_config() -> ml_collections.ConfigDict:
     c.loss.translation_scale = 2.0
     c.loss.rotation_scale = 1.0
     c.loss.point_cloud_weight = 0.0  # paper: 0.5 (at +-20 deg the term is in effect a rotation loss)
+    c.loss.match_weight = 0.0  # cross-modal feature matching of the calibrated pair (losses.feature_match_loss; paper: none)
+    c.loss.match_temperature = 0.1
 
     c.optim = ml_collections.ConfigDict()
     c.optim.learning_rate = 3e-4

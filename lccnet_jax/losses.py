@@ -16,6 +16,15 @@ Terms (docs/REFERENCE.md, "Loss"):
 - ``L = (1 - w_P) * (s_t * L_t + s_R * L_R) + w_P * L_P`` with
   ``s_t = 2``, ``s_R = 1``, ``w_P = 0.5``.
 
+An optional auxiliary term, not in the original, :func:`feature_match_loss`:
+the two towers' features of the *calibrated* pair must match cell by cell
+(an InfoNCE loss over the cells of each image, as in contrastive
+representation learning: A. van den Oord, Y. Li, O. Vinyals, "Representation
+Learning with Contrastive Predictive Coding", arXiv 1807.03748). It asks the
+RGB tower for what the cost volume compares it with, so that the
+decalibration is read from the match between the modalities rather than
+from the depth image alone.
+
 References:
   X. Lv, B. Wang, Z. Dou, D. Ye, S. Wang, "LCCNet: LiDAR and Camera
   Self-Calibration using Cost Volume Network", CVPR Workshops 2021, Eqs. 5-8.
@@ -23,6 +32,7 @@ References:
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from lccnet_jax.geometry import quat_angle, se3_from_tq, se3_inverse, se3_to_tq, transform_points
@@ -134,3 +144,35 @@ def lccnet_loss(
     l_p = point_cloud_loss(t_pred, q_pred, G_gt, points_cam, valid)
     total = (1.0 - point_cloud_weight) * (translation_scale * l_t + rotation_scale * l_r) + point_cloud_weight * l_p
     return total, {"loss": total, "loss_translation": l_t, "loss_rotation": l_r, "loss_point_cloud": l_p}
+
+
+def feature_match_loss(f_rgb: Array, f_depth: Array, occupied: Array, *, temperature: float = 0.1) -> Array:
+    """Symmetric InfoNCE between the two towers' features of a calibrated pair, over the cells of each image.
+
+    For image ``b`` and cell ``i`` (of ``N = h * w``), the logits are
+    ``<f_rgb[b, i], f_depth[b, j]> / temperature`` over the cells ``j`` of the
+    same image (features L2-normalised over channels); the target is ``j = i``,
+    and the loss is the cross-entropy averaged over both directions (RGB ->
+    depth over ``j``, depth -> RGB over ``i``) and over the cells with
+    ``occupied`` true (cells where the depth image has points; an image
+    without any counts zero).
+
+    Args:
+      f_rgb: ``(B, h, w, C)`` RGB tower output.
+      f_depth: ``(B, h, w, C)`` depth tower output for the calibrated depth image.
+      occupied: ``(B, h, w)`` bool or {0, 1} weights.
+      temperature: softmax temperature.
+
+    Returns:
+      The scalar loss (nats).
+    """
+    B, h, w, C = f_rgb.shape
+    a = f_rgb.reshape(B, h * w, C).astype(jnp.float32)
+    b = f_depth.reshape(B, h * w, C).astype(jnp.float32)
+    a = a / jnp.maximum(safe_norm(a)[..., None], 1e-6)
+    b = b / jnp.maximum(safe_norm(b)[..., None], 1e-6)
+    logits = jnp.einsum("bic,bjc->bij", a, b) / temperature
+    diag = jnp.diagonal(logits, axis1=1, axis2=2)
+    ce = 0.5 * (jax.nn.logsumexp(logits, axis=2) + jax.nn.logsumexp(logits, axis=1)) - diag  # (B, N)
+    weight = occupied.reshape(B, h * w).astype(jnp.float32)
+    return jnp.sum(ce * weight) / jnp.maximum(jnp.sum(weight), 1.0)

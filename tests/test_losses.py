@@ -201,3 +201,42 @@ def test_padding_is_ignored_and_weights_apply():
     expect = torch_reference_loss(hom, tt(t_gt), tt(q_gt), tt(t_pred), tt(q_pred), rescale_trans=3.0,
                                   rescale_rot=0.25, weight_point_cloud=0.2)[0]
     np.testing.assert_allclose(float(total), float(expect), rtol=TOL, atol=TOL)
+
+
+def _match_reference(f_rgb, f_depth, occupied, temperature):
+    """float64 loops: per image and cell, the two cross-entropies of the normalised dot products."""
+    B, h, w, C = f_rgb.shape
+    total, count = 0.0, 0.0
+    for b in range(B):
+        a = f_rgb[b].reshape(-1, C).astype(np.float64)
+        d = f_depth[b].reshape(-1, C).astype(np.float64)
+        a = a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-6)
+        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-6)
+        S = a @ d.T / temperature
+        occ = occupied[b].reshape(-1)
+        for i in range(h * w):
+            if not occ[i]:
+                continue
+            row = -S[i, i] + np.log(np.sum(np.exp(S[i])))
+            col = -S[i, i] + np.log(np.sum(np.exp(S[:, i])))
+            total += 0.5 * (row + col)
+            count += 1
+    return total / max(count, 1.0)
+
+
+def test_feature_match_loss_against_loops():
+    rng = np.random.default_rng(4)
+    f_rgb = rng.normal(size=(3, 2, 4, 8)).astype(np.float32)
+    f_depth = rng.normal(size=(3, 2, 4, 8)).astype(np.float32)
+    occupied = rng.uniform(size=(3, 2, 4)) > 0.3
+    occupied[2] = False  # an image without points counts zero
+    got = losses.feature_match_loss(jnp.asarray(f_rgb), jnp.asarray(f_depth), jnp.asarray(occupied), temperature=0.2)
+    assert float(got) == pytest.approx(_match_reference(f_rgb, f_depth, occupied, 0.2), rel=1e-5)
+    # Matched features give a low loss, mismatched ones about log(cells); zero vectors stay finite.
+    same = losses.feature_match_loss(jnp.asarray(f_rgb), jnp.asarray(f_rgb), jnp.ones((3, 2, 4)), temperature=0.05)
+    assert float(same) < 0.05
+    zero = losses.feature_match_loss(jnp.zeros((1, 2, 4, 8)), jnp.asarray(f_depth[:1]), jnp.ones((1, 2, 4)))
+    assert float(zero) == pytest.approx(np.log(8.0), rel=1e-5)
+    grads = jax.grad(lambda x: losses.feature_match_loss(x, jnp.asarray(f_depth), jnp.ones((3, 2, 4))))(
+        jnp.zeros_like(jnp.asarray(f_rgb)))
+    assert np.all(np.isfinite(np.asarray(grads)))

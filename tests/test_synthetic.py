@@ -40,6 +40,7 @@ from lccnet_jax.data.synthetic import (
     synthetic_frame_and_labels,
 )
 from lccnet_jax.data.synthetic import scene as S
+from lccnet_jax.data.tfds_synthetic import RANDOMIZED_SENSORS
 
 SMALL = small_config()
 FULL = SyntheticConfig()
@@ -49,6 +50,14 @@ T_MIN = 1e-3
 @pytest.fixture(scope="module")
 def small_frames():
     return [synthetic_frame_and_labels(seed, config=SMALL) for seed in range(6)]
+
+
+RANDOMIZED = small_config(**RANDOMIZED_SENSORS, vegetation=0.5, open_road=0.3)
+
+
+@pytest.fixture(scope="module")
+def randomized_frames():
+    return [synthetic_frame_and_labels(seed, config=RANDOMIZED) for seed in range(4)]
 
 
 @pytest.fixture(scope="module")
@@ -127,9 +136,9 @@ def _reference_cast(scene, origin, dirs):
     return best_t, best_id
 
 
-def _camera_pose(scene):
+def _camera_pose(scene, T_cam_lidar=KITTI_T_CAM2_VELO):
     T_world_lidar = np.asarray(scene.T_world_lidar, np.float64)
-    return T_world_lidar @ np.linalg.inv(KITTI_T_CAM2_VELO)
+    return T_world_lidar @ np.linalg.inv(T_cam_lidar)
 
 
 def _pixel_hits(frame):
@@ -253,9 +262,11 @@ def test_lidar_points_lie_on_their_primitives(small_frames):
     assert np.abs(noise).max() < 6 * SMALL.range_noise_m
 
 
-def test_nearest_hits_match_a_float64_reference(small_frames):
+@pytest.mark.parametrize("which", ["fixed rig", "randomized"])
+def test_nearest_hits_match_a_float64_reference(which, small_frames, randomized_frames):
+    """The camera's rays come from the frame's own ``T_cam_lidar`` (KITTI's, or the scene's randomized mount)."""
     rng = np.random.default_rng(0)
-    for frame, labels in small_frames[:2]:
+    for frame, labels in (small_frames if which == "fixed rig" else randomized_frames)[:2]:
         scene = labels.scene
         # LiDAR rays with a return.
         T_wl = np.asarray(scene.T_world_lidar, np.float64)
@@ -273,13 +284,13 @@ def test_nearest_hits_match_a_float64_reference(small_frames):
         K_inv = np.linalg.inv(frame.K)
         d_c = np.stack([cols + 0.5, rows + 0.5, np.ones(3000)], axis=1) @ K_inv.T
         d_c /= np.linalg.norm(d_c, axis=1, keepdims=True)
-        T_wc = _camera_pose(scene)
+        T_wc = _camera_pose(scene, frame.T_cam_lidar)
         t_ref, id_ref = _reference_cast(scene, T_wc[:3, 3], d_c @ T_wc[:3, :3].T)
         got_id = labels.pixel_id[rows, cols]
         same = id_ref == got_id
         assert same.mean() > 0.995
         assert (got_id == 0).any() and np.all(np.isinf(t_ref[same & (got_id == 0)]))
-        hit = same & (got_id > 0)
+        hit = same & (got_id > 0) & (t_ref < 1000.0)  # grazing road hits kilometres away lose float32 digits
         np.testing.assert_allclose(labels.pixel_depth[rows, cols][hit], (t_ref * d_c[:, 2])[hit], rtol=5e-5, atol=1e-4)
 
 
@@ -302,9 +313,10 @@ def test_lidar_scan_pattern(small_frames):
 # --------------------------------------------------------------------------- camera / LiDAR agreement
 
 
-def test_lidar_points_land_on_the_pixels_of_their_primitive(small_frames):
+@pytest.mark.parametrize("which", ["fixed rig", "randomized"])
+def test_lidar_points_land_on_the_pixels_of_their_primitive(which, small_frames, randomized_frames):
     fractions, perturbed = [], []
-    for frame, labels in small_frames[:3]:
+    for frame, labels in (small_frames if which == "fixed rig" else randomized_frames)[:3]:
         sil = _silhouette(labels.pixel_id)
         v, u, inside = _pixel_hits(frame)
         keep = ~sil[v, u]
@@ -411,3 +423,73 @@ def test_edge_alignment_peaks_at_the_true_extrinsic_on_kitti_frames(kitti_dir):
     scores = _scores([odometry[i] for i in range(6)]).mean(axis=0)
     assert scores[0] > 1.2, scores
     assert np.all(scores[0] > scores[1:]), np.round(scores, 3)
+
+
+# --------------------------------------------------------------------------- randomized sensors and scenes
+
+
+def test_variation_draws_come_last_and_stay_in_their_ranges():
+    """The same key with and without a variation: the same street, another sensor height, attitude and mount."""
+    v = S.SceneVariation(lidar_height_m=0.3, tilt_deg=3.0, yaw_deg=15.0, rig_translation_m=0.5, rig_rotation_deg=8.0)
+    heights, offsets, angles, attitudes = [], [], [], []
+    for seed in range(12):
+        key = jax.random.key(seed)
+        a, b = jax.device_get(S.sample_scene(key)), jax.device_get(S.sample_scene(key, variation=v))
+        for field in ("geom", "active", "color", "color2", "params", "road", "light", "texture_seed"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+        np.testing.assert_array_equal(a.rig_delta, np.eye(4))
+        assert a.T_world_lidar[2, 3] == np.float32(1.73)
+        heights.append(b.T_world_lidar[2, 3])
+        R = np.asarray(b.rig_delta[:3, :3], np.float64)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
+        offsets.append(b.rig_delta[:3, 3])
+        angles.append(Rotation.from_matrix(R).as_euler("ZYX", degrees=True))  # R = Rz Ry Rx
+        attitudes.append(Rotation.from_matrix(np.asarray(b.T_world_lidar[:3, :3], np.float64)).as_euler("ZYX", degrees=True))
+    heights, offsets, angles, attitudes = map(np.asarray, (heights, offsets, angles, attitudes))
+    assert np.all(np.abs(heights - 1.73) <= 0.3 + 1e-6) and heights.std() > 0.1
+    assert np.all(np.abs(offsets) <= 0.5 + 1e-6) and offsets.std() > 0.15
+    assert np.all(np.abs(angles) <= 8.0 + 1e-4) and angles.std() > 2.5
+    assert np.all(np.abs(attitudes[:, 0]) <= 15.0 + 1e-4) and np.all(np.abs(attitudes[:, 1:]) <= 3.0 + 1e-4)
+
+
+def test_randomized_frames_carry_their_own_extrinsic(randomized_frames):
+    for frame, labels in randomized_frames:
+        delta = np.asarray(labels.scene.rig_delta, np.float64)
+        np.testing.assert_allclose(frame.T_cam_lidar, delta @ KITTI_T_CAM2_VELO, atol=1e-12)
+        assert np.abs(frame.T_cam_lidar - KITTI_T_CAM2_VELO).max() > 1e-3
+        np.testing.assert_allclose(frame.points_cam, frame.points_lidar @ frame.T_cam_lidar[:3, :3].T
+                                   + frame.T_cam_lidar[:3, 3], atol=1e-4)
+
+
+def test_hdl64e_beam_layout(randomized_frames):
+    """Elevations of the returns against the HDL-64E table written out here: 2 - k/3 deg, then -8.83 - k/2 deg."""
+    table = np.radians(np.concatenate([[2.0 - k / 3.0 for k in range(32)], [-8.83 - k / 2.0 for k in range(32)]]))
+    p = randomized_frames[0][0].points_lidar.astype(np.float64)
+    elevation = np.arcsin(p[:, 2] / np.linalg.norm(p, axis=1))
+    beam = np.abs(elevation[:, None] - table[None, :]).argmin(axis=1)
+    assert np.abs(elevation - table[beam]).max() < 1e-5
+    assert len(np.unique(beam)) == 64
+
+
+def test_vegetation_facades_and_open_roads():
+    """Open-road scenes: every facade is foliage (green, textured) and the sidewalks are grass verges (full size:
+    the leaves are finer than a pixel of the small image)."""
+    config = SyntheticConfig(vegetation=0.0, open_road=1.0)
+    frame, labels = synthetic_frame_and_labels(3, config=config)
+    scene = labels.scene
+    rows = slice(S._BUILDING0, S._BUILDING0 + 2 * S.N_BUILDINGS_PER_SIDE)
+    assert np.all(scene.params[rows, 5] == S.FOLIAGE_STYLE) and np.all(scene.params[S._SIDEWALK0:S._SIDEWALK0 + 2, 3] == 1)
+    heights = scene.geom[rows, 5]
+    assert np.all(((heights >= 1.2) & (heights <= 3.5)) | ((heights >= 6.0) & (heights <= 16.0)))
+    image = frame.image.astype(np.float64)
+    for category in (S.BUILDING, S.SIDEWALK):
+        pix = image[labels.pixel_category == category]
+        assert len(pix) > 500, CATEGORY_NAMES[category]
+        r, g, b = np.median(pix, axis=0)
+        assert g > r and g > b, (CATEGORY_NAMES[category], r, g, b)
+    # Leaf texture: the grey-level gradient on foliage is several times that of the smooth sky (sensor noise only).
+    grey = frame.image.astype(np.float64).mean(axis=2)
+    grad = np.hypot(ndimage.sobel(grey, 0), ndimage.sobel(grey, 1))
+    inner = lambda mask: ndimage.binary_erosion(mask, iterations=2)
+    foliage, sky = grad[inner(labels.pixel_category == S.BUILDING)].mean(), grad[inner(labels.pixel_id == 0)].mean()
+    assert foliage > 2.5 * sky, (foliage, sky)

@@ -277,3 +277,43 @@ def test_calibration_errors_match_scipy():
     E = np.linalg.inv(G) @ T_pred
     np.testing.assert_allclose(np.asarray(trans), np.linalg.norm(E[:, :3, 3], axis=-1), rtol=0, atol=1e-5)
     np.testing.assert_allclose(np.asarray(rot), Rotation.from_matrix(E[:, :3, :3]).magnitude(), rtol=0, atol=1e-5)
+
+
+def test_feature_match_term_is_added_and_does_not_change_the_prediction(tiny):
+    """``match_weight``: loss = the pose loss on the step's decalibration + weight x the InfoNCE of the RGB
+    features against the depth tower's features of the calibrated depth image (numpy inputs, 1e-5); in
+    eval mode the second depth image does not change the prediction."""
+    model, tx, mesh, fresh, _, batch = tiny
+    matched = distributed.jit_train_step(
+        step_lib.make_train_step(model, tx, canvas_hw=CANVAS, loss_weights={"match_weight": 0.7}, **RANGE), mesh,
+        jax.eval_shape(fresh))
+    state = fresh()
+    params0 = jax.tree_util.tree_map(lambda x: np.array(x, copy=True), state.params)
+    stats0 = jax.tree_util.tree_map(lambda x: np.array(x, copy=True), state.batch_stats)
+    G = sample_decalibration(jax.random.fold_in(state.key, 0), batch_shape=(4,), **RANGE)
+    rgb, depth = reference_inputs(batch, np.asarray(G, np.float64))
+    _, depth_true = reference_inputs(batch, np.tile(np.eye(4), (4, 1, 1)))
+    rgb, depth, depth_true = (jnp.asarray(x, jnp.float32) for x in (rgb, depth, depth_true))
+    variables = {"params": params0, "batch_stats": stats0}
+    (t, q), upd = model.apply(variables, rgb, depth, train=True, depth_match=depth_true,
+                              mutable=["batch_stats", "features"])
+    pose = float(lccnet_loss(t, q, G, jnp.asarray(batch["points_cam"]), jnp.asarray(batch["valid"]))[0])
+    f_rgb, f_match = upd["features"]["f_rgb"][0], upd["features"]["f_depth_match"][0]
+    # Occupied cells from numpy: the share of filled depth pixels in each cell's block of the input.
+    h, w = f_match.shape[1:3]
+    filled = np.asarray(depth_true[..., 0]) > 0
+    share = filled.reshape(4, h, filled.shape[1] // h, w, filled.shape[2] // w).mean(axis=(2, 4))
+    match = _match_reference_np(np.asarray(f_rgb), np.asarray(f_match), share > 0.02, 0.1)
+    _, metrics = matched(state, distributed.global_batch({k: batch[k] for k in step_lib.TRAIN_KEYS}, mesh), LR)
+    np.testing.assert_allclose(float(metrics["loss_match"]), match, rtol=1e-4)
+    np.testing.assert_allclose(float(metrics["loss"]), pose + 0.7 * match, rtol=1e-4)
+    eval_plain = model.apply(variables, rgb, depth, train=False)
+    eval_matched, _ = model.apply(variables, rgb, depth, train=False, depth_match=depth_true, mutable=["features"])
+    for a, b in zip(eval_plain, eval_matched):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
+def _match_reference_np(f_rgb, f_depth, occupied, temperature):
+    from test_losses import _match_reference
+
+    return _match_reference(f_rgb, f_depth, occupied, temperature)

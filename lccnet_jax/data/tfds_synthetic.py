@@ -28,6 +28,10 @@ Configs (:class:`SyntheticBuilderConfig`):
   decalibrated cloud gives the decalibration away without the camera
   (docs/RESULTS.md, "Does the network need the camera?"); here it cannot.
 - ``cpu_randomized``: the same, 1600 / 50 / 50.
+- ``varied`` / ``cpu_varied``: the randomized sensors in more kinds of
+  street (:data:`VARIED_SCENES`): a third of the facades are hedges or tree
+  lines, and a third of the scenes are open roads between vegetation and
+  grass verges; 2000 / 200 / 200 and 1600 / 50 / 50.
 - ``tiny``: 64x208 image, 16 beams at 0.64 deg, 8 / 4 / 4 scenes (tests).
 
 A scene whose cloud is empty after the ego-box filter is skipped, logged and
@@ -56,8 +60,10 @@ RANDOMIZED_SENSORS = dict(
     beam_layout="hdl64e", lidar_height_spread_m=0.3, ego_tilt_deg=3.0, ego_yaw_deg=15.0,
     rig_translation_m=0.5, rig_rotation_deg=8.0,
 )
+# Scene fields of the varied configs, on top of the randomized sensors.
+VARIED_SCENES = dict(RANDOMIZED_SENSORS, vegetation=0.35, open_road=0.3)
 _SENSOR_FIELDS = ("beam_layout", "lidar_height_spread_m", "ego_tilt_deg", "ego_yaw_deg", "rig_translation_m",
-                  "rig_rotation_deg")
+                  "rig_rotation_deg", "vegetation", "open_road")
 MAX_SCENES_PER_SPLIT = 1_000_000
 
 
@@ -70,8 +76,8 @@ class SyntheticBuilderConfig(tfds.core.BuilderConfig):
       num_beams: LiDAR beams.
       azimuth_step_deg: LiDAR horizontal step, degrees.
       beam_layout, lidar_height_spread_m, ego_tilt_deg, ego_yaw_deg,
-        rig_translation_m, rig_rotation_deg: the per-scene sensor draws
-        (:class:`~lccnet_jax.data.synthetic.SyntheticConfig`'s fields).
+        rig_translation_m, rig_rotation_deg, vegetation, open_road: the
+        per-scene draws (:class:`~lccnet_jax.data.synthetic.SyntheticConfig`'s fields).
       num_train: scenes in the train split.
       num_validation: scenes in the validation split.
       num_test: scenes in the test split.
@@ -86,6 +92,8 @@ class SyntheticBuilderConfig(tfds.core.BuilderConfig):
     ego_yaw_deg: float = SyntheticConfig.ego_yaw_deg
     rig_translation_m: float = SyntheticConfig.rig_translation_m
     rig_rotation_deg: float = SyntheticConfig.rig_rotation_deg
+    vegetation: float = SyntheticConfig.vegetation
+    open_road: float = SyntheticConfig.open_road
     num_train: int = 2000
     num_validation: int = 200
     num_test: int = 200
@@ -119,7 +127,10 @@ class SyntheticBuilderConfig(tfds.core.BuilderConfig):
             "image_hw": list(self.image_hw),
             "num_beams": self.num_beams,
             "azimuth_step_deg": self.azimuth_step_deg,
-            **{field: getattr(self, field) for field in _SENSOR_FIELDS},
+            # Scene-variation fields only where they differ from the generator's
+            # defaults: records built before a field existed keep matching.
+            **{field: getattr(self, field) for field in _SENSOR_FIELDS
+               if getattr(self, field) != getattr(SyntheticConfig, field)},
             "splits": self.splits,
             "seed_offsets": {split: SPLIT_SEED_OFFSETS[split] for split in self.splits},
         }
@@ -142,8 +153,8 @@ class LccnetSyntheticBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuild
         "1.0.0": "First release.",
         "1.1.0": "Renderer: cast shadows, optics blur, triangular sensor noise at the configured level, "
         "LiDAR dropouts and retro-reflective intensities; faster on CPU.",
-        "1.2.0": "Configs randomized and cpu_randomized: per-scene camera mount and LiDAR pose, HDL-64E beams; "
-        "the other configs' records are unchanged.",
+        "1.2.0": "Configs randomized and cpu_randomized (per-scene camera mount and LiDAR pose, HDL-64E beams), "
+        "varied and cpu_varied (also vegetation and open roads); the other configs' records are unchanged.",
     }
     BUILDER_CONFIGS = [
         SyntheticBuilderConfig(name="default", description="KITTI-size scenes, 2000 / 200 / 200"),
@@ -157,6 +168,14 @@ class LccnetSyntheticBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuild
         SyntheticBuilderConfig(
             name="cpu_randomized", description="KITTI-size scenes, per-scene sensor poses, 1600 / 50 / 50",
             num_train=1600, num_validation=50, num_test=50, **RANDOMIZED_SENSORS,
+        ),
+        SyntheticBuilderConfig(
+            name="varied", description="KITTI-size scenes, per-scene sensor poses, vegetation, open roads, "
+            "2000 / 200 / 200", **VARIED_SCENES,
+        ),
+        SyntheticBuilderConfig(
+            name="cpu_varied", description="KITTI-size scenes, per-scene sensor poses, vegetation, open roads, "
+            "1600 / 50 / 50", num_train=1600, num_validation=50, num_test=50, **VARIED_SCENES,
         ),
         SyntheticBuilderConfig(
             name="tiny",

@@ -122,13 +122,20 @@ class LCCNet(nn.Module):
         return channels * self.feature_hw[0] * self.feature_hw[1]
 
     @nn.compact
-    def __call__(self, rgb: jax.Array, depth: jax.Array, *, train: bool = False) -> tuple[jax.Array, jax.Array]:
+    def __call__(self, rgb: jax.Array, depth: jax.Array, *, train: bool = False,
+                 depth_match: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
         """Predict the decalibration.
 
         Args:
             rgb: ``(B, H, W, 3)`` ImageNet-normalised image, ``(H, W) = input_hw``.
             depth: ``(B, H, W, 1)`` depth image in metres / 80 (0 = empty).
             train: BatchNorm batch statistics; pass ``mutable=["batch_stats"]``.
+            depth_match: optional ``(B, H, W, 1)`` second depth image (the
+                calibrated one, for :func:`lccnet_jax.losses.feature_match_loss`):
+                it goes through the depth tower in the same batch as ``depth``,
+                and the tower outputs ``f_rgb`` and ``f_depth_match``
+                ``(B, h, w, C)`` are sown into the ``"features"`` collection
+                (pass ``mutable=[..., "features"]``). The prediction uses ``depth`` only.
 
         Returns:
             ``(translation (B, 3) metres, quaternion (B, 4) unit (w, x, y, z))``,
@@ -144,7 +151,15 @@ class LCCNet(nn.Module):
             bn_axis_name=self.bn_axis_name, dtype=self.dtype,
         )
         f_rgb = tower(stem="rgb", name="rgb_encoder")(rgb, train=train)
-        f_depth = tower(stem="depth", name="depth_encoder")(depth, train=train)
+        if depth_match is None:
+            f_depth = tower(stem="depth", name="depth_encoder")(depth, train=train)
+        else:
+            if depth_match.shape != depth.shape:
+                raise ValueError(f"depth_match must have depth's shape {depth.shape}, got {depth_match.shape}")
+            both = tower(stem="depth", name="depth_encoder")(jnp.concatenate([depth, depth_match]), train=train)
+            f_depth, f_match = jnp.split(both, 2)
+            self.sow("features", "f_rgb", f_rgb)
+            self.sow("features", "f_depth_match", f_match)
 
         x = correlation(f_rgb, f_depth, max_displacement=self.max_displacement)
         x = leaky_relu(x.astype(self.dtype))

@@ -44,7 +44,7 @@ from lccnet_jax.geometry import (
     se3_inverse,
     transform_points,
 )
-from lccnet_jax.losses import lccnet_loss
+from lccnet_jax.losses import feature_match_loss, lccnet_loss
 from lccnet_jax.train.state import TrainState, set_learning_rate
 
 Batch = dict[str, jax.Array]
@@ -74,6 +74,17 @@ def network_inputs(batch: Batch, G: jax.Array, *, canvas_hw: tuple[int, int], in
     depth_in = depth_input(points_seen, batch["K"], canvas_hw=canvas_hw, out_hw=input_hw, valid=batch["valid"],
                            native_hw=native_hw, resample=resample)
     return rgb_in, depth_in
+
+
+def _occupied_cells(depth_in: jax.Array, feature_hw: tuple[int, int]) -> jax.Array:
+    """``(B, h, w)``: the feature cells whose patch of the depth input holds at least 2 % filled pixels."""
+    B, H, W, _ = depth_in.shape
+    h, w = feature_hw
+    filled = (depth_in[..., 0] > 0).astype(jnp.float32)
+    pad = ((0, 0), (0, h * (-(-H // h)) - H), (0, w * (-(-W // w)) - W))
+    filled = jnp.pad(filled, pad)
+    share = filled.reshape(B, h, filled.shape[1] // h, w, filled.shape[2] // w).mean(axis=(2, 4))
+    return share > 0.02
 
 
 def calibration_errors(G: jax.Array, t_pred: jax.Array, q_pred: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -117,6 +128,10 @@ def make_train_step(
       rotation_warmup_steps: a curriculum: the sampled angles are scaled by
         ``min(1, (step + 1) / rotation_warmup_steps)``, so that translation is
         learned first (0 = the full range from the first step).
+        ``loss_weights`` may also hold ``match_weight`` (0 = off, the original)
+        and ``match_temperature``: the weight and temperature of
+        :func:`lccnet_jax.losses.feature_match_loss` between the RGB features
+        and the depth features of the calibrated depth image, added to the loss.
 
     Returns:
       A function to wrap with :func:`lccnet_jax.train.distributed.jit_train_step`.
@@ -125,6 +140,8 @@ def make_train_step(
       and gradients finite).
     """
     loss_weights = dict(loss_weights or {})
+    match_weight = float(loss_weights.pop("match_weight", 0.0))
+    match_temperature = float(loss_weights.pop("match_temperature", 0.1))
     canvas_hw = tuple(canvas_hw)
     input_hw = tuple(model.input_hw)
 
@@ -139,11 +156,24 @@ def make_train_step(
             params = params.at[..., 3:].multiply(ramp)
         G = decalibration_from_params(params)
         rgb_in, depth_in = network_inputs(batch, G, canvas_hw=canvas_hw, input_hw=input_hw, resample=resample)
+        extra = {}
+        if match_weight:
+            eye = jnp.broadcast_to(jnp.eye(4, dtype=G.dtype), G.shape)
+            extra["depth_match"] = network_inputs(batch, eye, canvas_hw=canvas_hw, input_hw=input_hw,
+                                                  resample=resample)[1]
 
         def loss_fn(params):
             variables = {"params": params, "batch_stats": state.batch_stats}
-            (t, q), updates = model.apply(variables, rgb_in, depth_in, train=True, mutable=["batch_stats"])
+            mutable = ["batch_stats", "features"] if match_weight else ["batch_stats"]
+            (t, q), updates = model.apply(variables, rgb_in, depth_in, train=True, mutable=mutable, **extra)
             loss, terms = lccnet_loss(t, q, G, batch["points_cam"], batch["valid"], **loss_weights)
+            if match_weight:
+                f_rgb, = updates["features"]["f_rgb"]
+                f_match, = updates["features"]["f_depth_match"]
+                occupied = _occupied_cells(extra["depth_match"], f_match.shape[1:3])
+                l_match = feature_match_loss(f_rgb, f_match, occupied, temperature=match_temperature)
+                loss = loss + match_weight * l_match
+                terms = dict(terms, loss=loss, loss_match=l_match)
             return loss, (terms, updates["batch_stats"], t, q)
 
         (loss, (terms, batch_stats, t, q)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)

@@ -99,6 +99,9 @@ class SyntheticConfig:
         ``T_cam2_velo``).
       rig_rotation_deg: per-scene camera rotation from KITTI's mount about
         each camera axis, ``+- this``, degrees.
+      vegetation: probability that a facade is a hedge or a tree line.
+      open_road: probability that a scene is an open road between vegetation
+        and grass verges.
     """
 
     image_hw: tuple[int, int] = KITTI_IMAGE_HW
@@ -117,6 +120,8 @@ class SyntheticConfig:
     ego_yaw_deg: float = 3.0
     rig_translation_m: float = 0.0
     rig_rotation_deg: float = 0.0
+    vegetation: float = 0.0
+    open_road: float = 0.0
 
     def __post_init__(self):
         hw = tuple(self.image_hw)
@@ -147,7 +152,8 @@ class SyntheticConfig:
         if self.beam_layout == "hdl64e" and self.num_beams != HDL64E_ELEVATIONS_DEG.size:
             raise ValueError(f"SyntheticConfig.beam_layout='hdl64e' has 64 beams, got num_beams={self.num_beams}")
         for field, hi in (("lidar_height_spread_m", 1.0), ("ego_tilt_deg", 10.0), ("ego_yaw_deg", 180.0),
-                          ("rig_translation_m", 2.0), ("rig_rotation_deg", 30.0)):
+                          ("rig_translation_m", 2.0), ("rig_rotation_deg", 30.0), ("vegetation", 1.0),
+                          ("open_road", 1.0)):
             value = getattr(self, field)
             if not (0.0 <= value <= hi):
                 raise ValueError(f"SyntheticConfig.{field} must be in [0, {hi}], got {value}")
@@ -180,13 +186,14 @@ class SyntheticConfig:
         return KITTI_T_CAM2_VELO.copy()
 
     @property
-    def pose_spread(self):
-        """The per-scene pose draws as the scene sampler takes them (:class:`scene.PoseSpread`)."""
-        from lccnet_jax.data.synthetic.scene import PoseSpread
+    def scene_variation(self):
+        """The per-scene draws as the scene sampler takes them (:class:`scene.SceneVariation`)."""
+        from lccnet_jax.data.synthetic.scene import SceneVariation
 
-        return PoseSpread(lidar_height_m=self.lidar_height_spread_m, tilt_deg=self.ego_tilt_deg,
-                          yaw_deg=self.ego_yaw_deg, rig_translation_m=self.rig_translation_m,
-                          rig_rotation_deg=self.rig_rotation_deg)
+        return SceneVariation(lidar_height_m=self.lidar_height_spread_m, tilt_deg=self.ego_tilt_deg,
+                              yaw_deg=self.ego_yaw_deg, rig_translation_m=self.rig_translation_m,
+                              rig_rotation_deg=self.rig_rotation_deg, vegetation=self.vegetation,
+                              open_road=self.open_road)
 
     def beam_elevations_rad(self) -> np.ndarray:
         """``(num_beams,)`` float64 beam elevations, top beam first, radians."""

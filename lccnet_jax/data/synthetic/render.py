@@ -199,7 +199,7 @@ def _render_lidar(key, scene, config):
 
 def _render_one(key: jax.Array, config: SyntheticConfig) -> dict:
     k_scene, k_cam, k_lidar = jax.random.split(key, 3)
-    scene = scene_lib.sample_scene(k_scene, lidar_height_m=config.lidar_height_m, spread=config.pose_spread)
+    scene = scene_lib.sample_scene(k_scene, lidar_height_m=config.lidar_height_m, variation=config.scene_variation)
     image, pixel_id, depth = _render_camera(k_cam, scene, config)
     out = {"image": image, "pixel_id": pixel_id, "pixel_depth": depth}
     out.update(_render_lidar(k_lidar, scene, config))

@@ -34,12 +34,14 @@ pedestrians crossing ahead; sun elevation 20-65 deg at any azimuth, a quarter
 of the scenes overcast. The ego LiDAR sits ``lidar_height_m`` above the road
 in the right-hand lane, with yaw +-3 deg and pitch/roll +-1 deg by default.
 
-:class:`PoseSpread` widens what stays fixed by default, so that the depth
+:class:`SceneVariation` widens what stays fixed by default, so that the depth
 image of a decalibrated cloud cannot tell the decalibration without the
 camera image: the LiDAR height over the road, its attitude and heading in
 the street, and the camera's mount on the LiDAR (``T_cam_lidar`` per scene,
-a perturbation of KITTI's). With every spread zero but the defaults, scenes
-are those of the fixed KITTI rig.
+a perturbation of KITTI's); and it turns facades into vegetation (hedges,
+tree lines; every facade in an open-road scene, whose sidewalks are grass
+verges). With its defaults, scenes are those of the fixed KITTI rig in a
+built-up street.
 """
 
 from __future__ import annotations
@@ -109,8 +111,8 @@ _SIGN_COLOURS = np.array(
 )
 
 
-class PoseSpread(NamedTuple):
-    """Half-ranges of the uniform per-scene draws of the sensor poses (static).
+class SceneVariation(NamedTuple):
+    """Half-ranges of the uniform per-scene draws of the sensor poses, and the vegetation shares (static).
 
     Attributes:
       lidar_height_m: the LiDAR origin's height over the road is
@@ -121,6 +123,10 @@ class PoseSpread(NamedTuple):
         camera axis ``+- this``, metres.
       rig_rotation_deg: the camera's rotation from its KITTI mount, about
         each camera axis ``+- this``, degrees.
+      vegetation: probability that a facade is vegetation instead (a hedge
+        1.2-3.5 m high, or a tree line 6-16 m high).
+      open_road: probability that a scene is an open road: every facade is
+        vegetation and the sidewalks are grass verges.
     """
 
     lidar_height_m: float = 0.0
@@ -128,6 +134,8 @@ class PoseSpread(NamedTuple):
     yaw_deg: float = 3.0
     rig_translation_m: float = 0.0
     rig_rotation_deg: float = 0.0
+    vegetation: float = 0.0
+    open_road: float = 0.0
 
 
 class Scene(NamedTuple):
@@ -150,6 +158,8 @@ class Scene(NamedTuple):
       texture_seed: ``()`` uint32 seed of the procedural textures.
       rig_delta: ``(4, 4)`` float32 camera mount relative to KITTI's:
         ``T_cam_lidar = rig_delta @ T_cam2_velo`` (identity with no rig spread).
+      leaf_detail: ``()`` float32, 1 where tree crowns carry the leaf texture
+        of the vegetation facades (scenes drawn with vegetation), else 0.
     """
 
     geom: jax.Array
@@ -166,6 +176,7 @@ class Scene(NamedTuple):
     T_world_lidar: jax.Array
     texture_seed: jax.Array
     rig_delta: jax.Array
+    leaf_detail: jax.Array
 
 
 class _Draws:
@@ -447,7 +458,7 @@ def _road(r: _Draws, half_width, sidewalk, curb):
     return road, asphalt
 
 
-def _lidar_pose(r: _Draws, ego_y, spread: PoseSpread):
+def _lidar_pose(r: _Draws, ego_y, spread: SceneVariation):
     """``T_world_lidar`` at height 0: the ego lane position with a yaw, pitch and roll."""
     yaw = jnp.deg2rad(r.uniform(-spread.yaw_deg, spread.yaw_deg))
     pitch = jnp.deg2rad(r.uniform(-spread.tilt_deg, spread.tilt_deg))
@@ -456,7 +467,7 @@ def _lidar_pose(r: _Draws, ego_y, spread: PoseSpread):
     return jnp.eye(4).at[:3, :3].set(R).at[:3, 3].set(jnp.stack([0.0, ego_y, 0.0]))
 
 
-def _rig_delta(r: _Draws, spread: PoseSpread):
+def _rig_delta(r: _Draws, spread: SceneVariation):
     """``(4, 4)`` camera-frame perturbation of the camera mount (``Rz Ry Rx``, then the offset)."""
     angles = jnp.deg2rad(r.uniform(-spread.rig_rotation_deg, spread.rig_rotation_deg, (3,)))
     offset = r.uniform(-spread.rig_translation_m, spread.rig_translation_m, (3,))
@@ -464,20 +475,50 @@ def _rig_delta(r: _Draws, spread: PoseSpread):
     return jnp.eye(4).at[:3, :3].set(R).at[:3, 3].set(offset)
 
 
-def sample_scene(key: jax.Array, *, lidar_height_m: float = 1.73, spread: PoseSpread = PoseSpread()) -> Scene:
+_FOLIAGE_COLOURS = np.array(
+    [[0.22, 0.34, 0.12], [0.16, 0.28, 0.10], [0.30, 0.38, 0.14], [0.26, 0.30, 0.12], [0.20, 0.30, 0.16]],
+    dtype=np.float32,
+)
+FOLIAGE_STYLE = 3.0  # building wall style (params column 5) of a vegetation facade
+
+
+def _vegetation(r: _Draws, variation: SceneVariation, geom, color, color2, params):
+    """Turns a random share of the facades (all of them in an open-road scene) into vegetation.
+
+    Returns the updated ``geom, color, color2, params`` tables: a vegetation
+    facade keeps its footprint, gets a hedge or tree-line height, a foliage
+    colour and wall style :data:`FOLIAGE_STYLE`; in an open-road scene the
+    sidewalk rows' ``params[3]`` is 1 (grass verges).
+    """
+    n = 2 * N_BUILDINGS_PER_SIDE
+    open_road = r.bernoulli(variation.open_road)
+    veg = r.bernoulli(variation.vegetation, (n,)) | open_road
+    height = jnp.where(r.bernoulli(0.6, (n,)), r.uniform(1.2, 3.5, (n,)), r.uniform(6.0, 16.0, (n,)))
+    leaf = _pick(r, _FOLIAGE_COLOURS, n, 0.12)
+    rows = slice(_BUILDING0, _BUILDING0 + n)
+    geom = geom.at[rows, 5].set(jnp.where(veg, height, geom[rows, 5]))
+    color = color.at[rows].set(jnp.where(veg[:, None], leaf, color[rows]))
+    color2 = color2.at[rows].set(jnp.where(veg[:, None], 0.5 * leaf, color2[rows]))
+    params = params.at[rows, 5].set(jnp.where(veg, FOLIAGE_STYLE, params[rows, 5]))
+    sw = slice(_SIDEWALK0, _SIDEWALK0 + 2)
+    params = params.at[sw, 3].set(open_road.astype(jnp.float32))
+    return geom, color, color2, params
+
+
+def sample_scene(key: jax.Array, *, lidar_height_m: float = 1.73, variation: SceneVariation = SceneVariation()) -> Scene:
     """Draws one random street scene.
 
     The parts are drawn in a fixed order from one stream of uniforms
     (:class:`_Draws`), so a key always gives the same scene: the street,
     sidewalks, buildings, cars, poles and signs, trees, pedestrians, the
     light, the road markings, the LiDAR pose, the texture seed, then the
-    height and rig draws of ``spread`` (last, so that a zero spread leaves
-    every earlier draw, hence the scene, as it was).
+    height, rig and vegetation draws of ``variation`` (last, so that the
+    default variation leaves every earlier draw, hence the scene, as it was).
 
     Args:
       key: a JAX PRNG key.
       lidar_height_m: LiDAR origin above the road before the ego tilt, metres.
-      spread: the per-scene pose draws (:class:`PoseSpread`).
+      variation: the per-scene draws (:class:`SceneVariation`).
 
     Returns:
       The :class:`Scene` (fixed shapes: ``P = N_PRIMITIVES`` rows).
@@ -496,11 +537,12 @@ def sample_scene(key: jax.Array, *, lidar_height_m: float = 1.73, spread: PoseSp
     geom, active, color, color2, params = _primitive_tables(sidewalks, buildings, cars, poles, signs, trees, peds)
     sun_dir, light, sky = _lighting(r)
     road, asphalt = _road(r, half_width, sidewalk, curb)
-    T_world_lidar = _lidar_pose(r, ego_y, spread)
+    T_world_lidar = _lidar_pose(r, ego_y, variation)
     texture_seed = jnp.floor(r.uniform(0.0, 2.0**24)).astype(jnp.uint32)
-    height = lidar_height_m + r.uniform(-spread.lidar_height_m, spread.lidar_height_m)
+    height = lidar_height_m + r.uniform(-variation.lidar_height_m, variation.lidar_height_m)
     T_world_lidar = T_world_lidar.at[2, 3].set(height)
-    rig_delta = _rig_delta(r, spread)
+    rig_delta = _rig_delta(r, variation)
+    geom, color, color2, params = _vegetation(r, variation, geom, color, color2, params)
 
     # Materialise the tables: the casts read each entry as a scalar, and an
     # unmaterialised concatenation would be re-evaluated per ray and entry.
@@ -511,6 +553,7 @@ def sample_scene(key: jax.Array, *, lidar_height_m: float = 1.73, spread: PoseSp
         params=table(params), road=table(road), asphalt=table(asphalt),
         sun_dir=table(sun_dir), light=table(light), sky=table(sky),
         T_world_lidar=table(T_world_lidar), texture_seed=texture_seed, rig_delta=table(rig_delta),
+        leaf_detail=jnp.float32(variation.vegetation > 0 or variation.open_road > 0),
     )
 
 

@@ -198,8 +198,8 @@ def _road_albedo(scene: S.Scene, h: _Hit, noise, cell):
     return _scale(road_alb, jnp.where(under, 0.45, 1.0)), marking > 0.5
 
 
-def _sidewalk_albedo(h: _Hit, noise, cell):
-    """Sidewalk slab: curb stones, paving tiles, yard behind the facades."""
+def _sidewalk_albedo(h: _Hit, noise, cell, leaf):
+    """Sidewalk slab: curb stones, paving tiles, yard behind the facades; a grass verge where ``params[3]`` is 1."""
     rel = h.rel
     grout = (_frac(h.x / 0.5) < 0.08) | (_frac(rel / 0.5) < 0.08)
     aniso_fade = jnp.clip(0.04 * h.inv_fp * jnp.maximum(jnp.abs(h.nz), 0.05) - 0.5, 0.0, 1.0)
@@ -207,18 +207,37 @@ def _sidewalk_albedo(h: _Hit, noise, cell):
     curb_alb = _scale(h.c2, 0.95 + 0.1 * noise)
     yard = _scale((0.33, 0.38, 0.22), 0.75 + 0.5 * noise)
     sw_alb = _where((rel < 0.22) | (h.nz < 0.5), curb_alb, tile)
-    return _where(rel > h.prm[1] - h.half_w + 1.2, yard, sw_alb)
+    sw_alb = _where(rel > h.prm[1] - h.half_w + 1.2, yard, sw_alb)
+    grass = _scale((0.30, 0.36, 0.17), 0.6 * leaf + 0.2)
+    return _where(h.prm[3] > 0.5, grass, sw_alb)
 
 
-def _building_albedo(h: _Hit, f: _Facade, noise, cell):
-    """Buildings: windows with frames on the street facades, wall styles, plinth. Returns ``(albedo, glass)``."""
+def _foliage(h: _Hit, noise):
+    """Leaf texture factor (about 0.1-2): clumps at 0.3 m, leaves at 0.08 m (faded below a pixel), dark gaps.
+
+    Coordinates ``(x + y, z + (x - y) / 2)`` vary in two directions on every
+    vertical face and on the tops, so one lookup serves hedges, tree lines,
+    crowns and grass.
+    """
+    u = h.x + h.y
+    v = h.z + 0.5 * (h.x - h.y)
+    clumps = value_noise2(h.seed + 11, u / 0.3, v / 0.3)
+    leaves = hash_cells(h.cell_seed + 13, jnp.floor(u / 0.08), jnp.floor(v / 0.08))
+    leaf = (0.45 + 0.8 * clumps) * (1.0 + 1.2 * _fade(h, 0.08) * (leaves - 0.5)) * (0.8 + 0.4 * noise)
+    return jnp.where(clumps < 0.25, 0.35 * leaf, leaf)
+
+
+def _building_albedo(h: _Hit, f: _Facade, noise, cell, leaf):
+    """Buildings: windows with frames on the street facades, wall styles, plinth; vegetation facades
+    (wall style ``FOLIAGE_STYLE``) are foliage. Returns ``(albedo, glass)``."""
     z, facade = h.z, f.facade
     fh, _, wfrac, wh, shop, wstyle = h.prm
-    upper = facade & (f.floor_i >= 1) & (z < h.g[5] - 0.6)
+    foliage = wstyle > S.FOLIAGE_STYLE - 0.5
+    upper = facade & (f.floor_i >= 1) & (z < h.g[5] - 0.6) & ~foliage
     dsf = jnp.abs(f.sf - 0.5)
     window = upper & (dsf < 0.5 * wfrac) & (f.zf > 0.9) & (f.zf < 0.9 + wh)
     frame = upper & (dsf < 0.5 * wfrac + 0.08 * f.inv_sp) & (f.zf > 0.82) & (f.zf < 0.98 + wh) & ~window
-    shopfront = facade & (shop > 0.5) & (z > 0.45) & (z < jnp.minimum(2.7, fh - 0.3)) & (dsf < 0.42)
+    shopfront = facade & (shop > 0.5) & (z > 0.45) & (z < jnp.minimum(2.7, fh - 0.3)) & (dsf < 0.42) & ~foliage
     glass_alb = _where(cell > 0.82, (0.42, 0.47, 0.55), _scale((0.09, 0.11, 0.15), 0.6 + 1.2 * cell))
     plaster = 0.93 + 0.14 * noise
     row = jnp.floor(z / 0.3)
@@ -228,10 +247,11 @@ def _building_albedo(h: _Hit, f: _Facade, noise, cell):
     panels = jnp.where((f.zf < 0.25) | (f.sf < 0.02), 0.8, 1.0)
     wall = jnp.where(wstyle < 0.5, plaster, jnp.where(wstyle < 1.5, blocks, panels))
     wall = jnp.where(facade, wall, 0.95 * plaster) * jnp.where(z < 0.5, 0.65, 1.0)
+    wall = jnp.where(foliage, leaf, wall)
     bld = _where(frame, h.c2, _scale(h.c1, wall))
     bld_glass = window | shopfront
     bld = _where(bld_glass, glass_alb, bld)
-    return _where(f.roof, (0.3, 0.3, 0.32), bld), bld_glass
+    return _where(f.roof & ~foliage, (0.3, 0.3, 0.32), bld), bld_glass
 
 
 def _car_body_albedo(h: _Hit):
@@ -270,7 +290,7 @@ def _cabin_albedo(h: _Hit, roof, side, dyc):
     return _where(cab_glass, tuple(ci + sky_ref * k for ci, k in zip(h.c2, (0.8, 0.85, 0.9))), h.c1), cab_glass
 
 
-def _street_furniture_albedo(h: _Hit, noise):
+def _street_furniture_albedo(h: _Hit, noise, leaf, leaf_detail):
     """Poles, signs, trunks, crowns, pedestrians: ``(pole, sign, sign_front, trunk, crown, ped)``."""
     c1, c2, prm, z = h.c1, h.c2, h.prm, h.z
     pole = _scale(c1, 0.9 + 0.1 * noise)
@@ -279,6 +299,7 @@ def _street_furniture_albedo(h: _Hit, noise):
     sign = _where(sign_front, _where((ring > 0.78) | (ring < 0.25), c2, c1), (0.55, 0.55, 0.56))
     trunk = _scale(c1, 0.75 + 0.5 * noise)
     crown = _scale(_lerp(c2, c1, noise), 0.7 + 0.3 * jnp.clip((z - h.g[2]) / h.g[5] + 0.5, 0.0, 1.0))
+    crown = _where(leaf_detail > 0.5, _scale(crown, leaf), crown)
     f = z / jnp.maximum(prm[4], 0.5)
     ped = _where(f < 0.47, c2, c1)
     ped = _where(f >= 0.81, prm[:3], ped)
@@ -313,12 +334,13 @@ def surface_albedo(scene: S.Scene, prim_id, points, normals, footprint, *, geom_
     h = _hit(scene, prim_id, points, normals, footprint, geom_rows, materialize_gathers)
     f = _facade_coordinates(h)
     noise, cell = _texture_lookups(h, f)
+    leaf = _foliage(h, noise)
     road_alb, road_retro = _road_albedo(scene, h, noise, cell)
-    sw_alb = _sidewalk_albedo(h, noise, cell)
-    bld, bld_glass = _building_albedo(h, f, noise, cell)
+    sw_alb = _sidewalk_albedo(h, noise, cell, leaf)
+    bld, bld_glass = _building_albedo(h, f, noise, cell, leaf)
     car, plate, lamp, side, dyc = _car_body_albedo(h)
     cabin, cab_glass = _cabin_albedo(h, f.roof, side, dyc)
-    pole, sign, sign_front, trunk, crown, ped = _street_furniture_albedo(h, noise)
+    pole, sign, sign_front, trunk, crown, ped = _street_furniture_albedo(h, noise, leaf, scene.leaf_detail)
 
     cat = h.cat
     albedo = ped
