@@ -42,6 +42,8 @@ def _flags() -> flags.FlagValues:
     fv = cli.new_flags()
     flags.DEFINE_multi_string("checkpoints", None, "one range model per flag (workdir, step or export)",
                               flag_values=fv)
+    flags.DEFINE_string("step", None, "training step of each workdir: an int, 'best' or 'latest' "
+                        "(default: best if validated, else latest)", flag_values=fv)
     flags.DEFINE_list("ranges", None, "range index (1..5) of each checkpoint (default 1, 2, ... in order)",
                       flag_values=fv)
     flags.DEFINE_list("seeds", ["0", "1", "2"], "decalibration seeds (one fixed draw per frame and seed)",
@@ -71,7 +73,7 @@ def _one(checkpoint: str, index: int, mode: str, fv) -> dict:
     from lccnet_jax.evaluation.metrics import MIN_VISIBLE_POINTS
     from lccnet_jax.train.config import RANGES
 
-    chain = checkpoints.load_chain([checkpoint])
+    chain = checkpoints.load_chain([checkpoint], step=fv.step)
     max_t, max_r = RANGES[index]
     residuals = []
     for seed in (int(s) for s in fv.seeds):

@@ -90,6 +90,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.train.checkpoint_every = 200
     c.train.keep_checkpoints = 3
     c.train.progress_bar = True
+    c.train.max_nonfinite_steps = 10  # steps in a row whose update is skipped (NaN / Inf) before the run stops
 
     c.val = ml_collections.ConfigDict()
     c.val.every = 100  # steps; 0 = only at the end

@@ -27,6 +27,14 @@ class CheckpointError(LccnetError, ValueError):
     """A checkpoint cannot be read or does not match the model."""
 
 
+class DamagedCheckpointError(CheckpointError):
+    """A saved checkpoint step no longer reads back as it was written (a file truncated, zeroed or deleted)."""
+
+
+class NonFiniteTrainingError(LccnetError, FloatingPointError):
+    """Training met too many non-finite steps in a row (NaN / Inf in the data, the loss or the gradients)."""
+
+
 class MissingDependencyError(LccnetError, ImportError):
     """An optional dependency (torch, to read PyTorch files) is not installed."""
 

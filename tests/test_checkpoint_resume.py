@@ -13,8 +13,9 @@
   ``RLIMIT_FSIZE``: the kernel fails the write with EFBIG, as a full disk
   fails it with ENOSPC) stops the run with one error naming the folder; the
   previous checkpoint stays loadable and equal to what was saved.
-- A learning rate blown up to 3e30 after step 4 stops the run with a message
-  naming the step; the last checkpoint kept (step 4) holds finite,
+- A learning rate blown up after step 4: each non-finite step is skipped and
+  logged, and ``train.max_nonfinite_steps`` of them in a row stop the run with
+  a message naming the step; the last checkpoint kept (step 4) holds finite,
   unexploded parameters.
 - Bad configs fail with a clear message before anything is compiled; a saved
   data position that does not fit the input pipeline is one error line.
@@ -239,15 +240,21 @@ def test_checkpoint_folder_that_is_a_file_is_reported(tmp_path):
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, cache_dir):
+    """Every update after step 4 blows up: each such step is skipped and logged, and the third in a row
+    (train.max_nonfinite_steps=3) stops the run naming the last good checkpoint."""
     workdir = tmp_path / "nan"
-    proc = run(workdir, cache_dir, "--config.train.steps=8", "--config.train.checkpoint_every=2",
-               "--config.optim.schedule=multistep", "--config.optim.boundaries=(4,)", "--config.optim.decay_factor=1e34")
+    proc = run(workdir, cache_dir, "--config.train.steps=10", "--config.train.checkpoint_every=4",
+               "--config.optim.schedule=multistep", "--config.optim.boundaries=(4,)", "--config.optim.decay_factor=1e34",
+               "--config.train.max_nonfinite_steps=3")
     assert proc.returncode == 1, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert "non-finite loss or gradient at step" in proc.stderr
-    failed = int(proc.stderr.split("at step ")[1].split()[0])
-    assert 5 <= failed <= 8
+    skipped = [line for line in proc.stdout.splitlines() if "update skipped" in line]
+    assert len(skipped) == 3 and "non-finite loss" in skipped[0], proc.stdout[-3000:]
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("train.py: error:")]
+    assert len(errors) == 1 and "3 non-finite steps in a row up to step" in errors[0], proc.stderr[-3000:]
+    failed = int(errors[0].split("up to step ")[1].split()[0])
+    assert 7 <= failed <= 10
     last = resolve_step(workdir, "latest")
-    assert int(last.name) == 4 and str(last) in proc.stderr
+    assert int(last.name) == 4 and str(last) in errors[0]
     _, variables = checkpoints.load(workdir, step="latest")
     import jax
 

@@ -29,6 +29,7 @@ evaluation and calibration use unless told otherwise (:func:`override`).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import pathlib
 from typing import Any, Sequence
@@ -38,7 +39,7 @@ import jax
 from lccnet_jax.checkpoints import folders, workdir
 from lccnet_jax.checkpoints.folders import save_converted
 from lccnet_jax.checkpoints.shapes import shape_mismatches
-from lccnet_jax.errors import CheckpointError, ConfigError
+from lccnet_jax.errors import CheckpointError, ConfigError, DamagedCheckpointError
 from lccnet_jax.geometry import RESAMPLE_MODES
 from lccnet_jax.models.lccnet import LCCNet, lccnet_abstract_variables, lccnet_config, lccnet_from_config
 from lccnet_jax.refine import repeat_variables, stack_variables
@@ -117,11 +118,38 @@ def load(path: PathLike, *, step: int | str | None = None, input_hw: tuple[int, 
     elif form == "converted":
         model, variables = folders.read_converted(path)
     else:
-        step_dir = workdir.resolve_step(path, step)
-        model = _workdir_model(step_dir)
-        variables = workdir.read_variables(step_dir)
-        _check_fits(model, variables, where=step_dir)
+        _, model, variables = _read_workdir(path, step)
     return model, jax.device_put(variables)
+
+
+_log = logging.getLogger(__name__)
+
+
+def _read_workdir(path: pathlib.Path, step) -> tuple[pathlib.Path, LCCNet, dict]:
+    """``(step folder, model, variables)`` of a workdir's step; with no step, the first preferred one that reads.
+
+    A damaged step that was asked for is an error; one picked by default is
+    reported in one warning line and the next preferred step is read
+    (:func:`workdir.preferred_steps`).
+    """
+    if step is not None:
+        step_dir = workdir.resolve_step(path, step)
+        return (step_dir, *_read_step(step_dir))
+    damaged = []
+    for step_dir in workdir.preferred_steps(path) if not workdir.is_complete_step(path) else [path]:
+        try:
+            return (step_dir, *_read_step(step_dir))
+        except DamagedCheckpointError as err:
+            _log.warning("%s; reading the next step instead", err)
+            damaged.append(step_dir.name)
+    raise DamagedCheckpointError(f"no readable checkpoint in {path}: steps {', '.join(damaged)} are damaged")
+
+
+def _read_step(step_dir: pathlib.Path) -> tuple[LCCNet, dict]:
+    model = _workdir_model(step_dir)
+    variables = workdir.read_variables(step_dir)
+    _check_fits(model, variables, where=step_dir)
+    return model, variables
 
 
 def _workdir_model(step_dir: pathlib.Path) -> LCCNet:
@@ -271,9 +299,15 @@ def load_chain(paths: Sequence[PathLike], *, repeat: int | None = None,
                                   "without repeat / --single_range")
         model, variables, meta = folders.read_stacked(paths[0])
         return Chain(model, jax.device_put(variables), list(meta.get("sources", [])), read_inputs(paths[0]))
-    steps = [step if _form(_checked_path(p)) == "workdir" else None for p in paths]  # --step: workdirs only
-    loaded = [load(p, step=s) for p, s in zip(paths, steps)]
-    inputs = [read_inputs(p, step=s) for p, s in zip(paths, steps)]
+    loaded, inputs = [], []
+    for p in paths:
+        if _form(_checked_path(p)) == "workdir":  # --step: workdirs only; the inputs of the step read
+            step_dir, model, variables = _read_workdir(_checked_path(p), step)
+            loaded.append((model, jax.device_put(variables)))
+            inputs.append(read_inputs(step_dir))
+        else:
+            loaded.append(load(p))
+            inputs.append(read_inputs(p))
     model = loaded[0][0]
     for p, (m, _), inp in zip(paths, loaded, inputs):
         if not isinstance(m, LCCNet):

@@ -16,26 +16,38 @@ reading a workdir and training (resuming, removing what a killed save left)
 both use. The best step is the validated one with the lowest ``val_score``,
 the latest of equal ones: :func:`best_step`, which also decides which step
 training keeps as the best.
+
+Damage: a step saved complete may be damaged later on disk (a file
+truncated, zeroed or deleted by a full or flaky filesystem). Every save
+records a SHA-256 digest of each part of the state in ``meta/``
+(:func:`state_digests`); reading a step (:func:`read_variables`) checks the
+parts it reads against it, and any read failure or mismatch is a
+:class:`~lccnet_jax.errors.DamagedCheckpointError` naming the step and what
+was wrong (:func:`damage_reason`). :func:`preferred_steps` lists the steps
+in the order a reader that was given no step tries them.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
 import pathlib
+import re
 from typing import Any, Mapping
 
 import jax
 import numpy as np
 
-from lccnet_jax.errors import CheckpointError
+from lccnet_jax.errors import CheckpointError, DamagedCheckpointError
 
 PathLike = str | os.PathLike
 
 CHECKPOINTS = "checkpoints"
 CONFIG_JSON = "config.json"
 COMMIT_FILE = "commit_success.txt"  # orbax's marker of a complete save
+DIGEST = "digest"  # meta/ key: {part: SHA-256 hex} of the saved state (state_digests)
 
 
 class _QuietOrbax(logging.Filter):
@@ -81,6 +93,99 @@ def is_workdir(path: PathLike) -> bool:
 
 def _children(path: pathlib.Path) -> list[pathlib.Path]:
     return sorted(path.iterdir()) if path.is_dir() else []
+
+
+def tree_digest(tree: Any) -> str:
+    """SHA-256 (hex) of a pytree of arrays: every leaf's path, dtype, shape and bytes, in path order."""
+    h = hashlib.sha256()
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    named = sorted((jax.tree_util.keystr(path, simple=True, separator="/"), leaf) for path, leaf in leaves)
+    for name, leaf in named:
+        if jax.dtypes.issubdtype(getattr(leaf, "dtype", None), jax.dtypes.prng_key):
+            leaf = jax.random.key_data(leaf)  # a typed key's bits
+        value = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{name}|{value.dtype.str}|{value.shape}|".encode())
+        h.update(value.tobytes())
+    return h.hexdigest()
+
+
+def state_digests(parts: Mapping[str, Any]) -> dict[str, str]:
+    """``{part: tree_digest}`` of each part of a train state (host or device arrays)."""
+    return {name: tree_digest(jax.device_get(tree)) for name, tree in parts.items()}
+
+
+def read_meta(step_dir: PathLike) -> dict:
+    """A step's ``meta/`` record (step, validation metrics, digests).
+
+    Raises:
+      DamagedCheckpointError: the file is missing or not valid JSON.
+    """
+    path = pathlib.Path(step_dir) / "meta" / "metadata"
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise DamagedCheckpointError(f"checkpoint {step_dir} is damaged: {path} cannot be read "
+                                     f"({err.strerror if isinstance(err, OSError) else 'not valid JSON'})") from None
+    if not isinstance(meta, dict):
+        raise DamagedCheckpointError(f"checkpoint {step_dir} is damaged: {path} holds no record")
+    return meta
+
+
+def check_digests(step_dir: PathLike, parts: Mapping[str, Any]) -> None:
+    """Raises :class:`DamagedCheckpointError` when a restored part differs from its digest at save time.
+
+    A step saved before digests were recorded has none to check.
+    """
+    saved = read_meta(step_dir).get(DIGEST)
+    if not saved:
+        return
+    for name, tree in parts.items():
+        if name in saved and tree_digest(tree) != saved[name]:
+            raise DamagedCheckpointError(f"checkpoint {step_dir} is damaged: the {name} read back differ from what "
+                                         "was saved (digest mismatch)")
+
+
+_OCDBT_READ = re.compile(r'Error reading "([^"]+)" in OCDBT database at local file "([^"]+)"')
+
+
+def damage_reason(err: BaseException) -> str:
+    """One line saying which file or array of a step could not be read, from an orbax / tensorstore error."""
+    chain, e = [], err
+    while e is not None and len(chain) < 8:  # the tensorstore message may sit in a chained cause
+        chain.append(e)
+        e = e.__cause__ or e.__context__
+    for e in chain:
+        text = str(e)
+        found = _OCDBT_READ.search(text)
+        if found:
+            code = text.split(":", 1)[0].strip()
+            return f"array {found.group(1).split('/')[0]} in {found.group(2).rstrip('/')} cannot be read ({code})"
+    text = str(err)
+    if isinstance(err, OSError) and err.filename:
+        return f"{err.filename}: {err.strerror or type(err).__name__}"
+    first = text.strip().splitlines()[0] if text.strip() else type(err).__name__
+    return f"{type(err).__name__}: {first[:200]}"
+
+
+def preferred_steps(path: PathLike) -> list[pathlib.Path]:
+    """The complete steps of a workdir in the order a reader given no step tries them.
+
+    The validated steps best first (:func:`best_step`'s order: lowest score,
+    the latest of equal ones), then the others latest first. ``path`` is a
+    workdir or its ``checkpoints/`` folder.
+
+    Raises:
+      FileNotFoundError: nothing saved there.
+    """
+    path = pathlib.Path(path).expanduser().resolve()
+    root = path / CHECKPOINTS if (path / CHECKPOINTS).is_dir() else path
+    steps = complete_steps(root)
+    if not steps:
+        raise FileNotFoundError(f"no complete checkpoint in {root}")
+    scores = {s: _val_score(p) for s, p in steps.items()}
+    validated = sorted((s for s in steps if scores[s] is not None), key=lambda s: (scores[s], -s))
+    others = sorted((s for s in steps if scores[s] is None), reverse=True)
+    return [steps[s] for s in validated + others]
 
 
 def _val_score(step_dir: pathlib.Path) -> float | None:
@@ -131,14 +236,23 @@ def resolve_step(path: PathLike, step: int | str | None = None) -> pathlib.Path:
 
 
 def read_config(step_dir: PathLike) -> dict:
-    """The training config saved with a checkpoint step (a dict)."""
+    """The training config saved with a checkpoint step (a dict).
+
+    Raises:
+      FileNotFoundError: the folder has no saved config (not a training step).
+      DamagedCheckpointError: the saved config cannot be read.
+    """
     path = pathlib.Path(step_dir) / "config" / "metadata"
-    if not path.exists():
+    if not path.exists() and not (pathlib.Path(step_dir) / COMMIT_FILE).exists():
         raise FileNotFoundError(f"{step_dir} has no saved config ({path} missing)")
     try:
-        return json.loads(path.read_text())
-    except ValueError as err:
-        raise CheckpointError(f"{path}: not valid JSON ({err})") from None
+        config = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        why = err.strerror if isinstance(err, OSError) else "not valid JSON"
+        raise DamagedCheckpointError(f"checkpoint {step_dir} is damaged: {path} cannot be read ({why})") from None
+    if not isinstance(config, dict):
+        raise DamagedCheckpointError(f"checkpoint {step_dir} is damaged: {path} holds no config")
+    return config
 
 
 def strip_metadata(tree: Any) -> Any:
@@ -168,15 +282,47 @@ def saved_shapes(step_dir: PathLike) -> dict:
 
 
 def read_variables(step_dir: PathLike) -> dict:
-    """``{"params", "batch_stats"}`` of one step, as host numpy arrays (the optimiser state is not read)."""
+    """``{"params", "batch_stats"}`` of one step, as host numpy arrays (the optimiser state is not read).
+
+    Raises:
+      CheckpointError: not a training checkpoint.
+      DamagedCheckpointError: a file of the step cannot be read, or what it
+        holds differs from what was saved (:func:`check_digests`).
+    """
     import orbax.checkpoint as ocp
 
     step_dir = pathlib.Path(step_dir)
-    subset = saved_shapes(step_dir)
-    restore_args = jax.tree_util.tree_map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), subset)
-    restored = ocp.PyTreeCheckpointer().restore(
-        step_dir / "state",
-        args=ocp.args.PyTreeRestore(item=subset, restore_args=restore_args, partial_restore=True),
-    )
-    return {"params": restored["params"], "batch_stats": restored["batch_stats"]}
+    try:
+        subset = saved_shapes(step_dir)
+        restore_args = jax.tree_util.tree_map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), subset)
+        with quiet_failed_reads():
+            restored = ocp.PyTreeCheckpointer().restore(
+                step_dir / "state",
+                args=ocp.args.PyTreeRestore(item=subset, restore_args=restore_args, partial_restore=True),
+            )
+    except DamagedCheckpointError:
+        raise
+    except CheckpointError as err:
+        if (step_dir / "state").is_dir() and (step_dir / COMMIT_FILE).exists():
+            raise DamagedCheckpointError(f"checkpoint {step_dir} is damaged: {err}") from None
+        raise
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError) as err:
+        raise DamagedCheckpointError(f"checkpoint {step_dir} is damaged: {damage_reason(err)}") from None
+    variables = {"params": restored["params"], "batch_stats": restored["batch_stats"]}
+    check_digests(step_dir, variables)
+    return variables
+
+
+class quiet_failed_reads:
+    """Silences asyncio's report of orbax's abandoned read tasks while a damaged step fails to read."""
+
+    def __enter__(self):
+        self._log = logging.getLogger("asyncio")
+        self._filter = logging.Filter("\0")  # passes no logger's records
+        self._log.addFilter(self._filter)
+        return self
+
+    def __exit__(self, *exc):
+        self._log.removeFilter(self._filter)
+        return False
 

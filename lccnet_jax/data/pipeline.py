@@ -66,7 +66,10 @@ Decisions:
 Bad records (missing keys, wrong shapes or dtypes, non-finite values, an empty
 cloud, an image larger than the canvas, a record that cannot be read or
 decoded) raise ``DataError`` naming the dataset, the split and the record
-index; no sample is silently replaced.
+index; no sample is silently replaced. One exception, in training only: a
+cloud with NaN / Inf points is passed on as it is, and the train step skips
+that step's update, logs the record and counts it
+(:mod:`lccnet_jax.train.loop`), so that one bad scan does not end a long run.
 """
 
 from __future__ import annotations
@@ -259,10 +262,11 @@ class FrameRecords(grain.RandomAccessDataSource):
     state saved on one machine restores on another (grain compares reprs).
     """
 
-    def __init__(self, source, *, name: str):
+    def __init__(self, source, *, name: str, allow_nonfinite: bool = False):
         self._source = source
         self._name = name
         self._len = len(source)
+        self._allow_nonfinite = allow_nonfinite
 
     def __len__(self) -> int:
         return self._len
@@ -279,11 +283,15 @@ class FrameRecords(grain.RandomAccessDataSource):
             record = self._source[index]
         except Exception as err:  # array_record / decoder errors carry no record context
             raise DataError(f"{where} cannot be read or decoded ({type(err).__name__}: {err})") from err
-        return check_record(record, where=where, index=index)
+        return check_record(record, where=where, index=index, allow_nonfinite=self._allow_nonfinite)
 
 
-def check_record(record: Mapping, *, where: str, index: int) -> dict:
-    """Validates one decoded record; returns the fields the pipeline uses plus ``index``."""
+def check_record(record: Mapping, *, where: str, index: int, allow_nonfinite: bool = False) -> dict:
+    """Validates one decoded record; returns the fields the pipeline uses plus ``index``.
+
+    ``allow_nonfinite``: a cloud with NaN / Inf points passes (training: the
+    step detects and skips it); otherwise it is a ``DataError``.
+    """
     missing = [k for k in ("image", "points_cam", "K", "T_cam_lidar") if k not in record]
     if missing:
         raise DataError(f"{where}: missing fields {missing} (has {sorted(record)})")
@@ -295,7 +303,7 @@ def check_record(record: Mapping, *, where: str, index: int) -> dict:
         raise DataError(f"{where}: points_cam must be (N, 3) float32, got {points.shape} {points.dtype}")
     if points.shape[0] == 0:
         raise DataError(f"{where}: empty point cloud")
-    if not np.isfinite(points).all():
+    if not allow_nonfinite and not np.isfinite(points).all():
         raise DataError(f"{where}: points_cam has NaN or infinite values")
     K = np.asarray(record["K"], dtype=np.float64)
     T = np.asarray(record["T_cam_lidar"], dtype=np.float64)
@@ -461,7 +469,7 @@ def make_dataset(
     name = f"{getattr(getattr(source, 'dataset_info', None), 'name', 'source')}/{split}"
     _check_dataset_args(batch_size=batch_size, num_points=num_points, shard_index=shard_index,
                         shard_count=shard_count, seed=seed, canvas_hw=canvas_hw)
-    records = FrameRecords(source, name=name)
+    records = FrameRecords(source, name=name, allow_nonfinite=train)
     if len(records) == 0:
         raise DataError(f"{name}: the split has no record")
     if num_epochs is None and not train:

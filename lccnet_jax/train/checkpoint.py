@@ -17,7 +17,12 @@ next run opens the folder, before anything is saved; ``workdir/train.lock``
 (a kernel lock, gone with its process) makes that run first wait for the
 killed one to have exited. A save that cannot be written (disk full, no
 permission) raises :class:`CheckpointWriteError` naming the folder; the
-checkpoints already complete are kept. Kept: the last ``keep`` checkpoints
+checkpoints already complete are kept. A step damaged on disk after its
+save (a file truncated, zeroed or deleted; each save records digests of the
+state, :func:`lccnet_jax.checkpoints.workdir.state_digests`) is found when
+the run resumes: :meth:`Checkpointer.restore` reports it in one line, moves
+it to ``checkpoints/.damaged/`` (kept, not deleted) and resumes from the
+newest step that reads back. Kept: the last ``keep`` checkpoints
 plus the best validated one (:func:`lccnet_jax.checkpoints.workdir.best_step`
 of the validation scores, ``val_score``, see :mod:`lccnet_jax.train.loop`).
 Which steps are complete is :func:`lccnet_jax.checkpoints.workdir.is_complete_step`.
@@ -27,6 +32,7 @@ from __future__ import annotations
 
 import gc
 import itertools
+import json
 import logging
 import os
 import pathlib
@@ -42,13 +48,19 @@ from lccnet_jax.checkpoints.shapes import shape_mismatches
 from lccnet_jax.checkpoints.workdir import (
     CHECKPOINTS,
     CONFIG_JSON,
+    DIGEST,
     best_step,
+    check_digests,
     complete_steps,
+    damage_reason,
     is_complete_step,
+    quiet_failed_reads,
+    read_meta,
+    state_digests,
     strip_metadata,
     val_score,
 )
-from lccnet_jax.errors import CheckpointError, LccnetError
+from lccnet_jax.errors import CheckpointError, DamagedCheckpointError, LccnetError
 from lccnet_jax.interruption import FileLock, remove_tree
 
 PathLike = str | os.PathLike
@@ -58,6 +70,7 @@ __all__ = ["CHECKPOINTS", "CONFIG_JSON", "Checkpointer", "CheckpointWriteError",
 
 LOCK = "train.lock"
 DELETED = ".deleted"  # old steps are renamed in here, then removed
+DAMAGED = ".damaged"  # steps found damaged on resume are moved in here (kept for inspection)
 TMP_SUFFIX = ".orbax-checkpoint-tmp"  # orbax's unfinished-save marker
 _OPENED = itertools.count()  # unique barrier names, the same sequence on every process
 LOCK_TIMEOUT_S = 120.0  # how long a new run waits for a previous one on the same workdir to exit
@@ -165,6 +178,7 @@ class Checkpointer:
         self.workdir = pathlib.Path(workdir).expanduser().resolve()  # orbax wants absolute paths
         self.directory = self.workdir / CHECKPOINTS
         self.config = config
+        self._log = log
         self._lock = None
         self._failed = False
         if jax.process_index() == 0:
@@ -180,6 +194,7 @@ class Checkpointer:
                 if self.directory.exists() and not self.directory.is_dir():
                     raise NotADirectoryError(20, "it is not a folder")
                 remove_unfinished(self.directory, log=log)
+                self._set_aside_unreadable_metrics()
             if jax.process_count() > 1:  # the others list the steps only once the leftovers are gone
                 ocp.multihost.sync_global_processes(f"lccnet_checkpointer_open_{next(_OPENED)}")
             self.manager = _manager(self.directory, keep=keep)
@@ -190,14 +205,44 @@ class Checkpointer:
             self._release()
             raise
 
+    def _set_aside_unreadable_metrics(self) -> None:
+        """Moves steps whose saved metrics are not valid JSON to ``.damaged/`` (orbax reads them on opening)."""
+        for step, folder in complete_steps(self.directory).items():
+            path = folder / "metrics" / "metrics"
+            try:
+                if path.exists():
+                    json.loads(path.read_text())
+            except (OSError, ValueError):
+                self._move_damaged(step, f"checkpoint {folder} is damaged: {path} cannot be read (not valid JSON)")
+
+    def _move_damaged(self, step: int, reason: str) -> None:
+        """Process 0: renames step ``step`` into ``.damaged/`` (a new name if one is there) and says so."""
+        target = self.directory / DAMAGED / str(step)
+        target.parent.mkdir(exist_ok=True)
+        n = 1
+        while target.exists():
+            target, n = self.directory / DAMAGED / f"{step}.{n}", n + 1
+        (self.directory / str(step)).rename(target)
+        if self._log is not None:
+            self._log(f"warning: {reason}; moved to {target}")
+
+    def saved_count(self, step: int, name: str) -> int:
+        """A count saved with checkpoint ``step`` (0 for a fresh run, or a step saved without it)."""
+        folder = self.directory / str(int(step))
+        if not int(step) or not folder.is_dir():
+            return 0
+        return int(read_meta(folder).get(name, 0))
+
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
 
-    def save(self, step: int, state: Any, *, data_state: bytes | None, metrics: dict | None = None) -> None:
+    def save(self, step: int, state: Any, *, data_state: bytes | None, metrics: dict | None = None,
+             counts: dict[str, int] | None = None) -> None:
         """Saves ``state`` (and where the data iterator is) as checkpoint ``step``; returns when it is on disk.
 
         ``metrics`` (with ``val_score``) marks a validated checkpoint, a candidate
-        for the best one.
+        for the best one. ``counts``: integers the run keeps across a resume
+        (read back with :meth:`saved_count`).
 
         Raises:
           CheckpointWriteError: the checkpoint could not be written (the
@@ -205,6 +250,8 @@ class Checkpointer:
             stays loadable); the partial save is removed.
         """
         meta = {"step": int(step), **({k: float(v) for k, v in metrics.items()} if metrics else {})}
+        meta[DIGEST] = state_digests(_parts(state))
+        meta.update({name: int(value) for name, value in (counts or {}).items()})
         iterator = data_state.decode("utf-8") if isinstance(data_state, bytes) else data_state
         # When a write fails, asyncio logs each of orbax's failed array writes with its traceback ("Task
         # exception was never retrieved"); the one CheckpointWriteError below reports them instead.
@@ -249,7 +296,12 @@ class Checkpointer:
             asyncio_log.removeFilter(_DROP_ALL)
 
     def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, bytes | None, int]:
-        """Restores checkpoint ``step`` (default the latest) onto ``abstract_state``'s shapes and shardings.
+        """Restores checkpoint ``step`` (default: the newest that reads back) onto ``abstract_state``.
+
+        With no ``step``, a damaged newest step (a file that cannot be read, or
+        values that differ from the digests saved with them) is reported in one
+        line through ``log``, moved to ``checkpoints/.damaged/`` and the step
+        before it is tried, down to the oldest.
 
         Returns:
           ``(state, data_state, step)``.
@@ -257,21 +309,52 @@ class Checkpointer:
         Raises:
           FileNotFoundError: no checkpoint.
           CheckpointError: the checkpoint does not fit the model / optimiser of this config.
+          DamagedCheckpointError: the requested step, or every step, is damaged.
         """
-        step = self.latest_step() if step is None else int(step)
-        if step is None:
+        if step is not None:
+            return self._restore_step(abstract_state, int(step))
+        if self.latest_step() is None:
             raise FileNotFoundError(f"no checkpoint in {self.directory}")
+        damaged = []
+        while (newest := self.latest_step()) is not None:
+            try:
+                return self._restore_step(abstract_state, newest)
+            except DamagedCheckpointError as err:
+                damaged.append(newest)
+                self._set_aside(newest, err)
+        raise DamagedCheckpointError(f"no readable checkpoint in {self.directory}: steps "
+                                     f"{', '.join(map(str, damaged))} are damaged (moved to {self.directory / DAMAGED})")
+
+    def _restore_step(self, abstract_state: Any, step: int) -> tuple[Any, bytes | None, int]:
         where = self.directory / str(step)
-        check_compatible(self.manager, step, abstract_state, where=where)
+        if step not in self.manager.all_steps():
+            raise FileNotFoundError(f"no checkpoint for step {step} in {self.directory}")
         try:
-            restored = self.manager.restore(
-                step,
-                args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state), data=ocp.args.JsonRestore()),
-            )
-        except (ValueError, KeyError, TypeError) as err:
-            raise CheckpointError(f"checkpoint {where} does not fit this config's model/optimiser: {err}") from err
-        iterator = restored["data"]["iterator"]
+            with quiet_failed_reads():
+                check_compatible(self.manager, step, abstract_state, where=where)
+                restored = self.manager.restore(
+                    step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state),
+                                                  data=ocp.args.JsonRestore()))
+        except CheckpointError:
+            raise  # damage found by the digests, or a real mismatch with this config's model / optimiser
+        except Exception as err:  # orbax / tensorstore report a damaged file with any of several types
+            raise DamagedCheckpointError(f"checkpoint {where} is damaged: {damage_reason(err)}") from None
+        check_digests(where, _parts(restored["state"]))
+        data = restored["data"]
+        if not isinstance(data, dict) or "iterator" not in data:
+            raise DamagedCheckpointError(f"checkpoint {where} is damaged: its data position is missing")
+        iterator = data["iterator"]
         return restored["state"], (iterator.encode("utf-8") if isinstance(iterator, str) else iterator), step
+
+    def _set_aside(self, step: int, err: DamagedCheckpointError) -> None:
+        """Moves a damaged step to ``.damaged/`` (process 0, after every process has tried it) and rescans."""
+        if jax.process_count() > 1:
+            ocp.multihost.sync_global_processes(f"lccnet_damaged_{step}_{next(_OPENED)}")
+        if jax.process_index() == 0:
+            self._move_damaged(step, str(err))
+        if jax.process_count() > 1:
+            ocp.multihost.sync_global_processes(f"lccnet_damaged_moved_{step}_{next(_OPENED)}")
+        self.manager.reload()
 
     def close(self) -> None:
         """Waits for orbax, closes the manager and releases the workdir lock (after a failed save: quietly)."""
@@ -288,6 +371,12 @@ class Checkpointer:
         if self._lock is not None:
             self._lock.release()
             self._lock = None
+
+
+def _parts(state: Any) -> dict[str, Any]:
+    """The digested parts of a train state."""
+    return {"params": state.params, "batch_stats": state.batch_stats, "opt_state": state.opt_state,
+            "step": state.step, "key": state.key}
 
 
 def check_compatible(manager: ocp.CheckpointManager, step: int, abstract_state: Any, *, where: PathLike) -> None:

@@ -97,7 +97,8 @@ def check_config(c, *, num_devices: int = 1) -> None:
     _positive_int(c, "optim.warmup_steps", allow_zero=True)
     _positive_int(c, "range.rotation_warmup_steps", allow_zero=True)
     # Loop.
-    for field in ("train.batch_size", "train.steps", "train.log_every", "train.keep_checkpoints", "val.batch_size"):
+    for field in ("train.batch_size", "train.steps", "train.log_every", "train.keep_checkpoints", "val.batch_size",
+                  "train.max_nonfinite_steps"):
         _positive_int(c, field)
     for field in ("train.checkpoint_every", "val.every", "val.num_examples", "val.num_overlays"):
         _positive_int(c, field, allow_zero=True)
@@ -107,7 +108,9 @@ def check_config(c, *, num_devices: int = 1) -> None:
             _fail(field, c[section][name], f"must be divisible by the number of devices ({num_devices})")
     if not c.train.time_limit_min >= 0:
         _fail("train.time_limit_min", c.train.time_limit_min, "must be >= 0 (0 = no limit)")
-    for field in ("loss.translation_scale", "loss.rotation_scale"):
+    if not c.loss.match_temperature > 0:
+        _fail("loss.match_temperature", c.loss.match_temperature, "must be > 0")
+    for field in ("loss.translation_scale", "loss.rotation_scale", "loss.match_weight"):
         section, name = field.split(".")
         if c[section][name] < 0:
             _fail(field, c[section][name], "must be >= 0")

@@ -19,10 +19,16 @@ is reported before anything is compiled:
    and at the end.
 
 The checkpointer (and with it the workdir lock), the metric writer and the
-progress bar are closed in one place, however the run ends. A non-finite loss
-or gradient stops the run with :class:`NonFiniteLossError` naming the step;
-the checkpoints saved before it are kept (each one was saved after a finite
-step).
+progress bar are closed in one place, however the run ends.
+
+Non-finite steps: a step whose batch holds a NaN / Inf point, or whose loss
+or gradients are not finite, applies no update (:func:`make_train_step`); the
+loop logs the step, the reason and the records with a non-finite cloud,
+counts it (``nonfinite_steps`` in the train metrics and in every
+checkpoint's ``meta/``, so the count survives a resume) and goes on. After
+``train.max_nonfinite_steps`` such steps in a row it stops with
+:class:`NonFiniteTrainingError` naming the step and the last good checkpoint
+(every checkpoint holds a state that only finite updates made).
 """
 
 from __future__ import annotations
@@ -43,7 +49,7 @@ from lccnet_jax import checkpoints
 from lccnet_jax.data import decal_csv
 from lccnet_jax.data.batch import pad_batch
 from lccnet_jax.data.pipeline import make_dataset, open_source
-from lccnet_jax.errors import CheckpointError, LccnetError
+from lccnet_jax.errors import CheckpointError, NonFiniteTrainingError
 from lccnet_jax.evaluation import metrics as M
 from lccnet_jax.geometry import decalibration_from_params
 from lccnet_jax.models import init_lccnet, lccnet_from_config
@@ -56,8 +62,7 @@ from lccnet_jax.train.state import TrainState, create_train_state, make_optimize
 from lccnet_jax.train.step import TRAIN_KEYS, make_train_step
 
 
-class NonFiniteLossError(LccnetError, FloatingPointError):
-    """The loss or the gradients became NaN / infinite."""
+NonFiniteLossError = NonFiniteTrainingError  # the name this error had before non-finite steps were skipped
 
 
 def enable_compilation_cache(directory: str) -> None:
@@ -285,7 +290,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict) -> dict[str, float]:
     Raises:
       ConfigError / DataError / CheckpointError / FileNotFoundError: a bad
         config, data folder or checkpoint (before compiling).
-      NonFiniteLossError: the loss became NaN or infinite.
+      NonFiniteTrainingError: ``train.max_nonfinite_steps`` non-finite steps in a row.
     """
     watchdog = distributed.initialize(**config.distributed)
     with watchdog or contextlib.nullcontext():
@@ -386,9 +391,13 @@ def _train_loop(config, state: TrainState, train_iter, train_step, *, schedule, 
     start, total = int(jax.device_get(state.step)), int(config.train.steps)
     deadline = time.perf_counter() + 60.0 * config.train.time_limit_min if config.train.time_limit_min else math.inf
     log, window, summary = progress.write, _Window(config.train.batch_size), {}
+    nonfinite = _NonFiniteSteps(limit=int(config.train.max_nonfinite_steps),
+                                total=checkpointer.saved_count(start, "nonfinite_steps"))
 
     def to_device(local: dict) -> dict:
-        return distributed.global_batch({k: local[k] for k in TRAIN_KEYS}, mesh)
+        device = {k: local[k] for k in TRAIN_KEYS}
+        device["index"] = np.asarray(local["index"], np.int32)
+        return distributed.global_batch(device, mesh)
 
     progress.update(start)
     batch = to_device(next(train_iter)) if start < total else None
@@ -409,24 +418,28 @@ def _train_loop(config, state: TrainState, train_iter, train_step, *, schedule, 
         data_state = train_iter.get_state() if save else None
         batch = None if last else to_device(next(train_iter))
         metrics = jax.device_get(metrics)
-        _check_finite(metrics, step, checkpointer)
+        finite = nonfinite.check(metrics, step, log=log, checkpointer=checkpointer)
         first = step == start + 1
         if first:
             log(f"step {step}: compile + first step {time.perf_counter() - t0:.1f} s")
             window.restart()  # samples/s counts the steps after the compiled one
-        window.add({k: float(v) for k, v in metrics.items() if k != "finite"}, timed=not first)
+        if finite:  # a skipped step's NaN metrics would poison the means
+            window.add({k: float(v) for k, v in metrics.items() if np.ndim(v) == 0 and k != "finite"},
+                       timed=not first)
         progress.update(1, loss=float(metrics["loss"]))
         if step % config.train.log_every == 0 or last:
-            means = window.flush()
+            means = dict(window.flush() if window.rows else {}, nonfinite_steps=float(nonfinite.total))
             writer.scalars(step, means, kind="train")
-            progress.update(0, loss=means["loss"], **({"samples_s": means["samples_per_s"]} if "samples_per_s" in means else {}))
+            if "loss" in means:
+                progress.update(0, loss=means["loss"], **({"samples_s": means["samples_per_s"]} if "samples_per_s" in means else {}))
         if validate:
             summary, images = validator.run(state.variables)
             writer.scalars(step, summary, kind="val")
             writer.images(step, images)
             log(_validation_line(step, summary))
         if save:
-            checkpointer.save(step, state, data_state=data_state, metrics=summary if validate else None)
+            checkpointer.save(step, state, data_state=data_state, metrics=summary if validate else None,
+                              counts={"nonfinite_steps": nonfinite.total})
             log(f"step {step}: checkpoint saved")
             window.restart()  # validation and saving are not training throughput
         if last:
@@ -436,15 +449,32 @@ def _train_loop(config, state: TrainState, train_iter, train_step, *, schedule, 
     return summary
 
 
-def _check_finite(metrics: dict, step: int, checkpointer: Checkpointer) -> None:
-    """Raises :class:`NonFiniteLossError` naming the step and the last good checkpoint."""
-    if not bool(metrics["finite"]):
-        saved = checkpointer.latest_step()
-        raise NonFiniteLossError(
-            f"non-finite loss or gradient at step {step} (loss={float(metrics['loss'])}, "
-            f"grad_norm={float(metrics['grad_norm'])}); stopping. Last good checkpoint: "
-            + (f"{checkpointer.directory / str(saved)}" if saved is not None else "none saved")
-        )
+class _NonFiniteSteps:
+    """Counts the steps that applied no update (non-finite cloud, loss or gradients) and stops after ``limit`` in a row."""
+
+    def __init__(self, *, limit: int, total: int):
+        self.limit, self.total, self.in_a_row = max(int(limit), 1), int(total), 0
+
+    def check(self, metrics: dict, step: int, *, log, checkpointer: Checkpointer) -> bool:
+        """True for a finite step; otherwise logs it, counts it and raises after ``limit`` in a row."""
+        if bool(metrics["finite"]):
+            self.in_a_row = 0
+            return True
+        self.total += 1
+        self.in_a_row += 1
+        bad = ~np.asarray(metrics["finite_inputs"], bool)
+        if bad.any():
+            records = np.asarray(metrics.get("record_index", np.full(bad.shape, -1)))[bad]
+            why = f"NaN / Inf in the cloud of record(s) {', '.join(map(str, records.tolist()))}"
+        else:
+            why = f"non-finite loss ({float(metrics['loss'])}) or gradient norm ({float(metrics['grad_norm'])})"
+        log(f"step {step}: {why}; update skipped ({self.in_a_row} in a row, {self.total} in this run)")
+        if self.in_a_row >= self.limit:
+            saved = checkpointer.latest_step()
+            raise NonFiniteTrainingError(
+                f"{self.in_a_row} non-finite steps in a row up to step {step} ({why}); stopping. Last good "
+                "checkpoint: " + (f"{checkpointer.directory / str(saved)}" if saved is not None else "none saved"))
+        return False
 
 
 def _validation_line(step: int, summary: dict[str, float]) -> str:

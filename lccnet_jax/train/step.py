@@ -49,7 +49,8 @@ from lccnet_jax.train.state import TrainState, set_learning_rate
 
 Batch = dict[str, jax.Array]
 
-# The batch fields the train step reads (the host batch has more: index, T_cam_lidar).
+# The batch fields the train step reads (the host batch has more: index, T_cam_lidar). An optional
+# "index" (int32 record indices) comes back in the metrics as record_index.
 TRAIN_KEYS = ("image", "native_hw", "points_cam", "valid", "K")
 
 
@@ -136,8 +137,11 @@ def make_train_step(
     Returns:
       A function to wrap with :func:`lccnet_jax.train.distributed.jit_train_step`.
       Metrics (scalars): the loss terms, ``grad_norm``, ``learning_rate``,
-      ``train_err_t_m`` / ``train_err_r_deg`` (batch means) and ``finite`` (loss
-      and gradients finite).
+      ``train_err_t_m`` / ``train_err_r_deg`` (batch means) and ``finite``
+      (the clouds, the loss and the gradients finite); ``finite_inputs``
+      ``(B,)``: each example's cloud finite. A step that is not finite applies
+      no update (parameters, batch statistics and optimiser state stay as
+      they were; ``step`` advances, so the next step draws what it would have).
     """
     loss_weights = dict(loss_weights or {})
     match_weight = float(loss_weights.pop("match_weight", 0.0))
@@ -181,6 +185,9 @@ def make_train_step(
         updates, opt_state = tx.update(grads, opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         grad_norm = optax.tree.norm(grads)
+        finite_inputs = jnp.all(jnp.isfinite(batch["points_cam"]) | ~batch["valid"][..., None], axis=(1, 2))
+        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.all(finite_inputs)
+        keep = lambda new, old: jax.tree_util.tree_map(lambda n, o: jnp.where(finite, n, o), new, old)
         err_t, err_r = calibration_errors(G, t, q)
         metrics = dict(terms)
         metrics.update(
@@ -188,10 +195,14 @@ def make_train_step(
             learning_rate=jnp.asarray(learning_rate, jnp.float32),
             train_err_t_m=jnp.mean(err_t),
             train_err_r_deg=jnp.rad2deg(jnp.mean(err_r)),
-            finite=jnp.isfinite(loss) & jnp.isfinite(grad_norm),
+            finite=finite,
+            finite_inputs=finite_inputs,
         )
+        if "index" in batch:  # the record of each row, to name the ones with a non-finite cloud
+            metrics["record_index"] = batch["index"]
         new_state = state.replace(
-            step=state.step + 1, params=params, batch_stats=batch_stats, opt_state=opt_state
+            step=state.step + 1, params=keep(params, state.params), batch_stats=keep(batch_stats, state.batch_stats),
+            opt_state=keep(opt_state, state.opt_state),
         )
         return new_state, metrics
 
