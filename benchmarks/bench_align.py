@@ -29,6 +29,7 @@ import time
 import numpy as np
 
 from lccnet_jax.align import refine_extrinsic
+from lccnet_jax.evaluation import metrics as M
 from lccnet_jax.geometry import init_from_params
 
 SUCCESS_CM, SUCCESS_DEG = 2.0, 0.2
@@ -49,9 +50,9 @@ def _kitti(root: str):
 
 
 def _error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
-    E = T_est @ np.linalg.inv(T_true)
-    angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
-    return float(np.linalg.norm(E[:3, 3]) * 100.0), float(angle)
+    """Et (cm) and ER (deg) of ``T_true @ inv(T_est)``: the project's error rule (``evaluation.metrics``)."""
+    errors = M.error_metrics(M.residual_from_extrinsics(T_true, T_est))
+    return float(errors[M.METRICS.index("Et_cm")]), float(errors[M.METRICS.index("ER_deg")])
 
 
 def _trials(data, starts: np.ndarray, **options) -> dict:

@@ -9,7 +9,7 @@ uniformly within ``+-max-cm`` / ``+-max-deg``, as benchmarks/bench_align.py)
 on the 11 frames of KITTI odometry sequence 90: the chain's multi-frame
 estimate (``evaluation.calibration.calibrate``), then the edge alignment
 over all frames from it (``refine_geometrically``), and the alignment alone
-from ``T_init``. Prints each start's error (``E = T_est @ inv(T_true)``:
+from ``T_init``. Prints each start's error (``E = T_true @ inv(T_est)``:
 ``|t|`` cm, rotation angle deg) after the network, after network +
 alignment and after the alignment alone, and the share within
 5 cm / 0.3 deg of the official calibration.
@@ -25,6 +25,7 @@ import time
 import numpy as np
 
 from lccnet_jax import checkpoints
+from lccnet_jax.evaluation import metrics as M
 from lccnet_jax.evaluation.calibration import calibrate, refine_geometrically
 from lccnet_jax.geometry import init_from_params
 
@@ -32,9 +33,9 @@ SUCCESS_CM, SUCCESS_DEG = 5.0, 0.3
 
 
 def _error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
-    E = np.asarray(T_est, np.float64) @ np.linalg.inv(T_true)
-    angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
-    return float(np.linalg.norm(E[:3, 3]) * 100.0), float(angle)
+    """Et (cm) and ER (deg) of ``T_true @ inv(T_est)``: the project's error rule (``evaluation.metrics``)."""
+    errors = M.error_metrics(M.residual_from_extrinsics(T_true, T_est))
+    return float(errors[M.METRICS.index("Et_cm")]), float(errors[M.METRICS.index("ER_deg")])
 
 
 def main() -> None:

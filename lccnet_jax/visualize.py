@@ -20,6 +20,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from lccnet_jax.geometry.checks import transform_points_np
 from lccnet_jax.geometry.projection import project_points, visible_mask
 
 _COLORMAP = cv2.COLORMAP_TURBO
@@ -191,7 +192,7 @@ def clouds_under(points: np.ndarray, transforms: Sequence[np.ndarray]) -> list[n
         T_cam_src = np.asarray(T_cam_src, dtype=np.float64)
         if T_cam_src.shape != (4, 4):
             raise ValueError(f"clouds_under: each transform must be (4, 4), got {T_cam_src.shape}")
-        clouds.append(points @ T_cam_src[:3, :3].T + T_cam_src[:3, 3])
+        clouds.append(transform_points_np(T_cam_src, points))
     return clouds
 
 

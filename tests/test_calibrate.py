@@ -160,12 +160,16 @@ def test_cli_on_kitti_sample_writes_outputs(kitti_dir, tmp_path, capsys):
     # Signed: KITTI's extrinsic (about -90, 0, -90 deg) is far from gimbal lock.
     np.testing.assert_allclose(data["calibrated"]["roll_pitch_yaw_deg"], R.as_euler("XYZ", degrees=True), atol=1e-3)
     np.testing.assert_allclose(data["calibrated"]["translation_m"], T[:3, 3])
-    # Spread recomputed from the per-frame estimates (numpy).
+    # Spread recomputed from the per-frame estimates (numpy): the translation of the residual Tf @ inv(T),
+    # the project's error rule, and its rotation angle (scipy).
     dev = []
     for f in data["frames"]:
         Tf = np.asarray(f["T_cam_lidar"])
-        dev.append(np.linalg.norm(Tf[:3, 3] - T[:3, 3]) * 100)
+        E = Tf @ np.linalg.inv(T)
+        dev.append(np.linalg.norm(E[:3, 3]) * 100)
         assert f["deviation_from_median_cm"] == pytest.approx(dev[-1], abs=1e-6)
+        assert f["deviation_from_median_deg"] == pytest.approx(np.degrees(Rotation.from_matrix(E[:3, :3]).magnitude()),
+                                                               abs=1e-4)
     assert data["spread"]["deviation_cm"]["max"] == pytest.approx(max(dev), abs=1e-6)
     # Two frames: the per-axis median translation is their mean.
     np.testing.assert_allclose(T[:3, 3], np.mean([np.asarray(f["T_cam_lidar"])[:3, 3] for f in data["frames"]], 0),

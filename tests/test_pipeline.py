@@ -40,7 +40,7 @@ class ArraySource:
                     "points_cam": points,
                     "reflectance": rng.random(n_points).astype(np.float32),
                     "K": np.array([[50.0 + i, 0, 20], [0, 50, 12], [0, 0, 1]]),
-                    "T_cam_lidar": np.eye(4) + 0.01 * i,
+                    "T_cam_lidar": np.block([[np.eye(3), np.full((3, 1), 0.01 * i)], [np.zeros((1, 3)), np.ones((1, 1))]]),
                     "sequence": b"s",
                     "frame_id": f"{i:06d}".encode(),
                 }
@@ -407,6 +407,7 @@ def test_corrupt_and_missing_record_files(kitti_data, tmp_path):
         except ValueError as err:
             failures.append(str(err))
     assert failures and all("cannot be read or decoded" in f and "kitti_odometry/train: record" in f for f in failures)
+    assert all(f"({record_file}, record " in f and "\n" not in f for f in failures)  # the shard file, on one line
 
     record_file.unlink()
     with pytest.raises(FileNotFoundError, match="record files missing"):

@@ -237,6 +237,18 @@ def test_empty_cloud_is_skipped_and_reported_corrupt_image_fails(tmp_path, odome
     config = KittiOdometryConfig(name="corrupt", train_sequences=(), validation_sequences=(), test_sequences=("90",))
     with pytest.raises(ValueError, match="image_2/000001.png.*cannot be decoded"):
         _build(tmp_path / "data", config, tmp_path / "kitti")
+    # A PNG cut in half, and a scan cut in the middle of a point: each named by the build.
+    png = (sample / "image_2" / "000001.png").read_bytes()
+    (seq / "image_2" / "000001.png").write_bytes(png[: len(png) // 2])
+    config = KittiOdometryConfig(name="half_png", train_sequences=(), validation_sequences=(), test_sequences=("90",))
+    with pytest.raises(ValueError, match="image_2/000001.png.*cannot be decoded"):
+        _build(tmp_path / "data", config, tmp_path / "kitti")
+    shutil.copy(sample / "image_2" / "000001.png", seq / "image_2" / "000001.png")
+    scan = (sample / "velodyne" / "000001.bin").read_bytes()
+    (seq / "velodyne" / "000001.bin").write_bytes(scan[: len(scan) // 2 + 6])
+    config = KittiOdometryConfig(name="half_bin", train_sequences=(), validation_sequences=(), test_sequences=("90",))
+    with pytest.raises(ValueError, match="velodyne/000001.bin.*not a multiple of 16"):
+        _build(tmp_path / "data", config, tmp_path / "kitti")
 
 
 def test_non_rgb_png_is_re_encoded_as_the_reader_sees_it(tmp_path, odometry_root):

@@ -29,7 +29,7 @@ import numpy as np
 
 from lccnet_jax.align.edges import lidar_edge_points
 from lccnet_jax.errors import DataError
-from lccnet_jax.geometry import check_extrinsic, check_intrinsics, project_points, visible_mask
+from lccnet_jax.geometry import check_extrinsic, check_intrinsics, project_points, transform_points_np, visible_mask
 
 
 def gradient_magnitude(image_rgb: np.ndarray) -> np.ndarray:
@@ -87,7 +87,7 @@ def edge_alignment_score(
         raise DataError(f"edge_points must be (M, 3), got shape {edge_points.shape}")
     grad = gradient_magnitude(image_rgb)
     H, W = grad.shape
-    uv, z = project_points(edge_points @ T[:3, :3].T + T[:3, 3], K)
+    uv, z = project_points(transform_points_np(T, edge_points), K)
     inside = visible_mask(uv, z, image_hw=(H, W))
     if not inside.any():
         raise DataError(f"edge_alignment_score: none of the {len(edge_points)} silhouette points projects into the "

@@ -38,6 +38,7 @@ import numpy as np
 from lccnet_jax.data import kitti_calib
 from lccnet_jax.errors import DataError
 from lccnet_jax.data.record import Frame
+from lccnet_jax.geometry.checks import transform_points_np
 
 PathLike = str | os.PathLike
 
@@ -177,10 +178,7 @@ def make_frame(
     points_lidar = np.ascontiguousarray(scan[keep, :3], dtype=np.float32)
     reflectance = np.ascontiguousarray(scan[keep, 3], dtype=np.float32)
     T_cam_lidar = np.asarray(T_cam_lidar, dtype=np.float64)
-    # Column-wise sum: numpy's matmul is several times slower for a (N, 3) @ (3, 3).
-    xyz = points_lidar.astype(np.float64)
-    R, t = T_cam_lidar[:3, :3], T_cam_lidar[:3, 3]
-    points_cam = xyz[:, 0:1] * R[:, 0] + xyz[:, 1:2] * R[:, 1] + xyz[:, 2:3] * R[:, 2] + t
+    points_cam = transform_points_np(T_cam_lidar, points_lidar)
     return Frame(
         image=image,
         points_lidar=points_lidar,

@@ -35,6 +35,7 @@ import pathlib
 import numpy as np
 
 from lccnet_jax.errors import DataError
+from lccnet_jax.geometry.checks import check_intrinsics
 
 PathLike = str | os.PathLike
 
@@ -132,9 +133,7 @@ def cam2_from_projection(P2: np.ndarray, *, path: PathLike = "") -> tuple[np.nda
     P2 = np.asarray(P2, dtype=np.float64)
     if P2.shape != (3, 4):
         raise DataError(f"P2 from {path or 'argument'} has shape {P2.shape}, expected (3, 4)")
-    if not P2[0, 0] > 0:
-        raise DataError(f"P2 from {path or 'argument'} has focal length P2[0,0]={P2[0, 0]}, expected > 0")
-    K = P2[:3, :3].copy()
+    K = check_intrinsics(P2[:3, :3], f"P2 from {path or 'argument'}", name="P2[:, :3]")
     T2 = np.eye(4, dtype=np.float64)
     T2[0, 3] = P2[0, 3] / P2[0, 0]
     return K, T2

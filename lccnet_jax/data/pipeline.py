@@ -87,7 +87,7 @@ from grain import DataLoaderIterator
 
 from lccnet_jax.data.batch import make_example, stack_batch
 from lccnet_jax.errors import ConfigError, DataError
-from lccnet_jax.geometry import CANVAS_HW
+from lccnet_jax.geometry import CANVAS_HW, check_extrinsic, check_intrinsics
 
 PathLike = str | os.PathLike
 
@@ -282,8 +282,28 @@ class FrameRecords(grain.RandomAccessDataSource):
         try:
             record = self._source[index]
         except Exception as err:  # array_record / decoder errors carry no record context
-            raise DataError(f"{where} cannot be read or decoded ({type(err).__name__}: {err})") from err
+            shard = record_file(self._source, index)
+            where = f"{where} ({shard})" if shard else where
+            raise DataError(f"{where} cannot be read or decoded ({type(err).__name__}: {err})") from None
         return check_record(record, where=where, index=index, allow_nonfinite=self._allow_nonfinite)
+
+
+def record_file(source, index: int) -> str | None:
+    """``"<file>, record <k> of it"`` for record ``index`` of a TFDS array_record source; None when unknown.
+
+    Reads the shard layout of the array_record source behind the TFDS one
+    (``data_source._read_instructions``: file, first record, count per shard).
+    """
+    shards = getattr(getattr(source, "data_source", None), "_read_instructions", None)
+    try:
+        first = 0
+        for shard in shards or ():
+            if index < first + shard.num_records:
+                return f"{shard.filename}, record {shard.start + index - first} of it"
+            first += shard.num_records
+    except (AttributeError, TypeError):
+        return None
+    return None
 
 
 def check_record(record: Mapping, *, where: str, index: int, allow_nonfinite: bool = False) -> dict:
@@ -305,10 +325,8 @@ def check_record(record: Mapping, *, where: str, index: int, allow_nonfinite: bo
         raise DataError(f"{where}: empty point cloud")
     if not allow_nonfinite and not np.isfinite(points).all():
         raise DataError(f"{where}: points_cam has NaN or infinite values")
-    K = np.asarray(record["K"], dtype=np.float64)
-    T = np.asarray(record["T_cam_lidar"], dtype=np.float64)
-    if K.shape != (3, 3) or T.shape != (4, 4) or not (np.isfinite(K).all() and np.isfinite(T).all()):
-        raise DataError(f"{where}: K must be finite (3, 3) and T_cam_lidar finite (4, 4), got {K.shape}, {T.shape}")
+    K = check_intrinsics(record["K"], where)
+    T = check_extrinsic(record["T_cam_lidar"], where)
     return {"image": image, "points_cam": points, "K": K, "T_cam_lidar": T, "index": index}
 
 

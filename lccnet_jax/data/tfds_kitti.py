@@ -68,6 +68,7 @@ from lccnet_jax.data import kitti, kitti_calib
 from lccnet_jax.data.record import Frame
 from lccnet_jax.data.tfds_writer import StreamingSplitsMixin
 from lccnet_jax.errors import ConfigError, DataError
+from lccnet_jax.geometry.checks import transform_points_np
 
 PathLike = str | os.PathLike
 
@@ -176,8 +177,7 @@ def example_to_frame(example: dict) -> Frame:
     """
     T = np.asarray(example["T_cam_lidar"], dtype=np.float64)
     points_cam = np.asarray(example["points_cam"], dtype=np.float32)
-    R, t = T[:3, :3], T[:3, 3]
-    points_lidar = (points_cam.astype(np.float64) - t) @ R  # R^T (p - t), rows
+    points_lidar = transform_points_np(T, points_cam, inverse=True)
     return Frame(
         image=np.asarray(example["image"]),
         points_lidar=points_lidar.astype(np.float32),

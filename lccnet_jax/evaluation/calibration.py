@@ -31,7 +31,7 @@ from lccnet_jax.data.batch import make_example, pad_batch, stack_examples
 from lccnet_jax.data.kitti import EGO_HALF_EXTENT_M, outside_ego_box
 from lccnet_jax.errors import DataError
 from lccnet_jax.evaluation import report
-from lccnet_jax.evaluation.metrics import METRICS, MIN_VISIBLE_POINTS, error_metrics
+from lccnet_jax.evaluation.metrics import METRICS, MIN_VISIBLE_POINTS, error_metrics, residual_from_extrinsics
 from lccnet_jax.geometry import (
     NEAR_PLANE_M,
     check_extrinsic,
@@ -39,6 +39,7 @@ from lccnet_jax.geometry import (
     matrix_to_quat,
     project_points,
     roll_pitch_yaw,
+    transform_points_np,
     visible_mask,
 )
 from lccnet_jax.refine import multi_frame_median, refine
@@ -55,9 +56,9 @@ def _rotation_summary(T: np.ndarray) -> dict:
 
 
 def _deviation(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
-    """``(..., 2)``: translation difference (cm) and rotation angle (deg) between extrinsics (axes broadcast)."""
-    angle_deg = error_metrics(T_a @ np.linalg.inv(T_b))[..., METRICS.index("ER_deg")]
-    return np.stack([np.linalg.norm(T_a[..., :3, 3] - T_b[..., :3, 3], axis=-1) * 100.0, angle_deg], axis=-1)
+    """``(..., 2)``: Et (cm) and ER (deg) of the residual ``T_a @ inv(T_b)`` (the project's error rule; axes broadcast)."""
+    errors = error_metrics(residual_from_extrinsics(T_a, T_b))
+    return np.stack([errors[..., METRICS.index("Et_cm")], errors[..., METRICS.index("ER_deg")]], axis=-1)
 
 
 def _check_frames(images, scans, K, T_init, names) -> tuple[list[str], np.ndarray, np.ndarray]:
@@ -79,7 +80,7 @@ def _frame_points(name, image, scan, T_init, canvas_hw) -> tuple[np.ndarray, np.
                          f"{canvas_hw[1]}x{canvas_hw[0]} canvas (resize it, or pass --canvas_hw)")
     pts = np.asarray(scan, np.float64)[:, :3]
     pts = pts[outside_ego_box(pts)]
-    cam = pts @ T_init[:3, :3].T + T_init[:3, 3]
+    cam = transform_points_np(T_init, pts)
     if cam.shape[0] == 0 or not (cam[:, 2] > NEAR_PLANE_M).any():
         raise DataError(f"frame {name}: all {cam.shape[0]} points (outside the {EGO_HALF_EXTENT_M} m ego box) are "
                          "behind the camera under the initial extrinsic; check T_cam_lidar's direction "

@@ -11,7 +11,7 @@ extrinsic are (:func:`check_intrinsics`, :func:`check_extrinsic`; numpy, for
 inputs a user gives).
 """
 
-from lccnet_jax.geometry.checks import check_extrinsic, check_intrinsics
+from lccnet_jax.geometry.checks import check_extrinsic, check_intrinsics, transform_points_np
 from lccnet_jax.geometry.decalibration import (
     decalibration_from_params,
     init_from_params,
@@ -59,7 +59,7 @@ from lccnet_jax.geometry.se3 import (
 
 __all__ = [
     "CANVAS_HW", "DEPTH_SCALE_M", "IMAGENET_MEAN", "IMAGENET_STD", "NEAR_PLANE_M", "NETWORK_HW",
-    "check_extrinsic", "check_intrinsics",
+    "check_extrinsic", "check_intrinsics", "transform_points_np",
     "decalibration_from_params", "depth_image", "euler_xyz_to_matrix", "init_from_params",
     "matrix_to_quat", "native_mask", "normalize_image", "pad_to_canvas", "prepare_depth", "depth_input", "RESAMPLE_MODES",
     "prepare_rgb", "project_points", "quat_angle", "quat_conjugate", "quat_multiply",

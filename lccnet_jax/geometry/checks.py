@@ -1,7 +1,9 @@
-"""The one check of a camera matrix ``K`` and a rigid extrinsic ``T`` given by a user (host-side numpy).
+"""Host-side numpy for a user's camera and extrinsic: the one check of ``K`` and ``T``, and ``T`` applied to points.
 
-Both raise :class:`lccnet_jax.errors.DataError` naming the argument (and
-where it came from, e.g. a calibration file) and return float64 copies.
+The checks raise :class:`lccnet_jax.errors.DataError` naming the argument
+(and where it came from, e.g. a calibration file) and return float64
+copies. :func:`transform_points_np` is the one host rigid transform of a
+numpy cloud (the on-device one is :func:`lccnet_jax.geometry.transform_points`).
 """
 
 from __future__ import annotations
@@ -63,3 +65,26 @@ def check_extrinsic(T, where: str | None = None, *, name: str = "T_cam_lidar") -
             f"last row {T[3].tolist()}"
         )
     return T
+
+
+def transform_points_np(T, points, *, inverse: bool = False) -> np.ndarray:
+    """``T @ p`` (or ``inv(T) @ p``) for a numpy cloud, in float64.
+
+    Column-wise sums instead of a ``(N, 3) @ (3, 3)`` product, which numpy
+    runs several times slower for tall matrices.
+
+    Args:
+      T: ``(4, 4)`` rigid transform (only ``R = T[:3, :3]`` and ``t = T[:3, 3]`` are read).
+      points: ``(N, >= 3)`` points; columns past the third are ignored.
+      inverse: apply ``inv(T)``: ``R^T (p - t)``.
+
+    Returns:
+      ``(N, 3)`` float64.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    x = np.asarray(points, dtype=np.float64)[:, :3]
+    R, t = T[:3, :3], T[:3, 3]
+    if inverse:
+        x = x - t
+        return x[:, 0:1] * R[0] + x[:, 1:2] * R[1] + x[:, 2:3] * R[2]
+    return x[:, 0:1] * R[:, 0] + x[:, 1:2] * R[:, 1] + x[:, 2:3] * R[:, 2] + t
