@@ -98,12 +98,11 @@ def _main(argv) -> int:
     params = decal_csv.load_or_create_decalibrations(
         csv_path, n, max_translation_m=fv.max_translation_m, max_rotation_deg=fv.max_rotation_deg, seed=fv.seed,
         allow_extra_rows=True)
-    run = ev.evaluate(chain.model, chain.variables, batches, params, batch_size=fv.batch_size,
-                      max_frames=fv.num_frames, multi_frame_trials=fv.multi_frame_trials,
-                      multi_frame_frames=fv.multi_frame_frames, num_overlays=fv.num_overlays,
-                      timing_repeats=fv.timing_repeats, resample=inputs.resample,
-                      refine={} if fv.refine else None, refine_frames=fv.refine_frames,
-                      refine_start=fv.refine_start)
+    run = ev.evaluate(chain.model, chain.variables, batches, params, ev.EvalOptions(
+        batch_size=fv.batch_size, max_frames=fv.num_frames, multi_frame_trials=fv.multi_frame_trials,
+        multi_frame_frames=fv.multi_frame_frames, num_overlays=fv.num_overlays, timing_repeats=fv.timing_repeats,
+        resample=inputs.resample, refine={} if fv.refine else None, refine_frames=fv.refine_frames,
+        refine_start=fv.refine_start))
     config = dict(fv.flag_values_dict(), builder_config=builder_config(fv.dataset, fv.builder_config), stage_sources=chain.sources,
                   inputs=dict(inputs.to_json(), origin=inputs.origin), input_overrides=overrides,
                   decalibration_csv=str(csv_path), num_records=n)

@@ -11,9 +11,10 @@ Variants (each one jitted function, timed with ``block_until_ready``):
   ``(B,256,512,3)`` / ``(B,256,512,1)``.
 - ``fused``: the same forward with BatchNorm folded into the convs
   (``fold_batchnorm`` + ``LCCNet(fused_bn=True)``).
-- ``stage``: the full on-device stage: ``geometry.depth_image`` of a 120k-point
-  cloud on the 384x1280 canvas, ``prepare_rgb`` / ``prepare_depth`` and the
-  fused forward.
+- ``stage``: the full on-device stage as the chain runs it: a 120k-point KITTI
+  cloud and image on the 384x1280 canvas (``data.batch.make_example``),
+  ``train.step.network_inputs`` (Z-buffer and image at the network input,
+  ``--resample``) and the fused forward.
 - ``stage_unfused``: the same with the plain forward.
 - ``--torch``: the plain-PyTorch reference (``tests/torch_reference.py``,
   2 threads, eval, ``no_grad``) at 256x512, same machine and moment, as the
@@ -60,6 +61,8 @@ def _parse() -> argparse.Namespace:
     p.add_argument("--variants", nargs="+", default=["forward", "fused", "stage"],
                    choices=["forward", "fused", "stage", "stage_unfused"])
     p.add_argument("--checkpoint", default=None, help="converted orbax dir or original .tar")
+    p.add_argument("--resample", default="original", choices=["original", "antialias"],
+                   help="the stage's input preparation (as the checkpoint was trained)")
     p.add_argument("--torch", action="store_true", help="also time the plain-PyTorch reference")
     p.add_argument("--torch-threads", type=int, default=2)
     p.add_argument("--torch-device", default="cpu", help="device of the torch reference (cpu, cuda)")
@@ -112,7 +115,10 @@ def random_variables(model: LCCNet, seed: int = 0) -> dict:
 
 
 def stage_inputs(batch: int, seed: int = 0) -> tuple[dict, str]:
-    """Canvas image, 120k-point cloud in the camera frame, K, native size."""
+    """A batch as eval.py builds it (:func:`lccnet_jax.data.batch.make_example`): a KITTI frame (or a random
+    cloud and image without the sample), canvas, padded / cropped cloud, K, native size."""
+    from lccnet_jax.data.batch import make_example, stack_batch
+
     rng = np.random.default_rng(seed)
     root = pathlib.Path(os.environ.get("LCCNET_KITTI_DIR", REPO.parent / "shared" / "kitti"))
     seq = root / "odometry" / "sequences" / "90"
@@ -121,30 +127,27 @@ def stage_inputs(batch: int, seed: int = 0) -> tuple[dict, str]:
         from lccnet_jax.data.kitti import KittiOdometry
 
         frame = KittiOdometry(root / "odometry", "90")[0]
-        pts = frame.points_cam.astype(np.float32)
-        image, K = frame.image, frame.K.astype(np.float32)
+        pts, image, K, T = frame.points_cam, frame.image, frame.K, frame.T_cam_lidar
         source = f"KITTI {seq}/{frame.frame_id} ({len(pts)} points)"
     else:
         n = NUM_POINTS
         pts = np.stack([rng.uniform(-20, 20, n), rng.uniform(-2, 2, n), rng.uniform(1, 70, n)], -1).astype(np.float32)
         image = rng.integers(0, 255, (375, 1242, 3), dtype=np.uint8)
-        K = np.array([[721.5, 0, 609.6], [0, 721.5, 172.9], [0, 0, 1]], np.float32)
-    valid = np.zeros(NUM_POINTS, bool)
-    valid[: min(len(pts), NUM_POINTS)] = True
-    cloud = np.zeros((NUM_POINTS, 3), np.float32)
-    cloud[: min(len(pts), NUM_POINTS)] = pts[:NUM_POINTS]
-    canvas = np.zeros(geometry.CANVAS_HW + (3,), np.uint8)
-    canvas[: image.shape[0], : image.shape[1]] = image
-    rep = lambda a: np.repeat(a[None], batch, 0)  # noqa: E731
-    return {"image": rep(canvas), "points_cam": rep(cloud), "valid": rep(valid), "K": rep(K),
-            "native_hw": rep(np.array(image.shape[:2], np.int32))}, source
+        K, T = np.array([[721.5, 0, 609.6], [0, 721.5, 172.9], [0, 0, 1]]), np.eye(4)
+    example = make_example(image, pts, K=K, T_cam_lidar=T, index=0, num_points=NUM_POINTS,
+                           canvas_hw=geometry.CANVAS_HW, rng=np.random.default_rng([seed, 0]))
+    return stack_batch([example] * batch), source
 
 
-def make_stage(model: LCCNet):
-    def stage(variables, image, points_cam, valid, K, native_hw):
-        depth = geometry.depth_image(points_cam, K, image_hw=geometry.CANVAS_HW, valid=valid)
-        rgb_in = geometry.prepare_rgb(image, native_hw=native_hw)
-        depth_in = geometry.prepare_depth(depth, native_hw=native_hw)
+def make_stage(model: LCCNet, resample: str):
+    """One chain stage as the chain runs it: :func:`lccnet_jax.train.step.network_inputs` (identity
+    decalibration), then the network."""
+    from lccnet_jax.train.step import network_inputs
+
+    def stage(variables, batch):
+        eye = jnp.broadcast_to(jnp.eye(4), batch["K"].shape[:1] + (4, 4))
+        rgb_in, depth_in = network_inputs(batch, eye, canvas_hw=geometry.CANVAS_HW, input_hw=tuple(model.input_hw),
+                                          resample=resample)
         return model.apply(variables, rgb_in, depth_in, train=False)
 
     return jax.jit(stage)
@@ -221,11 +224,11 @@ def main(args: argparse.Namespace) -> dict:
         result["cloud"] = source
         rgb = jax.random.normal(jax.random.key(0), (batch, 256, 512, 3))
         depth = jax.random.uniform(jax.random.key(1), (batch, 256, 512, 1))
-        stage_args = [jnp.asarray(inputs[k]) for k in ("image", "points_cam", "valid", "K", "native_hw")]
+        stage_batch = {k: jnp.asarray(inputs[k]) for k in ("image", "points_cam", "valid", "K", "native_hw")}
         jobs = {"forward": (forward[model], (variables, rgb, depth)),
                 "fused": (forward[fused], (fused_vars, rgb, depth)),
-                "stage": (make_stage(fused), (fused_vars, *stage_args)),
-                "stage_unfused": (make_stage(model), (variables, *stage_args))}
+                "stage": (make_stage(fused, args.resample), (fused_vars, stage_batch)),
+                "stage_unfused": (make_stage(model, args.resample), (variables, stage_batch))}
         timed = time_round_robin({name: jobs[name] for name in args.variants}, runs=args.runs, warmup=args.warmup)
         for name, stats in timed.items():
             row = {"variant": name, "batch": batch, **stats}

@@ -84,9 +84,9 @@ def _one(checkpoint: str, index: int, mode: str, fv) -> dict:
             num_frames=fv.num_frames, image_source=mode, image_shift=fv.image_shift)
         params = decal_csv.generate_decalibrations(n, max_translation_m=max_t, max_rotation_deg=max_r,
                                                    seed=1000 * index + seed)
-        run = ev.evaluate(chain.model, chain.variables, batches, params, batch_size=fv.batch_size,
-                          max_frames=fv.num_frames, multi_frame_trials=0, num_overlays=0, timing_repeats=0,
-                          resample=chain.inputs.resample)
+        run = ev.evaluate(chain.model, chain.variables, batches, params, ev.EvalOptions(
+            batch_size=fv.batch_size, max_frames=fv.num_frames, multi_frame_trials=0, num_overlays=0,
+            timing_repeats=0, resample=chain.inputs.resample))
         residuals.append(run.residuals[:, run.visible > MIN_VISIBLE_POINTS])
     return np.concatenate(residuals, axis=1)
 

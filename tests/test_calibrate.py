@@ -55,7 +55,15 @@ def kitti_pairs(kitti_dir):
 # ----------------------------------------------------------------------------- inputs
 
 
-def test_read_calibration_json_and_kitti(tmp_path, kitti_dir):
+def test_read_calibration_kitti_files(kitti_dir):
+    """KITTI odometry calib.txt and object calib give the readers' values."""
+    np.testing.assert_array_equal(rig.read_calibration(kitti_dir / SEQ / "calib.txt")[1],
+                                  kitti_calib.odometry_calibration(kitti_dir / SEQ / "calib.txt")[1])
+    obj = kitti_dir / "object/training/calib/000001.txt"
+    np.testing.assert_array_equal(rig.read_calibration(obj)[0], kitti_calib.object_calibration(obj)[0])
+
+
+def test_read_calibration_json(tmp_path):
     K = [[700.0, 0, 600], [0, 700, 180], [0, 0, 1]]
     T = np.eye(4)
     T[:3, 3] = [0.1, -0.2, 0.3]
@@ -64,11 +72,6 @@ def test_read_calibration_json_and_kitti(tmp_path, kitti_dir):
     K2, T2 = rig.read_calibration(good)
     np.testing.assert_array_equal(K2, K)
     np.testing.assert_array_equal(T2, T)
-    # KITTI odometry calib.txt and object calib give the readers' values.
-    np.testing.assert_array_equal(rig.read_calibration(kitti_dir / SEQ / "calib.txt")[1],
-                                  kitti_calib.odometry_calibration(kitti_dir / SEQ / "calib.txt")[1])
-    obj = kitti_dir / "object/training/calib/000001.txt"
-    np.testing.assert_array_equal(rig.read_calibration(obj)[0], kitti_calib.object_calibration(obj)[0])
 
     bad_k = tmp_path / "bad_k.json"
     bad_k.write_text(json.dumps({"K": [[700.0, 0, 600], [0, 700, 180]], "T_cam_lidar": T.tolist()}))
@@ -88,15 +91,17 @@ def test_read_calibration_json_and_kitti(tmp_path, kitti_dir):
         rig.read_calibration(tmp_path / "nope.json")
 
 
-def test_read_scan_npy_and_bin(tmp_path, kitti_dir):
+def test_read_scan_npy_and_bin(tmp_path):
     pts = np.random.default_rng(0).normal(size=(50, 4)).astype(np.float32)
     np.save(tmp_path / "s.npy", pts)
     np.testing.assert_array_equal(rig.read_scan(tmp_path / "s.npy"), pts[:, :3])
     np.save(tmp_path / "bad.npy", pts[:, :2])
     with pytest.raises(ValueError, match="expected an \\(N, 3\\) or \\(N, 4\\) array"):
         rig.read_scan(tmp_path / "bad.npy")
-    scan = rig.read_scan(kitti_dir / SEQ / "velodyne/000000.bin")
-    assert scan.shape[1] == 3 and scan.dtype == np.float32
+    pts.astype("<f4").tofile(tmp_path / "s.bin")  # a KITTI velodyne file: float32 x, y, z, reflectance
+    scan = rig.read_scan(tmp_path / "s.bin")
+    assert scan.dtype == np.float32
+    np.testing.assert_array_equal(scan, pts[:, :3])
 
 
 def test_calibrate_input_errors(kitti_pairs):
@@ -264,7 +269,6 @@ def test_cli_refine_alone_recovers_a_known_extrinsic(tmp_path, capsys):
     assert "refined T_cam_lidar (edge alignment)" in capsys.readouterr().out
 
 
-def test_cli_without_checkpoints_or_refine_is_one_error(tmp_path, capsys, kitti_dir):
-    seq = kitti_dir / "odometry" / "sequences" / "90"
-    assert cli.main([f"--kitti_dir={seq}", "--frames=0"]) == 1
+def test_cli_without_checkpoints_or_refine_is_one_error(tmp_path, capsys):
+    assert cli.main([f"--kitti_dir={tmp_path}", "--frames=0"]) == 1
     assert "pass --checkpoints (the stage models), or --refine" in capsys.readouterr().err

@@ -182,7 +182,7 @@ def _tiny_run(frames, params, **options):
     model = LCCNetTiny()
     stacked = stack_variables([random_variables(model, 0), random_variables(model, 1)])
     batches = data_batch.frame_batches(frames, batch_size=2, num_points=1024, canvas_hw=CANVAS_HW, seed=0)
-    return ev.evaluate(model, stacked, batches, params, batch_size=2, **options)
+    return ev.evaluate(model, stacked, batches, params, ev.EvalOptions(batch_size=2, **options))
 
 
 @pytest.fixture(scope="module")
@@ -489,8 +489,9 @@ def test_refine_adds_the_edge_alignment_row_that_recovers_a_known_extrinsic(tmp_
     removes at least 40 % of its start error (one small frame leaves roll weakly pinned).
     """
     model, stacked, batch, params = _two_box_scenes([0.0, 0.0, 0.0])
-    run = ev.evaluate(model, stacked, [batch], params, batch_size=2, multi_frame_trials=1, multi_frame_frames=2,
-                      num_overlays=1, timing_repeats=0, refine={}, refine_frames=2)
+    run = ev.evaluate(model, stacked, [batch], params, ev.EvalOptions(
+        batch_size=2, multi_frame_trials=1, multi_frame_frames=2, num_overlays=1, timing_repeats=0, refine={},
+        refine_frames=2))
     assert run.names == ["initial", "stage 1", "refined"]
     initial, stage, refined = run.errors  # (3, frames, metrics)
     np.testing.assert_allclose(stage, initial, atol=1e-3)  # the identity chain
@@ -515,8 +516,9 @@ def test_refine_from_the_initial_extrinsic_is_the_alignment_alone():
     < 4 cm / 0.25 deg from the true one, as in the test above.
     """
     model, stacked, batch, params = _two_box_scenes([1.0, 0.0, 0.0])
-    run = ev.evaluate(model, stacked, [batch], params, batch_size=2, multi_frame_trials=1, multi_frame_frames=2,
-                      num_overlays=1, timing_repeats=0, refine={}, refine_frames=2, refine_start="initial")
+    run = ev.evaluate(model, stacked, [batch], params, ev.EvalOptions(
+        batch_size=2, multi_frame_trials=1, multi_frame_frames=2, num_overlays=1, timing_repeats=0, refine={},
+        refine_frames=2, refine_start="initial"))
     assert run.names == ["initial", "stage 1", "aligned"]
     assert run.errors[1, :, 0].min() > 90.0  # the chain's estimate is about 1 m off
     mf = {row["name"]: row["metrics"] for row in run.summary["multi_frame"]["table"]}
@@ -524,4 +526,4 @@ def test_refine_from_the_initial_extrinsic_is_the_alignment_alone():
     assert run.summary["refined"]["start"] == "initial" and run.summary["num_stages"] == 1
     assert run.overlays[0][4][2] == "aligned extrinsic"
     with pytest.raises(ConfigError, match="refine_start"):
-        ev.evaluate(model, stacked, [batch], params, batch_size=2, refine={}, refine_start="network")
+        ev.EvalOptions(batch_size=2, refine={}, refine_start="network")

@@ -91,8 +91,8 @@ def test_evaluation_with_shifted_images_equals_frames_swapped_by_hand():
 
     def run(source):
         batches = data_batch.frame_batches(source, batch_size=2, num_points=50, canvas_hw=(64, 128), seed=0)
-        return ev.evaluate(model, stacked, batches, params, batch_size=2, multi_frame_trials=0, num_overlays=0,
-                           timing_repeats=0).residuals
+        return ev.evaluate(model, stacked, batches, params, ev.EvalOptions(
+            batch_size=2, multi_frame_trials=0, num_overlays=0, timing_repeats=0)).residuals
 
     by_hand, shifted, own = run(swapped), run(ImageSource(frames, "shifted", shift=3)), run(frames)
     np.testing.assert_array_equal(shifted, by_hand)

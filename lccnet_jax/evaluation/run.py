@@ -5,7 +5,7 @@ library a notebook can call too:
 
 - :func:`open_batches`: the batches of an evaluation source (a KITTI folder,
   a TFDS dataset, noise frames), built by :mod:`lccnet_jax.data.batch`.
-- :func:`evaluate`: runs the jitted chain (:func:`lccnet_jax.refine.refine_decalibrated`)
+- :func:`evaluate` (options in :class:`EvalOptions`): runs the jitted chain (:func:`lccnet_jax.refine.refine_decalibrated`)
   over batches, each frame starting from its row of the decalibration CSV, and
   returns the per-frame errors after every stage, the tables, the multi-frame
   analysis and the timing.
@@ -205,48 +205,15 @@ def _select_records(batch: dict, params: np.ndarray, *, max_frames: int, batch_s
     return pad_batch(batch, batch_size)
 
 
-def _multi_frame_batch(compiled, stacked_variables, args: dict, batch: dict, n: int, G_trials: np.ndarray,
-                       mf: list[dict], *, frames: int) -> None:
-    """Runs the chain on the batch's first ``n`` records under each trial's fixed decalibration.
-
-    Only records with an index below ``frames`` take part; their estimates,
-    true extrinsics and visible-point counts are appended to ``mf[trial]``.
-    """
-    in_mf = batch["index"][:n] < frames
-    if len(G_trials) and in_mf.any():
-        for j in range(len(G_trials)):
-            args_j = dict(args, G=jnp.asarray(np.broadcast_to(G_trials[j], args["G"].shape), jnp.float32))
-            out_j, vis_j = jax.device_get(compiled(stacked_variables, **args_j))
-            mf[j]["T_hat"].append(np.asarray(out_j.T_cam_lidar, np.float64)[:, :n][:, in_mf])
-            mf[j]["T_true"].append(batch["T_cam_lidar"][:n][in_mf].astype(np.float64))
-            mf[j]["visible"].append(np.asarray(vis_j)[:n][in_mf])
-            mf[j]["index"].append(batch["index"][:n][in_mf])
+REFINED = "refined"  # the row label of the edge alignment after the last stage
+ALIGNMENT_ROWS = {"chain": REFINED, "initial": "aligned"}  # refine_start -> the alignment's row label
 
 
-def evaluate(
-    model,
-    stacked_variables: dict,
-    batches: Iterable[dict],
-    decalibration_params: np.ndarray,
-    *,
-    batch_size: int,
-    max_frames: int = 0,
-    multi_frame_trials: int = 10,
-    multi_frame_frames: int = 100,
-    num_overlays: int = 3,
-    timing_repeats: int = 5,
-    resample: str = "original",
-    refine: dict | None = None,
-    refine_frames: int = 10,
-    refine_start: str = "chain",
-) -> EvalRun:
-    """Runs the chain over the batches and scores every stage.
+@dataclasses.dataclass(frozen=True)
+class EvalOptions:
+    """How :func:`evaluate` runs (everything but the model, the batches and the decalibrations).
 
-    Args:
-      model: the ``LCCNet`` of all stages.
-      stacked_variables: stacked stage variables (:func:`lccnet_jax.refine.stack_variables`).
-      batches: batches in the pipeline's contract (``index`` = CSV id).
-      decalibration_params: ``(n, 6)`` ``H_init`` parameters; row ``i`` for record ``i``.
+    Attributes:
       batch_size: the compiled batch size (short batches are padded).
       max_frames: stop after records ``0 .. max_frames - 1`` (0 = all).
       multi_frame_trials: fixed miscalibrations of the multi-frame analysis (0 = off).
@@ -265,23 +232,84 @@ def evaluate(
         estimate (row ``refined``); ``"initial"``: from the initial
         decalibrated extrinsic, the network unused (row ``aligned``: the
         alignment alone, from the same starts).
+    """
+
+    batch_size: int
+    max_frames: int = 0
+    multi_frame_trials: int = 10
+    multi_frame_frames: int = 100
+    num_overlays: int = 3
+    timing_repeats: int = 5
+    resample: str = "original"
+    refine: dict | None = None
+    refine_frames: int = 10
+    refine_start: str = "chain"
+
+    def __post_init__(self):
+        if self.refine_start not in ALIGNMENT_ROWS:
+            raise ConfigError(f"refine_start must be one of {sorted(ALIGNMENT_ROWS)}, got {self.refine_start!r}")
+
+
+class _Collected:
+    """What one pass over the batches collects, frames in evaluation order (the accumulator of :func:`evaluate`)."""
+
+    def __init__(self, trials: int, *, keep_frames: bool):
+        self.indices, self.visible, self.residuals, self.T_hat, self.overlays = [], [], [], [], []
+        self.loop_ms: list[float] = []
+        self.trials = [{"T_hat": [], "T_true": [], "visible": [], "index": []} for _ in range(trials)]
+        self.frames: dict = {}  # record index -> (image, LiDAR-frame cloud, K, T_true), for the edge alignment
+        self.keep_frames = keep_frames
+
+    def add_batch(self, batch: dict, n: int, G: np.ndarray, out, visible, *, num_overlays: int) -> None:
+        """The chain's result on the batch's first ``n`` (real) records."""
+        self.indices.append(batch["index"][:n])
+        self.visible.append(np.asarray(visible)[:n])
+        self.residuals.append(np.concatenate([np.linalg.inv(G)[None], np.asarray(out.RT, np.float64)], axis=0)[:, :n])
+        self.T_hat.append(np.asarray(out.T_cam_lidar, np.float64)[:, :n])
+        for b in range(n):
+            if len(self.overlays) < num_overlays and visible[b] > M.MIN_VISIBLE_POINTS:
+                self.overlays.append(_overlay_item(batch, b, G[b], np.asarray(out.G_hat[-1, b], np.float64)))
+        if self.keep_frames:
+            self.frames.update((int(batch["index"][b]), _frame_data(batch, b)) for b in range(n))
+
+    def add_trial(self, j: int, batch: dict, n: int, out, visible, *, frames: int) -> None:
+        """Trial ``j``'s chain result on the batch's records with an index below ``frames``."""
+        in_mf = batch["index"][:n] < frames
+        trial = self.trials[j]
+        trial["T_hat"].append(np.asarray(out.T_cam_lidar, np.float64)[:, :n][:, in_mf])
+        trial["T_true"].append(batch["T_cam_lidar"][:n][in_mf].astype(np.float64))
+        trial["visible"].append(np.asarray(visible)[:n][in_mf])
+        trial["index"].append(batch["index"][:n][in_mf])
+
+
+def evaluate(
+    model,
+    stacked_variables: dict,
+    batches: Iterable[dict],
+    decalibration_params: np.ndarray,
+    options: EvalOptions,
+) -> EvalRun:
+    """Runs the chain over the batches and scores every stage.
+
+    Args:
+      model: the ``LCCNet`` of all stages.
+      stacked_variables: stacked stage variables (:func:`lccnet_jax.refine.stack_variables`).
+      batches: batches in the pipeline's contract (``index`` = CSV id).
+      decalibration_params: ``(n, 6)`` ``H_init`` parameters; row ``i`` for record ``i``.
+      options: :class:`EvalOptions`.
 
     Returns:
       :class:`EvalRun`.
     """
     params = np.asarray(decalibration_params, np.float64)
     k = num_stages(stacked_variables)
-    trials = min(int(multi_frame_trials), params.shape[0])
-    if refine_start not in ALIGNMENT_ROWS:
-        raise ConfigError(f"refine_start must be one of {sorted(ALIGNMENT_ROWS)}, got {refine_start!r}")
+    trials = min(int(options.multi_frame_trials), params.shape[0])
     G_trials = _decalibrations(params[:trials]) if trials else np.zeros((0, 4, 4))
-    compiled, timing, loop_ms = None, {}, []
-    idx, vis, res, T_hat, overlays = [], [], [], [], []
-    mf = [{"T_hat": [], "T_true": [], "visible": [], "index": []} for _ in range(trials)]
-    frames = {}  # record index -> (image, LiDAR-frame cloud, K, T_true), for the edge alignment
+    got = _Collected(trials, keep_frames=options.refine is not None)
+    compiled, timing = None, {}
     wall0 = time.perf_counter()
     for batch in batches:
-        selected = _select_records(batch, params, max_frames=max_frames, batch_size=batch_size)
+        selected = _select_records(batch, params, max_frames=options.max_frames, batch_size=options.batch_size)
         if selected is None:
             break
         batch, mask = selected
@@ -289,52 +317,51 @@ def evaluate(
         G = _decalibrations(params[batch["index"]])
         args = _device_args(batch, G)
         if compiled is None:
-            compiled, timing = _time_chain(model, stacked_variables, args, repeats=timing_repeats, batch_size=batch_size,
-                                           resample=resample)
+            compiled, timing = _time_chain(model, stacked_variables, args, repeats=options.timing_repeats,
+                                           batch_size=options.batch_size, resample=options.resample)
         t0 = time.perf_counter()
         out, visible = jax.device_get(compiled(stacked_variables, **args))
-        loop_ms.append((time.perf_counter() - t0) * 1e3)
-        idx.append(batch["index"][:n])
-        vis.append(np.asarray(visible)[:n])
-        res.append(np.concatenate([np.linalg.inv(G)[None], np.asarray(out.RT, np.float64)], axis=0)[:, :n])
-        T_hat.append(np.asarray(out.T_cam_lidar, np.float64)[:, :n])
-        for b in range(n):
-            if len(overlays) < num_overlays and visible[b] > M.MIN_VISIBLE_POINTS:
-                overlays.append(_overlay_item(batch, b, G[b], np.asarray(out.G_hat[-1, b], np.float64)))
-        _multi_frame_batch(compiled, stacked_variables, args, batch, n, G_trials, mf, frames=multi_frame_frames)
-        if refine is not None:
-            frames.update((int(batch["index"][b]), _frame_data(batch, b)) for b in range(n))
+        got.loop_ms.append((time.perf_counter() - t0) * 1e3)
+        got.add_batch(batch, n, G, out, visible, num_overlays=options.num_overlays)
+        if (batch["index"][:n] < options.multi_frame_frames).any():
+            for j in range(trials):
+                args_j = dict(args, G=jnp.asarray(np.broadcast_to(G_trials[j], args["G"].shape), jnp.float32))
+                out_j, vis_j = jax.device_get(compiled(stacked_variables, **args_j))
+                got.add_trial(j, batch, n, out_j, vis_j, frames=options.multi_frame_frames)
     if compiled is None:
         raise DataError("no frame to evaluate (empty split or max_frames excludes every record)")
     timing["eval_wall_s"] = time.perf_counter() - wall0
-    timing["loop_ms_per_batch_with_transfer"] = float(np.median(loop_ms))
+    timing["loop_ms_per_batch_with_transfer"] = float(np.median(got.loop_ms))
+    return _scored(got, G_trials, k, options, timing)
 
-    indices, visible = np.concatenate(idx), np.concatenate(vis)
-    residuals = np.concatenate(res, axis=1)
-    T_hat = np.concatenate(T_hat, axis=1)
-    names = M.stage_names(k)
-    refined_info = None
-    if refine is not None:
+
+def _scored(got: _Collected, G_trials: np.ndarray, k: int, options: EvalOptions, timing: dict) -> EvalRun:
+    """The errors, tables and multi-frame analysis of a pass (and the edge alignment, if asked for)."""
+    indices, visible = np.concatenate(got.indices), np.concatenate(got.visible)
+    residuals = np.concatenate(got.residuals, axis=1)
+    T_hat = np.concatenate(got.T_hat, axis=1)
+    names, overlays, refined_info = M.stage_names(k), got.overlays, None
+    if options.refine is not None:
         t0 = time.perf_counter()
-        T_start = T_hat[-1] if refine_start == "chain" else _initial_extrinsics(frames, indices, residuals[0])
-        E_refined, refined_info = _refine_each_frame(frames, indices, visible, T_start, refine)
-        refined_info["start"] = refine_start
+        start = options.refine_start
+        T_start = T_hat[-1] if start == "chain" else _initial_extrinsics(got.frames, indices, residuals[0])
+        E_refined, refined_info = _refine_each_frame(got.frames, indices, visible, T_start, options.refine)
+        refined_info["start"] = start
         residuals = np.concatenate([residuals, E_refined[None]], axis=0)
-        names = names + [ALIGNMENT_ROWS[refine_start]]
+        names = names + [ALIGNMENT_ROWS[start]]
         timing["refine_wall_s"] = time.perf_counter() - t0
         overlays = [_with_refined(item, E_refined[list(indices).index(item[0])], f"{names[-1]} extrinsic")
                     for item in overlays]
     errors = M.error_metrics(residuals)
-    multi_frame = _multi_frame_summary(mf, G_trials, frames=multi_frame_frames, names=names, refine=refine,
-                                       frame_data=frames, refine_frames=refine_frames, refine_start=refine_start)
+    multi_frame = _multi_frame_summary(got.trials, G_trials, frames=options.multi_frame_frames, names=names,
+                                       refine=options.refine, frame_data=got.frames,
+                                       refine_frames=options.refine_frames, refine_start=options.refine_start)
     summary = _summary(indices, visible, residuals, errors, names, multi_frame=multi_frame, timing=timing)
     if refined_info is not None:
         summary["refined"] = refined_info
     return EvalRun(indices, visible, residuals, errors, T_hat, summary, overlays, names)
 
 
-REFINED = "refined"  # the row label of the edge alignment after the last stage
-ALIGNMENT_ROWS = {"chain": REFINED, "initial": "aligned"}  # refine_start -> the alignment's row label
 
 
 def _initial_extrinsics(frames: dict, indices, E_initial: np.ndarray) -> np.ndarray:
