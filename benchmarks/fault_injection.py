@@ -1,7 +1,8 @@
 """Fault injection: SIGKILL the real ``train.py`` at random moments, restart it, compare with an uninterrupted run.
 
-    python benchmarks/fault_injection.py                      # 24 kills, seed 0
+    python benchmarks/fault_injection.py                      # 24 kills, seed 0, then the disk faults
     python benchmarks/fault_injection.py --kills=40 --seed=3 --out=/tmp/fi
+    python benchmarks/fault_injection.py --kills=0            # the disk faults only
 
 Two chains of runs, each against its own uninterrupted reference run of the
 same command:
@@ -26,6 +27,24 @@ iterator position of the last checkpoint must equal the reference bit for
 bit. Prints each kill's moment and what the next start did, and a summary;
 exits 1 when a restart crashed or a final state differs. No timing is
 asserted.
+
+Then faults on disk, each against the ``random`` reference (every
+checkpoint kept):
+
+- ``damaged``: the run as it stood after step 20, its newest step damaged
+  (the largest array file, the state's ``_METADATA``, ``meta/``, the data
+  position; each truncated, zeroed and deleted): the same command must
+  report the step in one warning line, resume from the step before and end
+  bit-identical to the reference;
+- ``disk full``: the same run on a tmpfs left with less room than one
+  checkpoint (root only): one error line naming the folder, the previous step
+  still readable; after the space is freed the same command ends
+  bit-identical;
+- ``bad record``: the ``tiny`` dataset's train shard with 4 KiB zeroed in the
+  middle: one error line naming the shard file, no traceback, nothing written
+  to the workdir's checkpoints lost;
+- ``nan record``: one record of the noise frames with a NaN point (the real
+  pipeline, in a child process): its step is skipped and counted, the run ends.
 """
 
 from __future__ import annotations
@@ -236,6 +255,152 @@ def run_chain(chain: str, kinds: list[str], rng: random.Random, *, out: pathlib.
     return {"records": records, "crashes": crashes, "identical": not diff, "leftovers": leftovers}
 
 
+def _copy_as_after(source: pathlib.Path, target: pathlib.Path, step: int) -> pathlib.Path:
+    """``target``: a copy of the run ``source`` as it stood after ``step`` (later checkpoints left out)."""
+    shutil.rmtree(target, ignore_errors=True)
+    shutil.copytree(source, target, ignore=lambda d, names: [
+        n for n in names if pathlib.Path(d).name == "checkpoints" and n.isdigit() and int(n) > step])
+    return target
+
+
+def _damage(path: pathlib.Path, how: str) -> None:
+    if how == "truncate":
+        os.truncate(path, path.stat().st_size // 2)
+    elif how == "zero":
+        path.write_bytes(bytes(path.stat().st_size))
+    else:
+        path.unlink()
+
+
+def _target(step_dir: pathlib.Path, which: str) -> pathlib.Path:
+    if which == "array":
+        files = [p for p in (step_dir / "state").rglob("*") if p.is_file() and p.parent.name == "d"]
+        return max(files, key=lambda p: p.stat().st_size)
+    return step_dir / {"state metadata": "state/_METADATA", "meta": "meta/metadata", "data position": "data/metadata"}[which]
+
+
+def _one_line_errors(lines: list[str]) -> list[str]:
+    return [x.strip() for x in lines if x.startswith("train.py: error:")]
+
+
+def disk_faults(out: pathlib.Path, *, steps: int, cache_dir: pathlib.Path) -> dict:
+    """The faults on disk (module docstring); returns counts and a row per fault."""
+    ref_dir = out / "disk_reference"
+    cmd_for = lambda w: train_command(w, chain="random", steps=steps, cache_dir=cache_dir) + [  # noqa: E731
+        "--config.train.keep_checkpoints=100"]
+    ref = launch(cmd_for(ref_dir), workdir=ref_dir, data_dir=None)
+    if ref["code"] != 0:
+        raise SystemExit(f"disk: the uninterrupted run failed:\n{''.join(ref['lines'][-40:])}")
+    final = ref_dir / "checkpoints" / str(steps)
+    after = steps // 2 - (steps // 2) % CHECKPOINT_EVERY
+    rows = []
+    for which in ("array", "state metadata", "meta", "data position"):
+        for how in ("truncate", "zero", "delete"):
+            work = _copy_as_after(ref_dir, out / "disk_damaged", after)
+            _damage(_target(work / "checkpoints" / str(after), which), how)
+            r = launch(cmd_for(work), workdir=work, data_dir=None)
+            warned = [x for x in r["lines"] if "is damaged" in x]
+            exact = r["code"] == 0 and not compare(work / "checkpoints" / str(steps), final)
+            kept = (work / "checkpoints" / ".damaged" / str(after)).is_dir()
+            rows.append({"fault": f"{which} {how}", "warning lines": len(warned), "start": r["start"],
+                         "resumed exactly": exact, "damaged step kept": kept})
+    rows.append(_full_disk(ref_dir, out, cmd_for, after=after, final=final, steps=steps))
+    rows.append(_bad_record(out, cache_dir))
+    rows.append(_nan_record(out))
+    for row in rows:
+        print(f"[disk] {row['fault']:24s} " + ", ".join(f"{k} {v}" for k, v in row.items() if k != "fault"), flush=True)
+    return {"rows": rows, "faults": len(rows),
+            "resumed exactly": sum(bool(r.get("resumed exactly")) for r in rows if "resumed exactly" in r),
+            "resumable": sum("resumed exactly" in r for r in rows),
+            "data lost": sum(bool(r.get("data lost")) for r in rows)}
+
+
+def _full_disk(ref_dir, out, cmd_for, *, after: int, final: pathlib.Path, steps: int) -> dict:
+    mount = out / "small_disk"
+    mount.mkdir(exist_ok=True)
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1024m", "tmpfs", str(mount)], capture_output=True)
+    if done.returncode != 0:
+        return {"fault": "disk full", "skipped": done.stderr.decode().strip()[:120]}
+    try:
+        work = _copy_as_after(ref_dir, mount / "run", after)
+        step_size = sum(p.stat().st_size for p in (work / "checkpoints" / str(after)).rglob("*") if p.is_file())
+        filler = mount / "filler"
+        filler.write_bytes(bytes(max(shutil.disk_usage(mount).free - step_size // 2, 0)))
+        first = launch(cmd_for(work), workdir=work, data_dir=None)
+        errors = _one_line_errors(first["lines"])
+        readable = (work / "checkpoints" / str(after) / "commit_success.txt").exists() and not compare(
+            work / "checkpoints" / str(after), ref_dir / "checkpoints" / str(after))
+        filler.unlink()
+        second = launch(cmd_for(work), workdir=work, data_dir=None)
+        exact = second["code"] == 0 and not compare(work / "checkpoints" / str(steps), final)
+        return {"fault": "disk full", "error lines": len(errors),
+                "names the folder": bool(errors) and str(work / "checkpoints") in errors[0],
+                "no space": bool(errors) and "No space left on device" in errors[0],
+                "previous step readable": readable, "resumed exactly": exact, "data lost": not readable}
+    finally:
+        subprocess.run(["umount", str(mount)], capture_output=True)
+
+
+def _bad_record(out: pathlib.Path, cache_dir: pathlib.Path) -> dict:
+    data_dir, work = out / "bad_record_tfds", out / "bad_record_run"
+    shutil.rmtree(work, ignore_errors=True)
+    cmd = train_command(work, chain="build", steps=4, cache_dir=cache_dir, data_dir=data_dir)
+    first = launch(cmd, workdir=work, data_dir=data_dir)  # builds the tiny dataset, trains 4 steps
+    shard = next(data_dir.glob("lccnet_synthetic/tiny/*/lccnet_synthetic-train.array_record-*"))
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2: len(data) // 2 + 4096] = bytes(4096)
+    shard.write_bytes(bytes(data))
+    saved = sorted(p.name for p in (work / "checkpoints").iterdir() if p.name.isdigit())
+    again = launch(train_command(work, chain="build", steps=12, cache_dir=cache_dir, data_dir=data_dir),
+                   workdir=work, data_dir=data_dir)
+    errors = _one_line_errors(again["lines"])
+    kept = sorted(p.name for p in (work / "checkpoints").iterdir() if p.name.isdigit())
+    return {"fault": "bad record", "first run": first["code"], "error lines": len(errors),
+            "names the file": bool(errors) and str(shard) in errors[0],
+            "traceback": any("Traceback" in x for x in again["lines"]), "data lost": not set(saved) <= set(kept)}
+
+
+_NAN_CHILD = """
+import json, pathlib, sys
+import numpy as np
+sys.path.insert(0, {repo!r})
+from configs import smoke
+from lccnet_jax.data.random_data import RandomFrames
+from lccnet_jax.train import loop
+
+class WithNan(RandomFrames):
+    def __getitem__(self, index):
+        record = super().__getitem__(index)
+        if int(index) == 5:
+            record["points_cam"] = record["points_cam"].copy()
+            record["points_cam"][3] = np.nan
+        return record
+
+real = loop.open_sources
+def open_sources(config):
+    train, val = real(config)
+    return WithNan(len(train), image_hw=tuple(config.data.canvas_hw), num_points=config.data.num_points,
+                   seed=config.seed, name="random/train"), val
+loop.open_sources = open_sources
+c = smoke.get_config()
+c.workdir, c.train.steps, c.train.progress_bar, c.val.every = {workdir!r}, 16, False, 0
+loop.train_and_evaluate(c)
+"""
+
+
+def _nan_record(out: pathlib.Path) -> dict:
+    work = out / "nan_record"
+    shutil.rmtree(work, ignore_errors=True)
+    r = subprocess.run([sys.executable, "-c", _NAN_CHILD.format(repo=str(REPO), workdir=str(work))], cwd=REPO,
+                       capture_output=True, text=True, timeout=900)
+    lines = (r.stdout + r.stderr).splitlines()
+    skipped = [x for x in lines if "update skipped" in x]
+    rows = [json.loads(x) for x in (work / "metrics.jsonl").read_text().splitlines()] if r.returncode == 0 else []
+    counted = max((row.get("nonfinite_steps", 0) for row in rows if row["kind"] == "train"), default=0)
+    return {"fault": "nan record", "run ended": r.returncode == 0, "skipped steps": len(skipped),
+            "names record 5": bool(skipped) and "record(s) 5" in skipped[0], "counted": counted}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--kills", type=int, default=24)
@@ -243,6 +408,7 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=40, help="steps of the random chain (the build chain: 8)")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("/tmp/lccnet_fault_injection"))
     parser.add_argument("--cache_dir", type=pathlib.Path, default=pathlib.Path("/tmp/lccnet_fault_injection_xla"))
+    parser.add_argument("--no_disk", action="store_true", help="skip the faults on disk")
     args = parser.parse_args()
     rng = random.Random(args.seed)
     kinds = rng.choices(list(WEIGHTS), weights=list(WEIGHTS.values()), k=args.kills)
@@ -252,7 +418,8 @@ def main() -> int:
     results = [
         run_chain("random", [k for k in kinds if k != "build"], rng, out=args.out, steps=args.steps, cache_dir=args.cache_dir),
         run_chain("build", [k for k in kinds if k == "build"], rng, out=args.out, steps=8, cache_dir=args.cache_dir),
-    ]
+    ] if args.kills else []
+    disk = None if args.no_disk else disk_faults(args.out, steps=args.steps, cache_dir=args.cache_dir)
     records = [rec for r in results for rec in r["records"]]
     by_kind = {k: sum(rec["kind"] == k for rec in records) for k in WEIGHTS}
     inside_save = sum(bool(rec["in_save"]) for rec in records)
@@ -262,7 +429,12 @@ def main() -> int:
           f"{inside_save} inside a save of their launch; {crashes} crashed starts; final states "
           f"{'bit-identical to the uninterrupted runs' if identical else 'DIFFER'}; "
           f"{time.monotonic() - t0:.0f} s in all")
-    return 0 if identical and not crashes else 1
+    disk_ok = True
+    if disk is not None:
+        disk_ok = disk["resumed exactly"] == disk["resumable"] and not disk["data lost"]
+        print(f"disk faults: {disk['faults']} injected; {disk['resumed exactly']} of {disk['resumable']} resumable "
+              f"runs resumed exactly; data lost in {disk['data lost']}")
+    return 0 if identical and not crashes and disk_ok else 1
 
 
 if __name__ == "__main__":
