@@ -200,7 +200,23 @@ def run(prog: str, body: Callable[[], int]) -> int:
         return body()
     except USER_ERRORS as err:
         _write_error_line(f"{prog}: error: {err}\n")
+        if getattr(err, "silence_stderr_after", False):
+            _silence_stderr()
         return 1
+
+
+def _silence_stderr() -> None:
+    """Points file descriptor 2 at /dev/null: after a failed checkpoint write the process is ending, and
+    tensorstore's threads print a traceback per abandoned array write while it does (kept in the log the
+    error names)."""
+    if sys.stderr is sys.__stderr__ and sys.__stderr__ is not None:
+        try:
+            sys.stderr.flush()
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, 2)
+            os.close(null)
+        except (OSError, ValueError):
+            pass
 
 
 def _write_error_line(line: str) -> None:

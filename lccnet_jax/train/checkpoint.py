@@ -38,6 +38,8 @@ import os
 import pathlib
 import re
 import sys
+import tempfile
+import time
 from typing import Any
 
 import jax
@@ -79,6 +81,10 @@ LOCK_TIMEOUT_S = 120.0  # how long a new run waits for a previous one on the sam
 class CheckpointWriteError(LccnetError, OSError):
     """A checkpoint could not be written; the complete checkpoints saved before it are kept."""
 
+    # The command lines print this error's one line, then silence stderr: what tensorstore's threads print
+    # about the abandoned writes while the process ends is noise (the save's own messages are in a log).
+    silence_stderr_after = True
+
 
 _DROP_ALL = logging.Filter("\0")  # passes no logger's records
 
@@ -89,6 +95,72 @@ class _KeepBest(pp.PreservationPolicy):
     def should_preserve(self, checkpoints, *, context) -> list[bool]:
         best = best_step({c.step: val_score(c.metrics) for c in checkpoints if val_score(c.metrics) is not None})
         return [c.step == best for c in checkpoints]
+
+
+class _CapturedStderr:
+    """Redirects file descriptor 2 into a temporary file between :meth:`start` and :meth:`stop`.
+
+    A failed orbax save prints one traceback per abandoned array write (from
+    tensorstore's threads, at the C level, during the save and while the
+    manager closes). :meth:`stop` replays what was captured when nothing went
+    wrong; after a failure :meth:`divert` keeps it, and what follows until
+    :meth:`stop`, in a log file, so that the run ends with one error line and
+    the details stay readable.
+    """
+
+    def __init__(self):
+        self._saved_fd, self._file = None, None
+
+    def start(self) -> None:
+        sys.stderr.flush()
+        self._file = tempfile.TemporaryFile()
+        self._saved_fd = os.dup(2)
+        os.dup2(self._file.fileno(), 2)
+
+    def divert(self, name: str) -> str | None:
+        """Moves what was captured to ``<tempdir>/name`` and keeps capturing there; returns its path (None: failed)."""
+        if self._saved_fd is None:
+            return None
+        sys.stderr.flush()
+        path = pathlib.Path(tempfile.gettempdir()) / name
+        try:
+            log = open(path, "wb")
+        except OSError:
+            return None
+        self._file.seek(0)
+        log.write(self._file.read())
+        log.flush()
+        os.dup2(log.fileno(), 2)
+        self._file.close()
+        self._file = log
+        return str(path)
+
+    def settle(self, *, quiet_s: float = 1.0, limit_s: float = 10.0) -> None:
+        """Waits until nothing was written for ``quiet_s`` (at most ``limit_s``): tensorstore's threads end."""
+        if self._saved_fd is None:
+            return
+        t0, last, since = time.monotonic(), -1, time.monotonic()
+        while time.monotonic() - t0 < limit_s:
+            size = os.fstat(self._file.fileno()).st_size
+            if size != last:
+                last, since = size, time.monotonic()
+            elif time.monotonic() - since >= quiet_s:
+                return
+            time.sleep(0.1)
+
+    def stop(self, *, replay: bool) -> None:
+        if self._saved_fd is None:
+            return
+        sys.stderr.flush()
+        os.dup2(self._saved_fd, 2)
+        os.close(self._saved_fd)
+        self._saved_fd = None
+        if replay and not self._file.closed:
+            self._file.seek(0)
+            view = memoryview(self._file.read())
+            while view:
+                view = view[os.write(2, view):]
+        self._file.close()
 
 
 def _manager(directory: PathLike, *, keep: int = 3, read_only: bool = False) -> ocp.CheckpointManager:
@@ -179,6 +251,7 @@ class Checkpointer:
         self.directory = self.workdir / CHECKPOINTS
         self.config = config
         self._log = log
+        self._capture = None
         self._lock = None
         self._failed = False
         if jax.process_index() == 0:
@@ -257,7 +330,9 @@ class Checkpointer:
         # exception was never retrieved"); the one CheckpointWriteError below reports them instead.
         asyncio_log = logging.getLogger("asyncio")
         asyncio_log.addFilter(_DROP_ALL)
+        captured = _CapturedStderr()
         try:
+            captured.start()  # orbax and tensorstore print each failed array write; kept, and replayed on success
             self.manager.save(
                 int(step),
                 args=ocp.args.Composite(
@@ -272,11 +347,16 @@ class Checkpointer:
             if jax.process_index() == 0 and (self.directory / DELETED).exists():
                 for old in sorted((self.directory / DELETED).iterdir()):
                     remove_tree(old)
+            captured.stop(replay=True)
         except (OSError, ValueError, RuntimeError) as err:
             self._failed = True
             # Finalise orbax's abandoned write coroutines now, quietly, not as noise at interpreter exit.
             hook, sys.unraisablehook = sys.unraisablehook, lambda unraisable: None
             try:
+                try:  # let the abandoned writes finish while their messages are still captured
+                    self.manager.wait_until_finished()
+                except Exception:
+                    pass
                 gc.collect()
             finally:
                 sys.unraisablehook = hook
@@ -288,11 +368,15 @@ class Checkpointer:
                         pass  # the next run removes it
             done = complete_steps(self.directory)
             last = f"{done[max(done)]}" if done else "none"
+            log = captured.divert(f"lccnet_failed_save_step{int(step)}_{os.getpid()}.log")
+            self._capture, captured = captured, _CapturedStderr()  # close() ends the capture
             raise CheckpointWriteError(
                 f"could not write checkpoint step {int(step)} in {self.directory}: {_write_failure(err)}. "
                 f"Training stopped; the last complete checkpoint is {last}"
+                + (f" (orbax's messages: {log})" if log else "")
             ) from err
         finally:
+            captured.stop(replay=True)
             asyncio_log.removeFilter(_DROP_ALL)
 
     def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, bytes | None, int]:
@@ -365,6 +449,11 @@ class Checkpointer:
             if not self._failed:  # a failed save has already been reported; do not mask it with a second error
                 raise
         finally:
+            if self._capture is not None:  # after a failed save: the abandoned writes' messages go to its log
+                gc.collect()
+                self._capture.settle()
+                self._capture.stop(replay=False)
+                self._capture = None
             self._release()
 
     def _release(self) -> None:
