@@ -32,6 +32,8 @@ Configs (:class:`SyntheticBuilderConfig`):
   street (:data:`VARIED_SCENES`): a third of the facades are hedges or tree
   lines, and a third of the scenes are open roads between vegetation and
   grass verges; 2000 / 200 / 200 and 1600 / 50 / 50.
+- ``cpu_wide_rigs``: ``cpu_varied`` with camera mounts +-1.2 m / +-12 deg
+  about KITTI's and LiDAR heights 1.23-2.23 m (:data:`WIDE_RIGS`), 1600 / 50 / 50.
 - ``tiny``: 64x208 image, 16 beams at 0.64 deg, 8 / 4 / 4 scenes (tests).
 
 A scene whose cloud is empty after the ego-box filter is skipped, logged and
@@ -62,6 +64,8 @@ RANDOMIZED_SENSORS = dict(
 )
 # Scene fields of the varied configs, on top of the randomized sensors.
 VARIED_SCENES = dict(RANDOMIZED_SENSORS, vegetation=0.35, open_road=0.3)
+# Wider mounts and sensor heights: the depth image alone cannot place the camera within range 1's +-1.5 m.
+WIDE_RIGS = dict(VARIED_SCENES, rig_translation_m=1.2, rig_rotation_deg=12.0, lidar_height_spread_m=0.5)
 _SENSOR_FIELDS = ("beam_layout", "lidar_height_spread_m", "ego_tilt_deg", "ego_yaw_deg", "rig_translation_m",
                   "rig_rotation_deg", "vegetation", "open_road")
 MAX_SCENES_PER_SPLIT = 1_000_000
@@ -154,7 +158,7 @@ class LccnetSyntheticBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuild
         "1.1.0": "Renderer: cast shadows, optics blur, triangular sensor noise at the configured level, "
         "LiDAR dropouts and retro-reflective intensities; faster on CPU.",
         "1.2.0": "Configs randomized and cpu_randomized (per-scene camera mount and LiDAR pose, HDL-64E beams), "
-        "varied and cpu_varied (also vegetation and open roads); the other configs' records are unchanged.",
+        "varied and cpu_varied (also vegetation and open roads), cpu_wide_rigs; the other configs' records are unchanged.",
     }
     BUILDER_CONFIGS = [
         SyntheticBuilderConfig(name="default", description="KITTI-size scenes, 2000 / 200 / 200"),
@@ -176,6 +180,10 @@ class LccnetSyntheticBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuild
         SyntheticBuilderConfig(
             name="cpu_varied", description="KITTI-size scenes, per-scene sensor poses, vegetation, open roads, "
             "1600 / 50 / 50", num_train=1600, num_validation=50, num_test=50, **VARIED_SCENES,
+        ),
+        SyntheticBuilderConfig(
+            name="cpu_wide_rigs", description="KITTI-size scenes, wider camera mounts and LiDAR heights, vegetation, "
+            "open roads, 1600 / 50 / 50", num_train=1600, num_validation=50, num_test=50, **WIDE_RIGS,
         ),
         SyntheticBuilderConfig(
             name="tiny",
