@@ -239,11 +239,11 @@ def read_config(step_dir: PathLike) -> dict:
     """The training config saved with a checkpoint step (a dict).
 
     Raises:
-      FileNotFoundError: the folder has no saved config (not a training step).
-      DamagedCheckpointError: the saved config cannot be read.
+      FileNotFoundError: the folder has no ``config/`` (not a training step).
+      DamagedCheckpointError: the saved config is missing from ``config/`` or cannot be read.
     """
     path = pathlib.Path(step_dir) / "config" / "metadata"
-    if not path.exists() and not (pathlib.Path(step_dir) / COMMIT_FILE).exists():
+    if not path.parent.is_dir():  # not saved by training (a damaged step still has its config folder)
         raise FileNotFoundError(f"{step_dir} has no saved config ({path} missing)")
     try:
         config = json.loads(path.read_text())

@@ -462,10 +462,14 @@ class Checkpointer:
             self._lock = None
 
 
+_STATE_PARTS = ("params", "batch_stats", "opt_state", "step", "key")
+
+
 def _parts(state: Any) -> dict[str, Any]:
-    """The digested parts of a train state."""
-    return {"params": state.params, "batch_stats": state.batch_stats, "opt_state": state.opt_state,
-            "step": state.step, "key": state.key}
+    """The digested parts of a train state (a state of another structure is one part, ``state``)."""
+    if all(hasattr(state, name) for name in _STATE_PARTS):
+        return {name: getattr(state, name) for name in _STATE_PARTS}
+    return {"state": state}
 
 
 def check_compatible(manager: ocp.CheckpointManager, step: int, abstract_state: Any, *, where: PathLike) -> None:
