@@ -144,6 +144,38 @@ def test_antialiased_rgb_matches_torch_antialias(out_hw):
     np.testing.assert_allclose(out, ref, atol=1e-5)
 
 
+@pytest.mark.skipif(torch is None, reason="torch not installed")
+@pytest.mark.parametrize("mode", ["antialias_grey", "antialias_edges"])
+def test_grey_and_edge_inputs_against_numpy_and_torch(mode):
+    """Luminance (BT.601) or its Sobel magnitude over the image mean (scipy, float64, the native image less
+    its border), on the canvas, then torch's antialiased resize."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(4)
+    image = rng.integers(0, 256, (2, 44, 150, 3), dtype=np.uint8)
+    native_hw = np.array([[44, 150], [40, 131]])
+    canvas_hw, out_hw = (48, 160), (16, 52)
+    out = np.asarray(g.prepare_rgb(image, native_hw=native_hw, canvas_hw=canvas_hw, out_hw=out_hw, resample=mode))
+    canvas = np.zeros((2,) + canvas_hw + (3,), np.float32)
+    for b, (h, w) in enumerate(native_hw):
+        luma = image[b, :h, :w].astype(np.float64) @ np.array([0.299, 0.587, 0.114])
+        if mode == "antialias_grey":
+            x = (luma[..., None] / 255.0 - np.array(g.IMAGENET_MEAN)) / np.array(g.IMAGENET_STD)
+        else:
+            padded = np.zeros(canvas_hw)
+            padded[:h, :w] = luma / 255.0
+            mag = np.hypot(ndimage.correlate(padded, [[-1, 0, 1], [-2, 0, 2], [-1, 0, 1]], mode="constant"),
+                           ndimage.correlate(padded, [[-1, -2, -1], [0, 0, 0], [1, 2, 1]], mode="constant"))[:h, :w]
+            inner = np.zeros((h, w), bool)
+            inner[1:-1, 1:-1] = True
+            mag = np.where(inner, mag, 0.0)
+            x = np.repeat((np.clip(mag / (mag[inner].mean() + 1e-3), 0, 8) - 1)[..., None], 3, axis=-1)
+        canvas[b, :h, :w] = x
+    ref = F.interpolate(torch.from_numpy(canvas).permute(0, 3, 1, 2), size=out_hw, mode="bilinear",
+                        align_corners=False, antialias=True).permute(0, 2, 3, 1).numpy()
+    np.testing.assert_allclose(out, ref, atol=2e-4)
+
+
 def _numpy_input_zbuffer(points, K, valid, native_hw, canvas_hw, out_hw):
     """Nearest depth per input pixel over its canvas footprint, float64 loops: the antialias reference."""
     sy, sx = out_hw[0] / canvas_hw[0], out_hw[1] / canvas_hw[1]

@@ -30,8 +30,13 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 #   "original":  the original code's bilinear resize without antialiasing, of the RGB
 #                image and of the canvas-size Z-buffer (parity with its checkpoints);
 #   "antialias": an antialiased (triangle-filter) resize of the RGB image and a Z-buffer
-#                built directly on the input grid, so that every point reaches the input.
-RESAMPLE_MODES = ("original", "antialias")
+#                built directly on the input grid, so that every point reaches the input;
+#   "antialias_grey":  "antialias" of the image's luminance in all three channels (no colour:
+#                real and synthetic colours differ more than their structure);
+#   "antialias_edges": "antialias" of the luminance's Sobel gradient magnitude, divided by its
+#                mean over the image (no colour, no exposure: edges alone), in all three channels.
+RESAMPLE_MODES = ("original", "antialias", "antialias_grey", "antialias_edges")
+_LUMA = (0.299, 0.587, 0.114)  # ITU-R BT.601
 
 
 def _check_resample(resample: str) -> None:
@@ -114,9 +119,45 @@ def prepare_rgb(
     _check_resample(resample)
     if image.ndim != 4 or image.shape[-1] != 3:
         raise ValueError(f"image must have shape (B, H, W, 3), got {image.shape}")
-    x = pad_to_canvas(normalize_image(image), canvas_hw)
-    x = jnp.where(native_mask(native_hw, canvas_hw, x.shape[:1]), x, 0.0)
-    return resize_bilinear(x, out_hw, antialias=resample == "antialias")
+    if resample in ("antialias_grey", "antialias_edges"):
+        x = pad_to_canvas(jnp.asarray(image, jnp.float32), canvas_hw)
+        inside = native_mask(native_hw, canvas_hw, x.shape[:1])
+        luma = jnp.tensordot(x, jnp.asarray(_LUMA, jnp.float32), axes=([-1], [0]))[..., None]
+        if resample == "antialias_grey":
+            x = normalize_image(jnp.repeat(luma, 3, axis=-1))
+        else:
+            x = _edges(luma / 255.0, _inner_mask(native_hw, canvas_hw, x.shape[:1]))
+    else:
+        x = pad_to_canvas(normalize_image(image), canvas_hw)
+        inside = native_mask(native_hw, canvas_hw, x.shape[:1])
+    x = jnp.where(inside, x, 0.0)
+    return resize_bilinear(x, out_hw, antialias=resample != "original")
+
+
+def _inner_mask(native_hw: Array | None, image_hw: tuple[int, int], batch_shape) -> Array:
+    """:func:`native_mask` less its one-pixel border (where a 3x3 filter reaches the padding)."""
+    H, W = image_hw
+    hw = jnp.asarray((H, W)) if native_hw is None else jnp.asarray(native_hw)
+    rows = (jnp.arange(H)[:, None] >= 1) & (jnp.arange(H)[:, None] < hw[..., 0, None, None] - 1)
+    cols = (jnp.arange(W)[None, :] >= 1) & (jnp.arange(W)[None, :] < hw[..., 1, None, None] - 1)
+    return jnp.broadcast_to((rows & cols)[..., None], tuple(batch_shape) + (H, W, 1))
+
+
+def _edges(luma: Array, inner: Array) -> Array:
+    """``(B, H, W, 1)`` luminance in [0, 1] -> ``(B, H, W, 3)`` Sobel magnitude over its image mean, minus 1.
+
+    Only ``inner`` pixels (the native image less its border) count: the
+    gradient is 0 elsewhere, and the mean is taken over them, so the input
+    depends neither on exposure nor on how much texture a scene has overall;
+    values are clipped to [0, 8] before the shift.
+    """
+    kx = jnp.asarray([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]], jnp.float32)
+    kernel = jnp.stack([kx, kx.T], axis=-1)[:, :, None, :]  # (3, 3, 1, 2) HWIO
+    grad = jax.lax.conv_general_dilated(luma, kernel, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    magnitude = jnp.where(inner, jnp.sqrt(jnp.sum(grad * grad, axis=-1, keepdims=True) + 1e-12), 0.0)
+    mean = jnp.sum(magnitude, axis=(1, 2, 3), keepdims=True) / jnp.maximum(
+        jnp.sum(inner, axis=(1, 2, 3), keepdims=True), 1.0)
+    return jnp.repeat(jnp.clip(magnitude / (mean + 1e-3), 0.0, 8.0) - 1.0, 3, axis=-1)
 
 
 def prepare_depth(
