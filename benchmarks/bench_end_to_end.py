@@ -11,8 +11,9 @@ estimate (``evaluation.calibration.calibrate``), then the edge alignment
 over all frames from it (``refine_geometrically``), and the alignment alone
 from ``T_init``. Prints each start's error (``E = T_true @ inv(T_est)``:
 ``|t|`` cm, rotation angle deg) after the network, after network +
-alignment and after the alignment alone, and the share within
-5 cm / 0.3 deg of the official calibration.
+alignment and after the alignment alone, the share within 5 cm / 0.3 deg
+of the official calibration, and the share of the network's estimates
+inside 30 cm / 3 deg on every axis (the alignment's basin).
 """
 
 from __future__ import annotations
@@ -30,6 +31,15 @@ from lccnet_jax.evaluation.calibration import calibrate, refine_geometrically
 from lccnet_jax.geometry import init_from_params
 
 SUCCESS_CM, SUCCESS_DEG = 5.0, 0.3
+
+
+BASIN_CM, BASIN_DEG = 30.0, 3.0  # the alignment's basin, per axis
+
+
+def _in_basin(T_est: np.ndarray, T_true: np.ndarray) -> bool:
+    """Every axis of ``T_true @ inv(T_est)`` within 30 cm / 3 deg (|X|, |Y|, |Z|; |roll|, |pitch|, |yaw|)."""
+    e = M.error_metrics(M.residual_from_extrinsics(T_true, T_est))
+    return bool(max(e[1:4]) <= BASIN_CM and max(e[5:8]) <= BASIN_DEG)
 
 
 def _error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
@@ -69,7 +79,7 @@ def main() -> None:
         T_both = np.asarray(refine_geometrically(images, scans, K, T_net)["refined"]["T_cam_lidar"])
         t2 = time.perf_counter()
         row = {"start": _error(T_init, T_true), "network": _error(T_net, T_true), "network+align": _error(T_both, T_true),
-               "network_s": t1 - t0, "align_s": t2 - t1}
+               "network_in_basin": _in_basin(T_net, T_true), "network_s": t1 - t0, "align_s": t2 - t1}
         if not a.no_align_alone:
             row["align alone"] = _error(refine_geometrically(images, scans, K, T_init)["refined"]["T_cam_lidar"], T_true)
         rows.append(row)
@@ -86,6 +96,9 @@ def main() -> None:
                          "success_rate": float(ok.mean())}
             print(f"{name}: median {out[name]['median_cm']:.1f} cm / {out[name]['median_deg']:.2f} deg, "
                   f"{100 * ok.mean():.0f} % within {SUCCESS_CM:g} cm / {SUCCESS_DEG:g} deg")
+    basin = float(np.mean([r["network_in_basin"] for r in rows]))
+    out["network"]["in_basin_rate"] = basin
+    print(f"network: {100 * basin:.0f} % of the starts inside {BASIN_CM:g} cm / {BASIN_DEG:g} deg on every axis")
     if a.json:
         with open(a.json, "w") as f:
             json.dump(out, f, indent=1)

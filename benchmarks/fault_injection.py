@@ -255,11 +255,13 @@ def run_chain(chain: str, kinds: list[str], rng: random.Random, *, out: pathlib.
     return {"records": records, "crashes": crashes, "identical": not diff, "leftovers": leftovers}
 
 
-def _copy_as_after(source: pathlib.Path, target: pathlib.Path, step: int) -> pathlib.Path:
-    """``target``: a copy of the run ``source`` as it stood after ``step`` (later checkpoints left out)."""
+def _copy_as_after(source: pathlib.Path, target: pathlib.Path, step: int, *, only_that_step: bool = False) -> pathlib.Path:
+    """``target``: a copy of the run ``source`` as it stood after ``step`` (later checkpoints left out;
+    with ``only_that_step``, earlier ones too)."""
     shutil.rmtree(target, ignore_errors=True)
     shutil.copytree(source, target, ignore=lambda d, names: [
-        n for n in names if pathlib.Path(d).name == "checkpoints" and n.isdigit() and int(n) > step])
+        n for n in names if pathlib.Path(d).name == "checkpoints" and n.isdigit()
+        and (int(n) > step or (only_that_step and int(n) != step))])
     return target
 
 
@@ -304,7 +306,8 @@ def disk_faults(out: pathlib.Path, *, steps: int, cache_dir: pathlib.Path) -> di
             kept = (work / "checkpoints" / ".damaged" / str(after)).is_dir()
             rows.append({"fault": f"{which} {how}", "warning lines": len(warned), "start": r["start"],
                          "resumed exactly": exact, "damaged step kept": kept})
-    rows.append(_full_disk(ref_dir, out, cmd_for, after=after, final=final, steps=steps))
+    keep_two = lambda w: train_command(w, chain="random", steps=steps, cache_dir=cache_dir)  # noqa: E731
+    rows.append(_full_disk(ref_dir, out, keep_two, after=after, final=final, steps=steps))
     rows.append(_bad_record(out, cache_dir))
     rows.append(_nan_record(out))
     for row in rows:
@@ -318,11 +321,11 @@ def disk_faults(out: pathlib.Path, *, steps: int, cache_dir: pathlib.Path) -> di
 def _full_disk(ref_dir, out, cmd_for, *, after: int, final: pathlib.Path, steps: int) -> dict:
     mount = out / "small_disk"
     mount.mkdir(exist_ok=True)
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1024m", "tmpfs", str(mount)], capture_output=True)
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=512m", "tmpfs", str(mount)], capture_output=True)
     if done.returncode != 0:
         return {"fault": "disk full", "skipped": done.stderr.decode().strip()[:120]}
     try:
-        work = _copy_as_after(ref_dir, mount / "run", after)
+        work = _copy_as_after(ref_dir, mount / "run", after, only_that_step=True)
         step_size = sum(p.stat().st_size for p in (work / "checkpoints" / str(after)).rglob("*") if p.is_file())
         filler = mount / "filler"
         filler.write_bytes(bytes(max(shutil.disk_usage(mount).free - step_size // 2, 0)))

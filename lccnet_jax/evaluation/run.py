@@ -253,15 +253,21 @@ class EvalOptions:
 class _Collected:
     """What one pass over the batches collects, frames in evaluation order (the accumulator of :func:`evaluate`)."""
 
-    def __init__(self, trials: int, *, keep_frames: bool):
+    def __init__(self, trials: int, options: EvalOptions):
         self.indices, self.visible, self.residuals, self.T_hat, self.overlays = [], [], [], [], []
         self.loop_ms: list[float] = []
         self.trials = [{"T_hat": [], "T_true": [], "visible": [], "index": []} for _ in range(trials)]
-        self.frames: dict = {}  # record index -> (image, LiDAR-frame cloud, K, T_true), for the edge alignment
-        self.keep_frames = keep_frames
+        self.options = options
+        # With the alignment: each frame is aligned as it comes (its residual kept, the frame dropped); only the
+        # frames of the multi-frame trials (record index < multi_frame_frames) are kept, for the trials'
+        # alignment after the pass, so memory does not grow with the split.
+        self.frames: dict = {}  # record index -> (image, LiDAR-frame cloud, K, T_true)
+        self.E_refined: list[np.ndarray] = []
+        self.refine_failed: list[dict] = []
+        self.refine_s = 0.0
 
     def add_batch(self, batch: dict, n: int, G: np.ndarray, out, visible, *, num_overlays: int) -> None:
-        """The chain's result on the batch's first ``n`` (real) records."""
+        """The chain's result on the batch's first ``n`` (real) records (aligned here, with ``options.refine``)."""
         self.indices.append(batch["index"][:n])
         self.visible.append(np.asarray(visible)[:n])
         self.residuals.append(np.concatenate([np.linalg.inv(G)[None], np.asarray(out.RT, np.float64)], axis=0)[:, :n])
@@ -269,8 +275,35 @@ class _Collected:
         for b in range(n):
             if len(self.overlays) < num_overlays and visible[b] > M.MIN_VISIBLE_POINTS:
                 self.overlays.append(_overlay_item(batch, b, G[b], np.asarray(out.G_hat[-1, b], np.float64)))
-        if self.keep_frames:
-            self.frames.update((int(batch["index"][b]), _frame_data(batch, b)) for b in range(n))
+        if self.options.refine is None:
+            return
+        t0 = time.perf_counter()
+        for b in range(n):
+            index, frame = int(batch["index"][b]), _frame_data(batch, b)
+            T_start = (np.asarray(out.T_cam_lidar[-1, b], np.float64) if self.options.refine_start == "chain"
+                       else G[b] @ frame[3])  # the decalibrated start inv(E_0) @ T_true, E_0 = inv(G)
+            self.E_refined.append(self._align(index, frame, T_start, float(visible[b])))
+            if index < self.options.multi_frame_frames:
+                self.frames[index] = frame
+            done = len(self.E_refined)
+            if done % 10 == 0:
+                print(f"edge alignment: {done} frames, {self.refine_s + time.perf_counter() - t0:.0f} s",
+                      file=sys.stderr, flush=True)
+        self.refine_s += time.perf_counter() - t0
+
+    def _align(self, index: int, frame: tuple, T_start: np.ndarray, visible: float) -> np.ndarray:
+        """One frame's residual ``T_true @ inv(T)`` after the edge alignment from ``T_start`` (``T_start``'s own
+        where the frame shows too few points or the alignment cannot run)."""
+        from lccnet_jax.align import refine_extrinsic
+
+        image, cloud, K, T_true = frame
+        T = T_start
+        if visible > M.MIN_VISIBLE_POINTS:
+            try:
+                T = refine_extrinsic([image], [cloud], K, T_start, **self.options.refine).T_cam_lidar
+            except DataError as err:  # e.g. no silhouette of the scan in view of the start
+                self.refine_failed.append({"index": index, "reason": str(err)})
+        return M.residual_from_extrinsics(T_true, T)
 
     def add_trial(self, j: int, batch: dict, n: int, out, visible, *, frames: int) -> None:
         """Trial ``j``'s chain result on the batch's records with an index below ``frames``."""
@@ -305,7 +338,7 @@ def evaluate(
     k = num_stages(stacked_variables)
     trials = min(int(options.multi_frame_trials), params.shape[0])
     G_trials = _decalibrations(params[:trials]) if trials else np.zeros((0, 4, 4))
-    got = _Collected(trials, keep_frames=options.refine is not None)
+    got = _Collected(trials, options)
     compiled, timing = None, {}
     wall0 = time.perf_counter()
     for batch in batches:
@@ -342,14 +375,12 @@ def _scored(got: _Collected, G_trials: np.ndarray, k: int, options: EvalOptions,
     T_hat = np.concatenate(got.T_hat, axis=1)
     names, overlays, refined_info = M.stage_names(k), got.overlays, None
     if options.refine is not None:
-        t0 = time.perf_counter()
         start = options.refine_start
-        T_start = T_hat[-1] if start == "chain" else _initial_extrinsics(got.frames, indices, residuals[0])
-        E_refined, refined_info = _refine_each_frame(got.frames, indices, visible, T_start, options.refine)
-        refined_info["start"] = start
+        E_refined = np.stack(got.E_refined)
+        refined_info = {"options": dict(options.refine), "failed_frames": got.refine_failed, "start": start}
         residuals = np.concatenate([residuals, E_refined[None]], axis=0)
         names = names + [ALIGNMENT_ROWS[start]]
-        timing["refine_wall_s"] = time.perf_counter() - t0
+        timing["refine_wall_s"] = got.refine_s
         overlays = [_with_refined(item, E_refined[list(indices).index(item[0])], f"{names[-1]} extrinsic")
                     for item in overlays]
     errors = M.error_metrics(residuals)
@@ -364,11 +395,6 @@ def _scored(got: _Collected, G_trials: np.ndarray, k: int, options: EvalOptions,
 
 
 
-def _initial_extrinsics(frames: dict, indices, E_initial: np.ndarray) -> np.ndarray:
-    """``(N, 4, 4)`` the decalibrated extrinsics the chain started from, ``inv(E_0) @ T_true``."""
-    return np.stack([np.linalg.inv(E) @ frames[int(i)][3] for i, E in zip(indices, E_initial)])
-
-
 def _frame_data(batch: dict, b: int) -> tuple:
     """Frame ``b``'s native image, its cloud in the LiDAR frame (scan order), ``K`` and true ``T_cam_lidar``."""
     h, w = batch["native_hw"][b]
@@ -376,32 +402,6 @@ def _frame_data(batch: dict, b: int) -> tuple:
     points_cam = batch["points_cam"][b][batch["valid"][b]]
     cloud = visualize.clouds_under(points_cam, [np.linalg.inv(T_true)])[0].astype(np.float32)
     return batch["image"][b, :h, :w], cloud, batch["K"][b].astype(np.float64), T_true
-
-
-def _refine_each_frame(frames: dict, indices, visible, T_start: np.ndarray, options: dict):
-    """Edge alignment of every evaluated frame alone from the chain's estimate.
-
-    Returns:
-      ``(E (N, 4, 4), info)``: the residuals ``T_true @ inv(T_refined)`` (the
-      chain's own where a frame is skipped or the alignment cannot run) and
-      the frames the alignment could not take, with the reason.
-    """
-    from lccnet_jax.align import refine_extrinsic
-
-    E, failed = [], []
-    t0 = time.perf_counter()
-    for i, index in enumerate(indices):
-        if i and i % 10 == 0:
-            print(f"edge alignment: {i}/{len(indices)} frames, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
-        image, cloud, K, T_true = frames[int(index)]
-        T = T_start[i]
-        if visible[i] > M.MIN_VISIBLE_POINTS:
-            try:
-                T = refine_extrinsic([image], [cloud], K, T, **options).T_cam_lidar
-            except DataError as err:  # e.g. no silhouette of the scan in view of the chain's estimate
-                failed.append({"index": int(index), "reason": str(err)})
-        E.append(M.residual_from_extrinsics(T_true, T))
-    return np.stack(E), {"options": dict(options), "failed_frames": failed}
 
 
 def _with_refined(item, E_refined: np.ndarray, label: str):

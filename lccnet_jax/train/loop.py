@@ -46,6 +46,7 @@ import ml_collections
 import numpy as np
 
 from lccnet_jax import checkpoints
+from lccnet_jax.checkpoints.shapes import shape_mismatches
 from lccnet_jax.data import decal_csv
 from lccnet_jax.data.batch import pad_batch
 from lccnet_jax.data.pipeline import make_dataset, open_source
@@ -58,7 +59,7 @@ from lccnet_jax.train import distributed
 from lccnet_jax.train.checkpoint import CONFIG_JSON, Checkpointer
 from lccnet_jax.train.config import check_config
 from lccnet_jax.train.logging import MetricWriter, Progress, plot_learning_curve
-from lccnet_jax.train.state import TrainState, create_train_state, make_optimizer, shape_mismatches
+from lccnet_jax.train.state import TrainState, create_train_state, make_optimizer
 from lccnet_jax.train.step import TRAIN_KEYS, make_train_step
 
 

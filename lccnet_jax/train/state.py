@@ -28,7 +28,6 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from lccnet_jax.checkpoints.shapes import shape_mismatches  # noqa: F401  (the one shape check, used here by the loop)
 from lccnet_jax.errors import ConfigError
 from lccnet_jax.models import LCCNet, init_lccnet
 

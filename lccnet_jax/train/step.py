@@ -18,11 +18,14 @@ a ``data`` mesh axis (see :mod:`lccnet_jax.train.distributed`), XLA inserts
 the gradient all-reduce, and BatchNorm's mean and variance over the batch
 axis are already statistics of the global batch (no ``axis_name`` needed).
 
-:func:`network_inputs` is the input preparation of the stage chain too
-(:func:`lccnet_jax.refine.refine_scan`: the same
-:func:`lccnet_jax.geometry.prepare_rgb` and
-:func:`lccnet_jax.geometry.depth_input`); validation runs that chain with
-one stage (:class:`lccnet_jax.train.loop.Validator`).
+:func:`network_inputs` prepares one stage's inputs from ``G @ points_cam``.
+The stage chain (:func:`lccnet_jax.refine.refine_scan`) does not call it:
+it prepares the RGB input once and, inside its ``lax.scan``, the depth
+input of each stage's re-projected cloud, with the same two functions
+(:func:`lccnet_jax.geometry.prepare_rgb`,
+:func:`lccnet_jax.geometry.depth_input`) and the same ``resample``, so a
+stage sees at inference what it saw in training. Validation runs that chain
+with one stage (:class:`lccnet_jax.train.loop.Validator`).
 """
 
 from __future__ import annotations
