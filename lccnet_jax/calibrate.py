@@ -80,7 +80,8 @@ def _main(argv) -> int:
         return 0
     from lccnet_jax.data.kitti import read_image_rgb
     from lccnet_jax.data.rig import read_calibration, read_scan
-    from lccnet_jax.evaluation.calibration import calibrate, initial_result, refine_geometrically, write_calibration
+    from lccnet_jax.evaluation.calibration import (calibrate, convergence_line, initial_result, refine_geometrically,
+                                                   write_calibration)
 
     if not fv.checkpoints and not fv.refine:
         raise ConfigError("pass --checkpoints (the stage models), or --refine to refine the initial extrinsic by "
@@ -108,6 +109,9 @@ def _main(argv) -> int:
         print(f"refinement moved it {change['translation_cm']:.2f} cm, {change['rotation_deg']:.3f} deg; "
               f"unused frames: {[u['frame'] for u in geo['unused_frames']] or 'none'}; Hessian eigenvalues "
               f"(m, rad): {np.round(geo['observability']['eigenvalues'], 3).tolist()}")
+        line = convergence_line(geo)
+        if line:
+            print(line)
     paths = write_calibration(pathlib.Path(fv.out_dir).expanduser(), result, num_overlays=fv.num_overlays)
     print(f"wrote {', '.join(p.name for p in paths)} to {fv.out_dir}")
     return 0

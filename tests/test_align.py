@@ -494,3 +494,37 @@ def test_bad_inputs_are_named():
     behind = T_CAM_LIDAR @ np.diag([-1.0, -1.0, 1.0, 1.0])  # the camera looks backwards
     with pytest.raises(ValueError, match="projects into the image"):
         align.refine_extrinsic([image], [cloud], K, behind)
+
+
+def test_convergence_report_accepts_a_minimum_and_names_what_is_wrong_elsewhere():
+    """``AlignResult.convergence`` on the two six-box scenes (their true extrinsic known).
+
+    From the 7 cm / 1.1 deg start of the recovery test: converged, no reason, the objective lower at the end than
+    at the start. With a trust region of 5 mm / 0.05 deg the same start cannot be corrected: the axes reported at
+    the wall are exactly those whose returned correction reaches 99 % of the half-width (checked on
+    ``res.correction`` in metres / radians), and the result is not converged. From 0.5 m / 10 deg (outside the
+    basin) the result is not converged: most of its edge points are unmatched (within 3 x 2 px of no image edge).
+    """
+    frames = [_scene(s) for s in (2, 3)]
+    images, clouds = [f[0] for f in frames], [f[1] for f in frames]
+
+    def start(dx):
+        H = np.eye(4)
+        H[:3, :3], H[:3, 3] = Rotation.from_rotvec(np.deg2rad(dx[3:])).as_matrix(), dx[:3]
+        return H @ T_CAM_LIDAR
+
+    near = align.refine_extrinsic(images, clouds, K, start(np.array([0.04, -0.03, 0.05, 0.8, -0.6, 0.5])))
+    conv = near.convergence
+    assert conv.converged and conv.reasons == () and conv.at_bound == (), conv
+    assert conv.objective_end < conv.objective_start and conv.matched_share > 0.9, conv
+
+    tight = align.refine_extrinsic(images, clouds, K, start(np.array([0.04, -0.03, 0.05, 0.8, -0.6, 0.5])),
+                                   max_correction_m=0.005, max_correction_deg=0.05)
+    bound = np.r_[[0.005] * 3, [np.deg2rad(0.05)] * 3]
+    expected = tuple(a for a, c, b in zip(align.AXES, tight.correction, bound) if abs(c) >= 0.99 * b - 1e-7)
+    assert expected and tight.convergence.at_bound == expected, (tight.correction, tight.convergence)
+    assert not tight.convergence.converged and any("trust region" in r for r in tight.convergence.reasons)
+
+    far = align.refine_extrinsic(images, clouds, K, start(np.array([0.5, 0.4, -0.4, 10.0, 8.0, -9.0])))
+    assert not far.convergence.converged and far.convergence.matched_share < 0.5, far.convergence
+    assert any("of the active edge points lie within 6 px" in r for r in far.convergence.reasons), far.convergence

@@ -272,3 +272,42 @@ def test_cli_refine_alone_recovers_a_known_extrinsic(tmp_path, capsys):
 def test_cli_without_checkpoints_or_refine_is_one_error(tmp_path, capsys):
     assert cli.main([f"--kitti_dir={tmp_path}", "--frames=0"]) == 1
     assert "pass --checkpoints (the stage models), or --refine" in capsys.readouterr().err
+
+
+def test_refinement_keeps_the_start_when_the_objective_rises_and_says_why(monkeypatch):
+    """``refine_geometrically`` takes the better of start and result by the alignment objective.
+
+    The alignment is replaced by one that moves the pose 1 m and reports an objective that rose (0.2 -> 0.4) with a
+    reason: the start is kept (``refined`` equals it, ``alignment_result`` holds the move), the reason is in
+    ``convergence`` and in the one console line. With the objective falling instead, the result is kept.
+    """
+    from lccnet_jax import align
+    from lccnet_jax.evaluation import calibration as C
+
+    T_start = np.eye(4)
+    T_start[:3, 3] = [0.1, 0.2, 0.3]
+    moved = T_start.copy()
+    moved[0, 3] += 1.0
+
+    def fake(end):
+        def refine_extrinsic(images, clouds, K, T_init, **_):
+            conv = align.Convergence(end < 0.2, () if end < 0.2 else ("at the trust region's wall on tx",), 0.2, end,
+                                     0.9, ())
+            obs = align.Observability(np.eye(6), np.ones(6), np.eye(6), {}, {a: 0.0 for a in align.AXES})
+            return align.AlignResult(moved, np.zeros(6), np.zeros(1), np.zeros(1), np.ones(1, int), (), np.zeros(1),
+                                     obs, conv)
+        return refine_extrinsic
+
+    images, scans, K = [np.zeros((4, 4), np.uint8)], [np.zeros((3, 3), np.float32)], np.diag([100.0, 100.0, 1.0])
+    monkeypatch.setattr(align, "refine_extrinsic", fake(0.4))
+    geo = C.refine_geometrically(images, scans, K, T_start)
+    np.testing.assert_allclose(geo["refined"]["T_cam_lidar"], T_start, atol=1e-12)
+    np.testing.assert_allclose(geo["alignment_result"]["T_cam_lidar"], moved, atol=1e-12)
+    assert geo["convergence"]["kept"] == "start" and not geo["convergence"]["converged"]
+    assert geo["change_from_start"]["translation_cm"] == pytest.approx(0.0, abs=1e-9)
+    line = C.convergence_line(geo)
+    assert line == "edge alignment did not converge: at the trust region's wall on tx; kept the start (the objective rose)"
+    monkeypatch.setattr(align, "refine_extrinsic", fake(0.1))
+    geo = C.refine_geometrically(images, scans, K, T_start)
+    np.testing.assert_allclose(geo["refined"]["T_cam_lidar"], moved, atol=1e-12)
+    assert geo["convergence"]["kept"] == "result" and "alignment_result" not in geo and C.convergence_line(geo) is None

@@ -14,11 +14,11 @@
 
 from lccnet_jax.align.edges import beam_index, edge_distance_field, grey_image, lidar_edge_points
 from lccnet_jax.align.objective import active_points, alignment_objective, bilinear_sample, pose_from_params, robust_loss
-from lccnet_jax.align.refine import AXES, AlignResult, Observability, refine_extrinsic
+from lccnet_jax.align.refine import AXES, AlignResult, Convergence, Observability, refine_extrinsic
 from lccnet_jax.align.score import edge_alignment_score, gradient_magnitude
 
 __all__ = [
-    "AXES", "AlignResult", "beam_index", "Observability", "active_points", "alignment_objective", "bilinear_sample",
+    "AXES", "AlignResult", "beam_index", "Convergence", "Observability", "active_points", "alignment_objective", "bilinear_sample",
     "edge_alignment_score", "edge_distance_field", "gradient_magnitude", "grey_image", "lidar_edge_points",
     "pose_from_params", "refine_extrinsic", "robust_loss",
 ]

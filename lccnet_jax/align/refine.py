@@ -63,6 +63,43 @@ class Observability:
     weakest_direction: dict
 
 
+MATCH_RADIUS_SCALES = 3.0  # an active edge point within this many finest robust scales of an image edge is matched
+MIN_MATCHED_SHARE = 0.5  # fewer matched active edge points than this share: not converged
+AT_BOUND = 0.99  # a correction at this share of the trust region's half-width is at its wall
+SADDLE_TOLERANCE = 0.05  # an eigenvalue below -this * the largest |eigenvalue| (scaled units): not a minimum
+
+
+@dataclasses.dataclass(frozen=True)
+class Convergence:
+    """Whether the refinement ended at a minimum it can vouch for.
+
+    Not converged, each with a reason in ``reasons``: the Hessian at the end
+    has a negative eigenvalue (below ``-SADDLE_TOLERANCE`` times the largest
+    magnitude, in the objective's scaled units: a saddle or a maximum, not a
+    minimum); a correction axis that was free at the finest level ends at the
+    trust region's wall (``AT_BOUND`` of its half-width: the minimum may lie
+    beyond it); fewer than ``MIN_MATCHED_SHARE`` of the active edge points
+    lie within ``MATCH_RADIUS_SCALES`` finest robust scales of an image edge;
+    or the objective ends above where it started.
+
+    Attributes:
+      converged: no reason found.
+      reasons: one short sentence per failed check.
+      objective_start: the finest level's objective at ``T_init``, over the
+        edge points active there (NaN when no frame has ``min_points`` of them).
+      objective_end: the same at the result, over the points active there.
+      matched_share: share of the active edge points matched at the end.
+      at_bound: axes (:data:`AXES`) at the trust region's wall.
+    """
+
+    converged: bool
+    reasons: tuple
+    objective_start: float
+    objective_end: float
+    matched_share: float
+    at_bound: tuple
+
+
 @dataclasses.dataclass(frozen=True)
 class AlignResult:
     """Output of :func:`refine_extrinsic`.
@@ -80,6 +117,7 @@ class AlignResult:
         the final round (their ``frame_loss`` is NaN).
       objective: ``(levels * rounds,)`` objective after each round.
       observability: :class:`Observability`.
+      convergence: :class:`Convergence`.
     """
 
     T_cam_lidar: np.ndarray
@@ -90,6 +128,7 @@ class AlignResult:
     unused_frames: tuple
     objective: np.ndarray
     observability: Observability
+    convergence: Convergence
 
 
 def _check_inputs(images, clouds, K):
@@ -277,7 +316,8 @@ def _observability(hess) -> Observability:
     )
 
 
-def _result(x, T_ref, T_init, frames: _Frames, weights, fields, K_j, use, finest_px, history, unused) -> AlignResult:
+def _result(x, T_ref, T_init, frames: _Frames, weights, fields, K_j, use, finest_px, history, unused, *, hw, bound,
+            free, min_points) -> AlignResult:
     """Residuals and the Hessian at the final pose and the finest level, as an :class:`AlignResult`."""
     frame_loss, dist, hess = _residuals(x, T_ref, frames.edge_pts, weights, fields, K_j, jnp.float32(finest_px))
     frame_loss, weights_np = np.asarray(frame_loss, np.float64), np.asarray(weights) > 0
@@ -287,6 +327,9 @@ def _result(x, T_ref, T_init, frames: _Frames, weights, fields, K_j, use, finest
     frame_loss[~use] = np.nan
     correction = np.asarray(x, np.float64) * _UNITS
     T = np.asarray(obj.pose_from_params(jnp.asarray(x, jnp.float32), jnp.eye(4, dtype=jnp.float32)), np.float64)
+    observability = _observability(hess)
+    convergence = _convergence(x, T_ref, frames, weights, fields, K_j, finest_px, hess, dist[weights_np], hw=hw,
+                               bound=bound, free=free, min_points=min_points)
     return AlignResult(
         T_cam_lidar=T @ T_init,
         correction=correction,
@@ -295,8 +338,38 @@ def _result(x, T_ref, T_init, frames: _Frames, weights, fields, K_j, use, finest
         frame_points=weights_np.sum(axis=1),
         unused_frames=tuple(sorted(unused.items())),
         objective=np.asarray(history),
-        observability=_observability(hess),
+        observability=observability,
+        convergence=convergence,
     )
+
+
+def _convergence(x, T_ref, frames: _Frames, weights, fields, K_j, finest_px, hess, active_dist_px, *, hw, bound, free,
+                 min_points) -> Convergence:
+    """The checks of :class:`Convergence` at the result ``x`` (scaled units) and the finest level."""
+    scale = jnp.float32(finest_px)
+    end = float(obj.alignment_objective(x, T_ref, frames.edge_pts, weights, fields, K_j, scale))
+    x0 = jnp.zeros(6, jnp.float32)
+    try:
+        weights0, _, _ = _active_weights(x0, T_ref, frames, K_j, hw, finest_px, min_points)
+        start = float(obj.alignment_objective(x0, T_ref, frames.edge_pts, weights0, fields, K_j, scale))
+    except DataError:  # no frame has min_points active edge points at the start
+        start = float("nan")
+    reasons = []
+    evals = np.linalg.eigvalsh(0.5 * (np.asarray(hess, np.float64) + np.asarray(hess, np.float64).T))
+    if evals[0] < -SADDLE_TOLERANCE * np.abs(evals).max():
+        reasons.append(f"not a minimum: the Hessian has {int((evals < 0).sum())} negative eigenvalue(s) "
+                       f"(smallest {evals[0]:.3g}, largest {evals[-1]:.3g}, scaled units)")
+    wall = (np.abs(np.asarray(x)) >= AT_BOUND * np.asarray(bound)) & (np.asarray(free) > 0)
+    at_bound = tuple(a for a, w in zip(AXES, wall) if w)
+    if at_bound:
+        reasons.append(f"at the trust region's wall on {', '.join(at_bound)}")
+    matched = float(np.mean(active_dist_px <= MATCH_RADIUS_SCALES * finest_px)) if active_dist_px.size else 0.0
+    if matched < MIN_MATCHED_SHARE:
+        reasons.append(f"{100 * matched:.0f} % of the active edge points lie within {MATCH_RADIUS_SCALES * finest_px:g} px "
+                       f"of an image edge (< {100 * MIN_MATCHED_SHARE:.0f} %)")
+    if np.isfinite(start) and end > start:
+        reasons.append(f"the objective rose from {start:.4f} at the start to {end:.4f}")
+    return Convergence(not reasons, tuple(reasons), start, end, matched, at_bound)
 
 
 def refine_extrinsic(
@@ -345,7 +418,8 @@ def refine_extrinsic(
         objective, frames used, seconds so far); None: silent.
 
     Returns:
-      :class:`AlignResult`.
+      :class:`AlignResult`; its ``convergence`` says whether the result is a
+      minimum the checks of :class:`Convergence` accept.
 
     Raises:
       DataError: mismatched or empty lists, bad shapes or dtypes, images of
@@ -370,4 +444,7 @@ def refine_extrinsic(
         rounds=rounds, min_points=min_points, edge_percentile=edge_percentile, adam_steps=adam_steps,
         lbfgs_steps=lbfgs_steps, progress=progress,
     )
-    return _result(x, T_ref, T_init, frames, weights, fields, K_j, use, blur_levels_px[-1], history, unused)
+    finest = blur_levels_px[-1]
+    free = np.asarray([float(finest < translation_below_px)] * 3 + [1.0] * 3, np.float32)
+    return _result(x, T_ref, T_init, frames, weights, fields, K_j, use, finest, history, unused, hw=hw, bound=bound,
+                   free=free, min_points=min_points)

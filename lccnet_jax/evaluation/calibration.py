@@ -229,8 +229,12 @@ def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarra
       A JSON-able dict: ``"refined"`` (4x4, translation, quaternion,
       roll/pitch/yaw), ``"change_from_start"`` (cm, deg), per-frame median
       edge distance (px) and active edge points, ``"unused_frames"`` with
-      their reasons, and ``"observability"`` (the Hessian's eigenvalues and
-      its weakest direction, in metres / radians).
+      their reasons, ``"observability"`` (the Hessian's eigenvalues and its
+      weakest direction, in metres / radians) and ``"convergence"``
+      (:class:`lccnet_jax.align.Convergence`'s checks, and ``kept``:
+      ``"result"`` or ``"start"``; ``"refined"`` is the better of the two by
+      the alignment objective, and when the start is kept the alignment's
+      own result is in ``"alignment_result"``).
 
     Raises:
       DataError: see :func:`lccnet_jax.align.refine_extrinsic`.
@@ -241,17 +245,38 @@ def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarra
     T_start = check_extrinsic(T_start, "starting extrinsic")
     res = align.refine_extrinsic(list(images), [np.asarray(s, np.float32) for s in scans], check_intrinsics(K, "intrinsics"),
                                  T_start, progress=progress)
-    T = np.asarray(res.T_cam_lidar, np.float64)
+    conv = res.convergence
+    T_result = np.asarray(res.T_cam_lidar, np.float64)
+    # The better of start and result by the objective (each over the edge points active at its own pose).
+    keep_start = bool(np.isfinite(conv.objective_start) and conv.objective_end > conv.objective_start)
+    T = T_start if keep_start else T_result
     change_cm, change_deg = map(float, _deviation(T, T_start))
-    return {
+    out = {
         "refined": _rotation_summary(T),
         "change_from_start": {"translation_cm": change_cm, "rotation_deg": change_deg},
+        "convergence": {"converged": conv.converged, "reasons": list(conv.reasons),
+                        "objective_start": conv.objective_start, "objective_end": conv.objective_end,
+                        "matched_share": conv.matched_share, "at_bound": list(conv.at_bound),
+                        "kept": "start" if keep_start else "result"},
         "frames": [{"frame": n, "median_edge_distance_px": float(px), "edge_points": int(c)}
                    for n, px, c in zip(names, res.frame_median_px, res.frame_points)],
         "unused_frames": [{"frame": names[i], "reason": reason} for i, reason in res.unused_frames],
         "observability": {"eigenvalues": np.asarray(res.observability.eigenvalues).tolist(),
                           "weakest_direction": {k: float(v) for k, v in res.observability.weakest_direction.items()}},
     }
+    if keep_start:
+        out["alignment_result"] = _rotation_summary(T_result)
+    return out
+
+
+def convergence_line(geo: dict) -> str | None:
+    """One console line when the alignment of :func:`refine_geometrically` did not converge (None when it did)."""
+    conv = geo["convergence"]
+    if conv["converged"]:
+        return None
+    kept = ("kept the start (the objective rose)" if conv["kept"] == "start"
+            else "kept its result (the objective fell)")
+    return f"edge alignment did not converge: {'; '.join(conv['reasons'])}; {kept}"
 
 
 def write_calibration(out_dir: PathLike, result: dict, *, num_overlays: int = 10) -> list[pathlib.Path]:
