@@ -23,6 +23,7 @@ declare -A VARIANTS=(
   [wide_match]="--config.data.builder_config=cpu_wide_rigs --config.loss.match_weight=1.0"
   [varied_match_grey]="--config.data.builder_config=cpu_varied --config.loss.match_weight=1.0 --config.data.resample=antialias_grey"
   [varied_match_edges]="--config.data.builder_config=cpu_varied --config.loss.match_weight=1.0 --config.data.resample=antialias_edges"
+  [wide_match_edges]="--config.data.builder_config=cpu_wide_rigs --config.loss.match_weight=1.0 --config.data.resample=antialias_edges"
 )
 ORDER=(fixed rig rig_match varied_match varied_match_jit)
 [ $# -gt 0 ] && ORDER=("$@")
