@@ -32,7 +32,7 @@ def _main(argv: list[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     fv = cli.new_flags()
     cli.define_config_flag(fv, argv, default=DEFAULT_CONFIG, help_="training config file (configs/*.py[:arg])")
-    positional = cli.parse(fv, argv, prog=PROG, doc=__doc__)
+    positional = cli.parse(fv, argv, prog=PROG, doc=__doc__, positional=True)
     if positional is None:
         return 0
     if positional:

@@ -169,10 +169,14 @@ def _config_file_errors(argv: Sequence[str], spec: str):
         raise ConfigError(f"--config.{unknown}") from None
 
 
-def parse(fv: flags.FlagValues, argv: Sequence[str] | None, *, prog: str, doc: str) -> list[str] | None:
+def parse(fv: flags.FlagValues, argv: Sequence[str] | None, *, prog: str, doc: str,
+          positional: bool = False) -> list[str] | None:
     """Parses ``argv`` (without the program name) into ``fv``; returns the positional arguments.
 
-    Returns None after printing the help for ``--help``.
+    Returns None after printing the help for ``--help``. ``positional=False``
+    (the default): the command takes none, and a stray word is an error, the
+    usual one being a list flag written with a space
+    (``--checkpoints a b``: only ``a`` would be read).
 
     Raises:
       ConfigError: an unknown flag, a bad value, a missing required flag; with
@@ -187,11 +191,14 @@ def parse(fv: flags.FlagValues, argv: Sequence[str] | None, *, prog: str, doc: s
     loading = _config_file_errors(argv, _config_spec(argv, "")) if "config" in fv else contextlib.nullcontext()
     try:
         with loading:
-            positional = fv([prog, *argv])[1:]
+            rest = fv([prog, *argv])[1:]
             fv.validate_all_flags()
     except flags.Error as err:
         raise ConfigError(f"{_one_line(err)} (see {prog} --help)") from None
-    return positional
+    if rest and not positional:
+        raise ConfigError(f"unexpected argument(s) {' '.join(rest)!r}: this command takes flags only; a flag given "
+                          f"several values is repeated, --flag=a --flag=b (see {prog} --help)")
+    return rest
 
 
 def run(prog: str, body: Callable[[], int]) -> int:

@@ -37,7 +37,7 @@ def _flags() -> flags.FlagValues:
 
 def _main(argv) -> int:
     fv = _flags()
-    positional = cli.parse(fv, argv, prog=PROG, doc=__doc__)
+    positional = cli.parse(fv, argv, prog=PROG, doc=__doc__, positional=True)
     if positional is None:
         return 0
     if len(positional) != 3 or positional[0] not in KINDS:

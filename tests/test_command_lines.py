@@ -127,3 +127,18 @@ def test_convert_bad_flag_value_is_one_line(capsys):
     assert convert.main(["lccnet", "a.tar", "out", "--trust_pickle=maybe"]) == 1
     line = _one_error_line(capsys.readouterr().err, "python -m lccnet_jax.convert")
     assert "--trust_pickle=maybe" in line
+
+
+@pytest.mark.parametrize("entry,prog", [("eval.py", "eval.py"), ("calibrate", "python -m lccnet_jax.calibrate")])
+def test_a_list_flag_written_with_spaces_is_one_line_not_a_silent_first_value(capsys, entry, prog):
+    """``--checkpoints a b c``: absl reads ``a`` and leaves ``b c`` as words; the command names them instead of
+    running a one-stage chain."""
+    if entry == "calibrate":
+        from lccnet_jax import calibrate
+
+        main = calibrate.main
+    else:
+        main = _entry(entry).main
+    assert main(["--checkpoints", "runs/range_1", "runs/range_2", "runs/range_3"]) == 1
+    line = _one_error_line(capsys.readouterr().err, prog)
+    assert "unexpected argument(s) 'runs/range_2 runs/range_3'" in line and "--flag=a --flag=b" in line
