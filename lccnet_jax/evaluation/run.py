@@ -393,8 +393,6 @@ def _scored(got: _Collected, G_trials: np.ndarray, k: int, options: EvalOptions,
     return EvalRun(indices, visible, residuals, errors, T_hat, summary, overlays, names)
 
 
-
-
 def _frame_data(batch: dict, b: int) -> tuple:
     """Frame ``b``'s native image, its cloud in the LiDAR frame (scan order), ``K`` and true ``T_cam_lidar``."""
     h, w = batch["native_hw"][b]
