@@ -24,7 +24,7 @@ import json
 import pathlib
 import statistics
 
-BASIN_CM, BASIN_DEG = 30.0, 3.0
+from lccnet_jax.evaluation import metrics as M
 
 
 def _metrics(workdir: pathlib.Path) -> tuple[list[dict], list[dict]]:
@@ -49,11 +49,7 @@ def row(name: str, workdir: pathlib.Path, eval_dir: pathlib.Path) -> str:
     final = summary["single_frame"][-1]["metrics"]
     slopes = summary["correction_slopes"][-1]["slopes"]
     frames = [f for f in json.loads((eval_dir / "per_frame.json").read_text()) if not f["skipped"]]
-    inside = sum(
-        all(f["errors"][-1][k] <= BASIN_CM for k in ("X_cm", "Y_cm", "Z_cm"))
-        and all(f["errors"][-1][k] <= BASIN_DEG for k in ("roll_deg", "pitch_deg", "yaw_deg"))
-        for f in frames
-    )
+    inside = int(M.in_basin([[f["errors"][-1][k] for k in M.METRICS] for f in frames]).sum())
     cells = [
         name, f"{steps}", f"{speed:.2f}", f"{train_t:.1f}",
         f"{last_val['err_t_cm_median']:.1f} / {last_val['err_r_deg_median']:.2f}",

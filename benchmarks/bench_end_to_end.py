@@ -33,13 +33,9 @@ from lccnet_jax.geometry import init_from_params
 SUCCESS_CM, SUCCESS_DEG = 5.0, 0.3
 
 
-BASIN_CM, BASIN_DEG = 30.0, 3.0  # the alignment's basin, per axis
-
-
 def _in_basin(T_est: np.ndarray, T_true: np.ndarray) -> bool:
-    """Every axis of ``T_true @ inv(T_est)`` within 30 cm / 3 deg (|X|, |Y|, |Z|; |roll|, |pitch|, |yaw|)."""
-    e = M.error_metrics(M.residual_from_extrinsics(T_true, T_est))
-    return bool(max(e[1:4]) <= BASIN_CM and max(e[5:8]) <= BASIN_DEG)
+    """Every axis of ``T_true @ inv(T_est)`` inside the alignment's basin (``evaluation.metrics.in_basin``)."""
+    return bool(M.in_basin(M.error_metrics(M.residual_from_extrinsics(T_true, T_est))))
 
 
 def _error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
@@ -98,7 +94,7 @@ def main() -> None:
                   f"{100 * ok.mean():.0f} % within {SUCCESS_CM:g} cm / {SUCCESS_DEG:g} deg")
     basin = float(np.mean([r["network_in_basin"] for r in rows]))
     out["network"]["in_basin_rate"] = basin
-    print(f"network: {100 * basin:.0f} % of the starts inside {BASIN_CM:g} cm / {BASIN_DEG:g} deg on every axis")
+    print(f"network: {100 * basin:.0f} % of the starts inside {M.BASIN_CM:g} cm / {M.BASIN_DEG:g} deg on every axis")
     if a.json:
         with open(a.json, "w") as f:
             json.dump(out, f, indent=1)

@@ -527,3 +527,20 @@ def test_refine_from_the_initial_extrinsic_is_the_alignment_alone():
     assert run.overlays[0][4][2] == "aligned extrinsic"
     with pytest.raises(ConfigError, match="refine_start"):
         ev.EvalOptions(batch_size=2, refine={}, refine_start="network")
+
+
+def test_in_basin_is_every_axis_within_30_cm_and_3_deg():
+    """``metrics.in_basin`` on residuals built by hand (scipy rotations, intrinsic x-y-z = roll, pitch, yaw of
+    small angles): per-axis limits only, so 23 cm on each axis (Et 40 cm) is inside and 31 cm on one is not."""
+
+    def E(t_cm, rpy_deg):
+        out = np.eye(4)
+        out[:3, :3] = Rotation.from_euler("xyz", rpy_deg, degrees=True).as_matrix()
+        out[:3, 3] = np.asarray(t_cm) / 100.0
+        return out
+
+    cases = [(E([29, -29, 0], [0, 2.9, 0]), True), (E([23, 23, -23], [1.5, -1.5, 1.5]), True),
+             (E([31, 0, 0], [0, 0, 0]), False), (E([0, 0, 0], [0, 0, -3.1]), False), (E([0, 0, 29], [3.1, 0, 0]), False)]
+    got = M.in_basin(M.error_metrics(np.stack([c for c, _ in cases])))
+    assert got.tolist() == [want for _, want in cases]
+    assert M.in_basin(M.error_metrics(cases[2][0]), max_cm=32.0)  # the limits are arguments

@@ -274,6 +274,11 @@ def _active_weights(x, T_ref, frames: _Frames, K_j, hw, level, min_points):
     return jnp.asarray((active & use[:, None])[..., None] * frames.onehot, jnp.float32), use, unused
 
 
+def _free_axes(level: float, translation_below_px: float) -> np.ndarray:
+    """``(6,)`` float32 1/0: the correction axes a level moves (translation only below ``translation_below_px``)."""
+    return np.asarray([float(level < translation_below_px)] * 3 + [1.0] * 3, np.float32)
+
+
 def _coarse_to_fine(frames: _Frames, greys, T_ref, K_j, hw, bound, *, blur_levels_px, translation_below_px, rounds,
                     min_points, edge_percentile, adam_steps, lbfgs_steps, progress=None):
     """Runs every level's rounds from the zero correction.
@@ -288,7 +293,7 @@ def _coarse_to_fine(frames: _Frames, greys, T_ref, K_j, hw, bound, *, blur_level
     history = []
     t0 = time.perf_counter()
     for k, level in enumerate(blur_levels_px):
-        free = jnp.asarray([float(level < translation_below_px)] * 3 + [1.0] * 3, jnp.float32)
+        free = jnp.asarray(_free_axes(level, translation_below_px))
         fields = jnp.asarray(np.stack([edge_distance_field(g, blur_px=level / 4.0, edge_percentile=edge_percentile) for g in greys]))
         for _ in range(rounds):
             weights, use, unused = _active_weights(x, T_ref, frames, K_j, hw, level, min_points)
@@ -445,6 +450,5 @@ def refine_extrinsic(
         lbfgs_steps=lbfgs_steps, progress=progress,
     )
     finest = blur_levels_px[-1]
-    free = np.asarray([float(finest < translation_below_px)] * 3 + [1.0] * 3, np.float32)
     return _result(x, T_ref, T_init, frames, weights, fields, K_j, use, finest, history, unused, hw=hw, bound=bound,
-                   free=free, min_points=min_points)
+                   free=_free_axes(finest, translation_below_px), min_points=min_points)

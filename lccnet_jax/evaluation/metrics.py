@@ -36,6 +36,7 @@ STATISTICS = ("mean", "median", "std")
 # Signed residual components of the per-axis correction slopes: translation (m), rotation vector (rad).
 AXES = ("tx", "ty", "tz", "rx", "ry", "rz")
 MIN_VISIBLE_POINTS = 10  # frames with this many initially visible points or fewer are skipped
+BASIN_CM, BASIN_DEG = 30.0, 3.0  # the edge alignment's basin, per axis (:func:`in_basin`)
 
 
 @jax.jit
@@ -66,6 +67,16 @@ def error_metrics(E: np.ndarray) -> np.ndarray:
          np.rad2deg(angle)[..., None], np.rad2deg(rpy)],
         axis=-1,
     )
+
+
+def in_basin(errors: np.ndarray, *, max_cm: float = BASIN_CM, max_deg: float = BASIN_DEG) -> np.ndarray:
+    """``(...)`` bool: every axis of :func:`error_metrics` rows ``(..., 8)`` inside the basin.
+
+    |X|, |Y|, |Z| at most ``max_cm`` and |roll|, |pitch|, |yaw| at most
+    ``max_deg`` (Et and ER are not looked at).
+    """
+    e = np.asarray(errors)
+    return (e[..., 1:4] <= max_cm).all(axis=-1) & (e[..., 5:8] <= max_deg).all(axis=-1)
 
 
 def summarize(errors: np.ndarray) -> dict[str, dict[str, float]]:

@@ -74,14 +74,18 @@ def pad_to_canvas(x: Array, canvas_hw: tuple[int, int] = CANVAS_HW) -> Array:
     return jnp.pad(x, pad)
 
 
-def native_mask(native_hw: Array | None, image_hw: tuple[int, int], batch_shape) -> Array:
-    """``batch_shape + (H, W, 1)`` bool mask of the valid top-left region of each image."""
+def native_mask(native_hw: Array | None, image_hw: tuple[int, int], batch_shape, *, border: int = 0) -> Array:
+    """``batch_shape + (H, W, 1)`` bool mask of the valid top-left region of each image.
+
+    ``border`` pixels on each side of that region are left out (``border=1``:
+    the pixels a 3x3 filter computes from the region alone).
+    """
     H, W = image_hw
-    if native_hw is None:
+    if native_hw is None and border == 0:
         return jnp.ones(tuple(batch_shape) + (H, W, 1), dtype=bool)
-    native_hw = jnp.asarray(native_hw)
-    rows = jnp.arange(H)[:, None] < native_hw[..., 0, None, None]
-    cols = jnp.arange(W)[None, :] < native_hw[..., 1, None, None]
+    hw = jnp.asarray((H, W)) if native_hw is None else jnp.asarray(native_hw)
+    rows = (jnp.arange(H)[:, None] >= border) & (jnp.arange(H)[:, None] < hw[..., 0, None, None] - border)
+    cols = (jnp.arange(W)[None, :] >= border) & (jnp.arange(W)[None, :] < hw[..., 1, None, None] - border)
     mask = (rows & cols)[..., None]
     return jnp.broadcast_to(mask, tuple(batch_shape) + (H, W, 1))
 
@@ -119,28 +123,18 @@ def prepare_rgb(
     _check_resample(resample)
     if image.ndim != 4 or image.shape[-1] != 3:
         raise ValueError(f"image must have shape (B, H, W, 3), got {image.shape}")
+    batch = image.shape[:1]
     if resample in ("antialias_grey", "antialias_edges"):
         x = pad_to_canvas(jnp.asarray(image, jnp.float32), canvas_hw)
-        inside = native_mask(native_hw, canvas_hw, x.shape[:1])
         luma = jnp.tensordot(x, jnp.asarray(_LUMA, jnp.float32), axes=([-1], [0]))[..., None]
         if resample == "antialias_grey":
             x = normalize_image(jnp.repeat(luma, 3, axis=-1))
         else:
-            x = _edges(luma / 255.0, _inner_mask(native_hw, canvas_hw, x.shape[:1]))
+            x = _edges(luma / 255.0, native_mask(native_hw, canvas_hw, batch, border=1))
     else:
         x = pad_to_canvas(normalize_image(image), canvas_hw)
-        inside = native_mask(native_hw, canvas_hw, x.shape[:1])
-    x = jnp.where(inside, x, 0.0)
+    x = jnp.where(native_mask(native_hw, canvas_hw, batch), x, 0.0)
     return resize_bilinear(x, out_hw, antialias=resample != "original")
-
-
-def _inner_mask(native_hw: Array | None, image_hw: tuple[int, int], batch_shape) -> Array:
-    """:func:`native_mask` less its one-pixel border (where a 3x3 filter reaches the padding)."""
-    H, W = image_hw
-    hw = jnp.asarray((H, W)) if native_hw is None else jnp.asarray(native_hw)
-    rows = (jnp.arange(H)[:, None] >= 1) & (jnp.arange(H)[:, None] < hw[..., 0, None, None] - 1)
-    cols = (jnp.arange(W)[None, :] >= 1) & (jnp.arange(W)[None, :] < hw[..., 1, None, None] - 1)
-    return jnp.broadcast_to((rows & cols)[..., None], tuple(batch_shape) + (H, W, 1))
 
 
 def _edges(luma: Array, inner: Array) -> Array:
