@@ -6,7 +6,8 @@ Usage:
 
 For each start ``T_init = H @ T_true`` (``H = T(t) @ R_xyz(r)`` drawn per axis
 uniformly within ``+-max-cm`` / ``+-max-deg``, as benchmarks/bench_align.py)
-on the 11 frames of KITTI odometry sequence 90: the chain's multi-frame
+on the 11 frames of KITTI odometry sequence 90 (or
+``--frames``): the chain's multi-frame
 estimate (``evaluation.calibration.calibrate``), then the edge alignment
 over all frames from it (``refine_geometrically``), and the alignment alone
 from ``T_init``. Prints each start's error (``E = T_true @ inv(T_est)``:
@@ -52,6 +53,7 @@ def main() -> None:
     ap.add_argument("--max-cm", type=float, default=150.0)
     ap.add_argument("--max-deg", type=float, default=20.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--frames", default="", help="comma-separated frame indices of the sequence (default: all 11)")
     ap.add_argument("--no-align-alone", action="store_true", help="skip the alignment-alone row")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
@@ -59,6 +61,8 @@ def main() -> None:
     from lccnet_jax.data import KittiOdometry
 
     frames = list(KittiOdometry(os.path.join(a.kitti_dir, "odometry"), 90))
+    if a.frames:
+        frames = [frames[int(i)] for i in a.frames.split(",")]
     images, scans = [f.image for f in frames], [f.points_lidar[:, :3] for f in frames]
     K, T_true = frames[0].K, frames[0].T_cam_lidar
     chain = checkpoints.load_chain(a.checkpoints)
@@ -82,7 +86,8 @@ def main() -> None:
         print(f"start {k:2d}: " + "  ".join(f"{name} {row[name][0]:6.1f} cm {row[name][1]:6.2f} deg"
                                           for name in ("start", "network", "network+align", "align alone") if name in row)
               + f"  ({row['network_s']:.0f} + {row['align_s']:.0f} s)", flush=True)
-    out = {"starts": a.starts, "max_cm": a.max_cm, "max_deg": a.max_deg, "seed": a.seed, "frames": len(frames),
+    out = {"starts": a.starts, "max_cm": a.max_cm, "max_deg": a.max_deg, "seed": a.seed,
+           "frames": [f.frame_id for f in frames],
            "checkpoints": a.checkpoints, "rows": rows}
     for name in ("network", "network+align", "align alone"):
         if name in rows[0]:

@@ -90,3 +90,99 @@ def kitti_dir_pairs(folder: PathLike, frames: Sequence[str] = ()) -> tuple[list[
         if not names:
             raise FileNotFoundError(f"KITTI-layout folder {folder}: no frame has both velodyne/*.bin and image_2/*.png")
     return [image_dir / f"{n}.png" for n in names], [scan_dir / f"{n}.bin" for n in names]
+
+
+# ----------------------------------------------------------------------------- a rig's frames as a data source
+
+RIG_JSON = "rig.json"
+
+
+def write_rig_folder(folder: PathLike, *, K: np.ndarray, T_cam_lidar: np.ndarray, images: Sequence[PathLike],
+                     scans: Sequence[PathLike], note: str = "") -> pathlib.Path:
+    """Writes ``folder/rig.json``: one rig's frames (paths) and the extrinsic its records are labelled with.
+
+    The training loop reads such a folder as ``config.data.dataset = "rig"``
+    (``config.data.data_dir = folder``), e.g. to fine-tune the stages on a
+    user's frames around an extrinsic found without ground truth
+    (:mod:`lccnet_jax.adapt`). The file is replaced atomically.
+
+    Args:
+      K: ``(3, 3)`` intrinsics, pixels.
+      T_cam_lidar: ``(4, 4)`` the extrinsic every record carries (LiDAR -> camera, metres).
+      images, scans: one image and one scan file per frame, same order.
+      note: where ``T_cam_lidar`` comes from (kept in the file).
+    """
+    if len(images) != len(scans) or not images:
+        raise DataError(f"write_rig_folder: need one scan per image and at least one frame, got {len(images)} images "
+                        f"and {len(scans)} scans")
+    folder = pathlib.Path(folder).expanduser()
+    folder.mkdir(parents=True, exist_ok=True)
+    data = {"K": check_intrinsics(K, "K").tolist(), "T_cam_lidar": check_extrinsic(T_cam_lidar, "T_cam_lidar").tolist(),
+            "images": [str(pathlib.Path(p).expanduser().resolve()) for p in images],
+            "scans": [str(pathlib.Path(p).expanduser().resolve()) for p in scans], "note": note}
+    tmp = folder / (RIG_JSON + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, folder / RIG_JSON)
+    return folder / RIG_JSON
+
+
+class RigFrames:
+    """The frames of ``folder/rig.json`` as a random-access source of records (the TFDS sources' fields).
+
+    Record ``i``: ``image`` (RGB uint8), ``points_cam`` (the scan outside the
+    ego box, moved into the camera by the folder's ``T_cam_lidar``),
+    ``reflectance`` (zeros where the scan has none), ``K``, ``T_cam_lidar``.
+    Frames are read on first use and kept (a rig's adaptation set is a few
+    frames).
+
+    Raises:
+      FileNotFoundError: no ``rig.json`` in ``folder``, or a listed file is gone.
+      DataError: a malformed ``rig.json``, or a scan with no point outside the ego box.
+    """
+
+    def __init__(self, folder: PathLike):
+        self.folder = pathlib.Path(folder).expanduser()
+        path = self.folder / RIG_JSON
+        if not path.is_file():
+            raise FileNotFoundError(f"rig folder {self.folder}: no {RIG_JSON} (write it with data.rig.write_rig_folder)")
+        try:
+            data = json.loads(path.read_text())
+            self.K = check_intrinsics(data["K"], str(path))
+            self.T_cam_lidar = check_extrinsic(data["T_cam_lidar"], str(path))
+            self.images, self.scans = [pathlib.Path(p) for p in data["images"]], [pathlib.Path(p) for p in data["scans"]]
+        except (ValueError, KeyError, TypeError) as err:
+            raise DataError(f"rig folder {path}: malformed ({type(err).__name__}: {err})") from None
+        if len(self.images) != len(self.scans) or not self.images:
+            raise DataError(f"rig folder {path}: {len(self.images)} images but {len(self.scans)} scans")
+        self._cache: dict[int, dict] = {}
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def __repr__(self) -> str:  # grain compares reprs when it restores an iterator: no absolute paths
+        return f"RigFrames({len(self)} frames)"
+
+    def __getitem__(self, index: int) -> dict[str, np.ndarray]:
+        index = int(index)
+        if not 0 <= index < len(self):
+            raise IndexError(f"{self!r}: record {index} out of range")
+        if index not in self._cache:
+            from lccnet_jax.data.kitti import outside_ego_box, read_image_rgb
+            from lccnet_jax.geometry.checks import transform_points_np
+
+            scan_path = self.scans[index]
+            if scan_path.suffix.lower() == ".bin":
+                scan = read_velodyne_bin(scan_path)
+            else:
+                scan = read_scan(scan_path)
+                scan = np.concatenate([scan, np.zeros((scan.shape[0], 1), np.float32)], axis=1)
+            keep = outside_ego_box(scan[:, :3])
+            if not keep.any():
+                raise DataError(f"scan {scan_path}: no point outside the ego box")
+            points_cam = transform_points_np(self.T_cam_lidar, scan[keep, :3].astype(np.float64)).astype(np.float32)
+            self._cache[index] = {
+                "image": read_image_rgb(self.images[index]), "points_cam": points_cam,
+                "reflectance": np.ascontiguousarray(scan[keep, 3], np.float32), "K": self.K,
+                "T_cam_lidar": self.T_cam_lidar, "sequence": "rig", "frame_id": self.images[index].stem,
+            }
+        return self._cache[index]

@@ -88,6 +88,22 @@ def _frame_points(name, image, scan, T_init, canvas_hw) -> tuple[np.ndarray, np.
     return pts, cam
 
 
+def check_in_view(names, images, scans, K, T_init, *, canvas_hw=(1 << 30, 1 << 30)) -> list[int]:
+    """The visible points of every frame under ``T_init``; DataError when no frame has more than ``MIN_VISIBLE_POINTS``.
+
+    Each frame is checked as :func:`calibrate` checks it (an image, a scan with points in front of the camera).
+    """
+    names, K, T_init = _check_frames(images, scans, K, T_init, names)
+    counts = []
+    for name, image, scan in zip(names, images, scans):
+        _, cam = _frame_points(name, np.asarray(image), scan, T_init, canvas_hw)
+        counts.append(int(visible_mask(*project_points(cam, K), image_hw=np.asarray(image).shape[:2]).sum()))
+    if max(counts) <= MIN_VISIBLE_POINTS:
+        raise DataError(f"no frame has more than {MIN_VISIBLE_POINTS} points in the image under the initial extrinsic "
+                        f"(visible points per frame: {counts}); check the guess's direction (LiDAR -> camera) and units")
+    return counts
+
+
 def _frame_examples(names, images, scans, K, T_init, *, num_points, canvas_hw, seed):
     """The frames with more than ``MIN_VISIBLE_POINTS`` visible points as batch examples.
 

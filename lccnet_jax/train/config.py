@@ -21,7 +21,8 @@ from lccnet_jax.train.state import SCHEDULES
 
 # The five range models of LCCNet, (max_translation_m, max_rotation_deg).
 RANGES = {1: (1.5, 20.0), 2: (1.0, 10.0), 3: (0.5, 5.0), 4: (0.2, 2.0), 5: (0.1, 1.0)}
-DATASETS = ("lccnet_synthetic", "kitti_odometry", "random")  # random: noise frames for smoke tests
+DATASETS = ("lccnet_synthetic", "kitti_odometry", "random", "rig")
+# random: noise frames for smoke tests; rig: the frames of one rig listed in data_dir/rig.json (data.rig)
 
 
 def _fail(field: str, value, why: str):
@@ -124,7 +125,13 @@ def check_config(c, *, num_devices: int = 1) -> None:
 
 
 def _check_data_dir(c) -> None:
-    """KITTI needs either built records in data_dir or the raw folder in manual_dir."""
+    """KITTI needs either built records in data_dir or the raw folder in manual_dir; a rig its rig.json."""
+    if c.data.dataset == "rig":
+        from lccnet_jax.data.rig import RIG_JSON
+
+        if not (pathlib.Path(c.data.data_dir).expanduser() / RIG_JSON).is_file():
+            raise FileNotFoundError(f"config.data.data_dir = {c.data.data_dir!r}: no {RIG_JSON} for data.dataset='rig'")
+        return
     if c.data.dataset != "kitti_odometry":
         return
     from lccnet_jax.data.pipeline import get_builder

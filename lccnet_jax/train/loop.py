@@ -84,7 +84,7 @@ CHAIN_KEYS = ("image", "native_hw", "points_cam", "valid", "K", "T_cam_lidar", "
 
 
 def open_sources(config) -> tuple[Any, Any]:
-    """The train and validation sources of ``config.data`` (TFDS, built on first use, or random frames)."""
+    """The train and validation sources of ``config.data`` (TFDS, built on first use; random frames; a rig folder)."""
     if config.data.dataset == "random":
         from lccnet_jax.data.random_data import RandomFrames
 
@@ -93,6 +93,11 @@ def open_sources(config) -> tuple[Any, Any]:
             RandomFrames(RANDOM_RECORDS[split], image_hw=hw, num_points=p, seed=config.seed + i, name=f"random/{split}")
             for i, split in enumerate(("train", "validation"))
         )
+    if config.data.dataset == "rig":  # one rig's frames: both splits (validation: fixed draws around its extrinsic)
+        from lccnet_jax.data.rig import RigFrames
+
+        source = RigFrames(config.data.data_dir)
+        return source, source
     kwargs = dict(
         data_dir=pathlib.Path(config.data.data_dir).expanduser(), config=config.data.builder_config or None,
         manual_dir=pathlib.Path(config.data.manual_dir).expanduser() if config.data.manual_dir else None,

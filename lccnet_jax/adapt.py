@@ -1,0 +1,371 @@
+"""Adapt the stage chain to one rig from its own frames, without ground truth.
+
+Usage::
+
+    python -m lccnet_jax.adapt --checkpoints=runs/synthetic_range_{1,2,3,4,5} --calib=guess.json \\
+        --kitti_dir=~/kitti/odometry/sequences/90 --frames=0,1,2,3,4,5 --out_dir=adapt_out
+    python -m lccnet_jax.adapt ... --images=a.png --images=b.png --scans=a.bin --scans=b.bin
+    # then, like any chain:
+    python -m lccnet_jax.calibrate --checkpoints=adapt_out/chain --kitti_dir=... --refine
+    python eval.py --checkpoints=adapt_out/chain ...
+
+Inputs are :mod:`lccnet_jax.calibrate`'s: the rig's image + scan pairs, ``--calib``
+(``K`` and an initial extrinsic, e.g. from a tape measure: a JSON ``{K,
+T_cam_lidar}`` or a KITTI calib file) and a trained chain. No ground-truth
+extrinsic is read.
+
+Method (self-training with the edge alignment as the teacher; docs/ADAPTATION.md):
+
+1. **Teacher.** The targetless edge alignment (:mod:`lccnet_jax.align`) runs
+   over all frames from the initial extrinsic and from ``--hypotheses``
+   rotated copies of it (a 3 x 3 x 3 grid of ``+-hypothesis_deg`` about the
+   three axes, when ``--hypothesis_deg > 0``), and from the unadapted
+   chain's estimate. The teacher is the candidate with the best label-free
+   score (:func:`label_free_score`).
+2. **Fine-tuning.** Every stage is trained on the rig's frames, labelled
+   with the teacher's extrinsic (``data.dataset = "rig"``), from its own
+   weights, on its own range, for ``--steps`` steps; it is validated on the
+   same frames with fixed draws around the teacher (a label-free curve:
+   the error against the teacher). Each stage is a train.py workdir under
+   ``OUT/stages``: step-defined and resumable exactly; re-running the
+   command resumes where it stopped.
+3. **Result.** The adapted chain runs from the initial extrinsic, the edge
+   alignment polishes its median, and the label-free score of the result is
+   compared with the initial extrinsic's. Only when it is better is
+   ``OUT/chain`` written (a stacked export that ``--checkpoints=OUT/chain``
+   loads); otherwise the command says so and writes no chain.
+
+Writes ``OUT/adaptation.json`` (the extrinsic found, the scores before and
+after, the teacher's candidates), ``OUT/adaptation_curve.png`` (each
+stage's validation error against the teacher per step), overlays before /
+after (``OUT/overlay_<frame>.png``) and ``OUT/chain``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+from absl import flags
+
+from lccnet_jax import cli
+from lccnet_jax.errors import ConfigError, DataError
+
+PROG = "python -m lccnet_jax.adapt"
+MIN_FRAMES = 3
+
+
+def _flags() -> flags.FlagValues:
+    fv = cli.new_flags()
+    flags.DEFINE_multi_string("images", [], "image file, once per scan (same order)", flag_values=fv)
+    flags.DEFINE_multi_string("scans", [], "scan file: KITTI .bin or .npy (N, 3|4)", flag_values=fv)
+    flags.DEFINE_string("kitti_dir", None, "folder with image_2/*.png, velodyne/*.bin (and calib.txt)", flag_values=fv)
+    flags.DEFINE_list("frames", [], "with --kitti_dir: frame names or numbers", flag_values=fv)
+    flags.DEFINE_string("calib", None, "JSON {K, T_cam_lidar} or KITTI calib file: K and the initial extrinsic "
+                        "(required; with --kitti_dir its calib.txt is NOT read as a guess)", flag_values=fv)
+    cli.define_chain_flags(fv, required=True)
+    flags.DEFINE_integer("steps", 120, "fine-tuning steps per stage", flag_values=fv)
+    flags.DEFINE_integer("batch_size", 8, "fine-tuning batch size", flag_values=fv)
+    flags.DEFINE_float("learning_rate", 1e-4, "fine-tuning learning rate (constant)", flag_values=fv)
+    flags.DEFINE_float("hypothesis_deg", 6.0, "teacher: also align from the 26 rotations of the initial extrinsic "
+                       "by -h/0/+h deg about each axis (0 = from the initial extrinsic only)", flag_values=fv)
+    flags.DEFINE_integer("seed", 0, "fine-tuning seed (decalibration draws, shuffling)", flag_values=fv)
+    flags.DEFINE_string("out_dir", "adapt_out", "output folder (re-running resumes it)", flag_values=fv)
+    return fv
+
+
+# ----------------------------------------------------------------------------- label-free score
+
+
+def label_free_score(images, clouds, K, T_cam_lidar) -> float:
+    """Mean over frames of :func:`lccnet_jax.align.edge_alignment_score` (higher = better aligned; 1 = chance).
+
+    Args:
+      images: ``(H, W, 3)`` uint8 per frame; clouds: ``(N_i, 3)`` LiDAR-frame scans in scan order.
+      K: ``(3, 3)``; T_cam_lidar: ``(4, 4)`` the extrinsic scored.
+    """
+    from lccnet_jax.align import edge_alignment_score
+    from lccnet_jax.align.edges import lidar_edge_points
+
+    scores = []
+    for image, cloud in zip(images, clouds):
+        try:
+            scores.append(edge_alignment_score(image, cloud, K, T_cam_lidar, edge_points=lidar_edge_points(cloud)[0]))
+        except DataError:  # no silhouette in view under this extrinsic: no better than chance
+            scores.append(1.0)
+    return float(np.mean(scores))
+
+
+def hypotheses(T_init: np.ndarray, deg: float) -> list[np.ndarray]:
+    """``T_init`` and its rotations by ``{-deg, 0, +deg}`` about the camera's x, y, z (27 with ``deg > 0``)."""
+    from scipy.spatial.transform import Rotation
+
+    if deg <= 0:
+        return [np.asarray(T_init, np.float64)]
+    out = []
+    for offset in itertools.product((0.0, -deg, deg), repeat=3):
+        S = np.eye(4)
+        S[:3, :3] = Rotation.from_euler("xyz", offset, degrees=True).as_matrix()
+        out.append(S @ T_init)
+    return out
+
+
+def teacher(images, clouds, K, T_init, *, starts: list[tuple[str, np.ndarray]], log=print) -> dict:
+    """The edge alignment from every start; the best result by :func:`label_free_score`.
+
+    Returns:
+      ``{"T_cam_lidar", "score", "start", "candidates": [{"start", "score", "converged", "reasons"}]}``.
+    """
+    from lccnet_jax.align import refine_extrinsic
+
+    candidates = []
+    for i, (name, T_start) in enumerate(starts):
+        t0 = time.time()
+        res = refine_extrinsic(list(images), list(clouds), K, T_start)
+        T = np.asarray(res.T_cam_lidar, np.float64)
+        score = label_free_score(images, clouds, K, T)
+        candidates.append({"start": name, "T_cam_lidar": T.tolist(), "score": score,
+                           "converged": bool(res.convergence.converged), "reasons": list(res.convergence.reasons)})
+        log(f"teacher {i + 1}/{len(starts)} ({name}): score {score:.4f}, "
+            f"{'converged' if res.convergence.converged else 'not converged'} ({time.time() - t0:.1f} s)")
+    best = max(candidates, key=lambda c: c["score"])
+    return {"T_cam_lidar": best["T_cam_lidar"], "score": best["score"], "start": best["start"],
+            "candidates": candidates}
+
+
+# ----------------------------------------------------------------------------- stage configs
+
+
+def stage_config(chain, k: int, *, out_dir: pathlib.Path, steps: int, batch_size: int, learning_rate: float,
+                 seed: int):
+    """The train.py config that fine-tunes stage ``k`` of ``chain`` on ``OUT/rig`` (range: the stage's own)."""
+    from configs import common
+    from lccnet_jax.checkpoints import workdir as wd
+    from lccnet_jax.models.lccnet import lccnet_config
+    from lccnet_jax.train.config import RANGES
+
+    c = common.get_config()
+    index = k + 1 if k + 1 in RANGES else 5
+    source = pathlib.Path(chain.sources[k]) if k < len(chain.sources) else None
+    if source is not None and wd.is_workdir(source):
+        saved = wd.read_config(wd.resolve_step(source, None)).get("range", {})
+        index = int(saved.get("index", index)) or index
+        t, r = saved.get("max_translation_m"), saved.get("max_rotation_deg")
+    if index in RANGES:
+        common.set_range(c, index)
+    if source is not None and wd.is_workdir(source) and index == 0:
+        c.range.index, c.range.max_translation_m, c.range.max_rotation_deg = 0, float(t), float(r)
+    model = lccnet_config(chain.model)
+    c.model.input_hw = tuple(model["input_hw"])
+    c.model.width = float(model["width"])
+    c.model.max_displacement = int(model["max_displacement"])
+    c.model.feature_stride = int(model.get("feature_stride", 32))
+    c.data.dataset, c.data.data_dir, c.data.builder_config = "rig", str(out_dir / "rig"), ""
+    c.data.num_points, c.data.canvas_hw = int(chain.inputs.num_points), tuple(chain.inputs.canvas_hw)
+    c.data.resample = chain.inputs.resample
+    c.name = f"adapt_stage_{k + 1}"
+    c.workdir = str(out_dir / "stages" / f"stage_{k + 1}")
+    c.init_from = str(out_dir / "base" / f"stage_{k + 1}")
+    c.seed = seed + k
+    c.range.rotation_warmup_steps = 0
+    c.optim.learning_rate, c.optim.schedule = float(learning_rate), "constant"
+    c.train.steps, c.train.batch_size = int(steps), int(batch_size)
+    c.train.checkpoint_every = max(1, min(50, steps))
+    c.train.log_every = max(1, min(10, steps))
+    c.train.time_limit_min = 0.0
+    c.val.every = max(1, steps // 4)
+    c.val.num_examples, c.val.batch_size = 0, 8
+    c.val.num_overlays = 0
+    return c
+
+
+# ----------------------------------------------------------------------------- the command
+
+
+def _pairs(fv):
+    from lccnet_jax.data.rig import kitti_dir_pairs
+
+    if not fv.calib:
+        raise ConfigError("pass --calib: K and the initial extrinsic (JSON {K, T_cam_lidar} or a KITTI calib file)")
+    if fv.kitti_dir:
+        if fv.images or fv.scans:
+            raise ConfigError("pass either --kitti_dir or --images/--scans, not both")
+        images, scans = kitti_dir_pairs(fv.kitti_dir, fv.frames)
+    else:
+        if not fv.images or not fv.scans:
+            raise ConfigError("pass --images and --scans (or --kitti_dir)")
+        if len(fv.images) != len(fv.scans):
+            raise ConfigError(f"got {len(fv.images)} images but {len(fv.scans)} scans; pass one scan per image")
+        images, scans = [pathlib.Path(p) for p in fv.images], [pathlib.Path(p) for p in fv.scans]
+    if len(images) < MIN_FRAMES:
+        raise ConfigError(f"got {len(images)} frame(s); adaptation needs at least {MIN_FRAMES} image + scan pairs")
+    for p in list(images) + list(scans):
+        if not pathlib.Path(p).expanduser().is_file():
+            raise FileNotFoundError(f"file not found: {p}")
+    return images, scans
+
+
+def _load_json(path: pathlib.Path):
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _write_json(path: pathlib.Path, data) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    tmp.replace(path)
+
+
+def _main(argv) -> int:
+    fv = _flags()
+    if cli.parse(fv, argv, prog=PROG, doc=__doc__) is None:
+        return 0
+    if fv.steps < 1 or fv.batch_size < 1:
+        raise ConfigError(f"--steps and --batch_size must be >= 1, got {fv.steps}, {fv.batch_size}")
+    from lccnet_jax import checkpoints
+    from lccnet_jax.data.kitti import read_image_rgb
+    from lccnet_jax.data.rig import read_calibration, read_scan, write_rig_folder
+    from lccnet_jax.evaluation.calibration import calibrate, check_in_view
+    from lccnet_jax.refine import stage_variables
+
+    image_paths, scan_paths = _pairs(fv)
+    K, T_init = read_calibration(fv.calib)
+    images, scans = [read_image_rgb(p) for p in image_paths], [read_scan(p) for p in scan_paths]
+    names = [pathlib.Path(p).stem for p in image_paths]
+    check_in_view(names, images, scans, K, T_init)
+    out = pathlib.Path(fv.out_dir).expanduser()
+    out.mkdir(parents=True, exist_ok=True)
+    log = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731
+    t_start = time.time()
+    chain, inputs, _ = cli.load_chain(fv)
+    prep = dict(num_points=inputs.num_points, canvas_hw=inputs.canvas_hw, resample=inputs.resample)
+
+    # 1. The teacher (kept in OUT/teacher.json: a resumed run does not redo it).
+    teacher_json = out / "teacher.json"
+    found = _load_json(teacher_json)
+    score_init = label_free_score(images, scans, K, T_init)
+    if found is None:
+        log(f"label-free score of the initial extrinsic: {score_init:.4f}")
+        net = calibrate(chain.model, chain.variables, images, scans, K, T_init, names=names, **prep)
+        T_net = np.asarray(net["calibrated"]["T_cam_lidar"])
+        starts = [(f"initial rotated {i}" if i else "initial", T) for i, T in
+                  enumerate(hypotheses(T_init, fv.hypothesis_deg))] + [("unadapted chain", T_net)]
+        found = teacher(images, scans, K, T_init, starts=starts, log=log)
+        _write_json(teacher_json, found)
+    T_teacher = np.asarray(found["T_cam_lidar"])
+    log(f"teacher: {found['start']}, label-free score {found['score']:.4f} (initial {score_init:.4f})")
+
+    # 2. The stages, fine-tuned on the rig's frames labelled with the teacher.
+    write_rig_folder(out / "rig", K=K, T_cam_lidar=T_teacher, images=image_paths, scans=scan_paths,
+                     note="the edge alignment's extrinsic (lccnet_jax.adapt teacher), not a ground truth")
+    from lccnet_jax.train.loop import train_and_evaluate
+
+    num_stages = int(np.shape(next(iter(_leaves(chain.variables))))[0])
+    stage_dirs = []
+    for k in range(num_stages):
+        base = out / "base" / f"stage_{k + 1}"
+        if not base.exists():
+            checkpoints.save_converted(base, stage_variables(chain.variables, k), kind="lccnet",
+                                       config=_model_config(chain.model), source=chain.sources[k] if k < len(chain.sources) else "")
+        c = stage_config(chain, k, out_dir=out, steps=fv.steps, batch_size=fv.batch_size,
+                         learning_rate=fv.learning_rate, seed=fv.seed)
+        log(f"stage {k + 1}/{num_stages}: fine-tuning for {fv.steps} steps at +-{c.range.max_translation_m} m / "
+            f"+-{c.range.max_rotation_deg} deg around the teacher ({c.workdir})")
+        train_and_evaluate(c)
+        stage_dirs.append(c.workdir)
+
+    # 3. The adapted chain from the initial extrinsic, polished by the alignment; scored without labels.
+    adapted = checkpoints.load_chain(stage_dirs, step="latest")
+    from lccnet_jax.evaluation.calibration import refine_geometrically
+
+    net = calibrate(adapted.model, adapted.variables, images, scans, K, T_init, names=names, **prep)
+    T_net = np.asarray(net["calibrated"]["T_cam_lidar"])
+    geo = refine_geometrically(images, scans, K, T_net, names=names)
+    T_found = np.asarray(geo["refined"]["T_cam_lidar"])
+    score_net, score_found = (label_free_score(images, scans, K, T) for T in (T_net, T_found))
+    improved = bool(score_found > score_init)
+    result = {
+        "T_cam_lidar": T_found.tolist(), "T_cam_lidar_network": T_net.tolist(), "T_initial": T_init.tolist(),
+        "T_teacher": T_teacher.tolist(), "K": np.asarray(K).tolist(), "frames": names,
+        "label_free_score": {"initial": score_init, "teacher": found["score"], "adapted_network": score_net,
+                             "adapted_network_aligned": score_found,
+                             "definition": "mean over frames of edge_alignment_score (1 = chance, higher = better)"},
+        "improved": improved, "teacher": {k: v for k, v in found.items() if k != "T_cam_lidar"},
+        "alignment": geo["convergence"], "stages": stage_dirs, "steps_per_stage": fv.steps,
+        "wall_s": time.time() - t_start,
+    }
+    curve = _plot_curve(stage_dirs, out / "adaptation_curve.png")
+    _write_overlays(out, names, images, scans, K, T_init, T_found)
+    if improved:
+        chain_dir = out / "chain"
+        checkpoints.save_stacked(chain_dir, checkpoints.Chain(adapted.model, adapted.variables, stage_dirs,
+                                                              adapted.inputs), force=True)
+        result["chain"] = str(chain_dir)
+    _write_json(out / "adaptation.json", result)
+    print(f"label-free score: initial {score_init:.4f} -> adapted chain + alignment {score_found:.4f} "
+          f"(teacher {found['score']:.4f})")
+    print("T_cam_lidar found:\n" + str(np.round(T_found, 6)))
+    if improved:
+        print(f"wrote {out / 'chain'} (load it with --checkpoints={out / 'chain'}), {out / 'adaptation.json'}, {curve}")
+        return 0
+    print(f"the adaptation did not improve the label-free score ({score_init:.4f} -> {score_found:.4f}); no chain "
+          f"written. See {out / 'adaptation.json'}")
+    return 3
+
+
+def _leaves(tree):
+    import jax
+
+    return jax.tree_util.tree_leaves(tree)
+
+
+def _model_config(model) -> dict:
+    from lccnet_jax.models.lccnet import lccnet_config
+
+    return lccnet_config(model)
+
+
+def _plot_curve(stage_dirs, out_png: pathlib.Path) -> pathlib.Path:
+    """Each stage's validation median error against the teacher (cm, deg) per fine-tuning step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from lccnet_jax.train.logging import read_metrics
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    for k, d in enumerate(stage_dirs):
+        val = [r for r in read_metrics(pathlib.Path(d) / "metrics.jsonl") if r["kind"] == "val"]
+        for ax, key in ((axes[0], "err_t_cm_median"), (axes[1], "err_r_deg_median")):
+            ax.plot([r["step"] for r in val], [r[key] for r in val], "o-", label=f"stage {k + 1}")
+    for ax, label in ((axes[0], "translation (cm)"), (axes[1], "rotation (deg)")):
+        ax.set_xlabel("fine-tuning step")
+        ax.set_ylabel(f"median error vs the teacher, {label}")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("adaptation: one stage's error against the teacher's extrinsic on the rig's frames (label-free)")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=100)
+    plt.close(fig)
+    return out_png
+
+
+def _write_overlays(out, names, images, scans, K, T_init, T_found, limit: int = 3) -> None:
+    """``OUT/overlay_<frame>.png``: the cloud under the initial and the found extrinsic (first ``limit`` frames)."""
+    from lccnet_jax.visualize import clouds_under, save_overlay_panel
+
+    for name, image, scan in list(zip(names, images, scans))[:limit]:
+        save_overlay_panel(out / f"overlay_{name}.png", image, K, clouds_under(np.asarray(scan)[:, :3], [T_init, T_found]),
+                           ["initial extrinsic", "adapted chain + edge alignment"])
+
+
+main = cli.entry_point(PROG, _main)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
