@@ -2,7 +2,8 @@
 
 Usage:
   python benchmarks/bench_align.py synthetic [--frames 10] [--trials 50]
-  python benchmarks/bench_align.py kitti [--kitti-dir ../shared/kitti] [--trials 20]
+  python benchmarks/bench_align.py kitti [--kitti-dir ../shared/kitti] [--trials 20] [--frame-ids 0,1,2,3,4,5]
+  python benchmarks/bench_align.py kitti --max-cm 10 --max-deg 10 --search-deg 12   # tape-measure starts
   python benchmarks/bench_align.py basin [--frames 10] [--trials-per-level 8] [--png docs/images/align_basin.png]
 
 Each trial starts ``refine_extrinsic`` from ``T_init = H @ T_true`` with
@@ -28,7 +29,7 @@ import time
 
 import numpy as np
 
-from lccnet_jax.align import refine_extrinsic
+from lccnet_jax.align.search import refine_from_guess
 from lccnet_jax.evaluation import metrics as M
 from lccnet_jax.geometry import init_from_params
 
@@ -42,10 +43,12 @@ def _synthetic(frames: int):
     return [f.image for f in fr], [f.points_lidar for f in fr], fr[0].K, fr[0].T_cam_lidar
 
 
-def _kitti(root: str):
+def _kitti(root: str, frame_ids: str = ""):
     from lccnet_jax.data import KittiOdometry
 
     fr = list(KittiOdometry(os.path.join(root, "odometry"), 90))
+    if frame_ids:
+        fr = [fr[int(i)] for i in frame_ids.split(",")]
     return [f.image for f in fr], [f.points_lidar for f in fr], fr[0].K, fr[0].T_cam_lidar
 
 
@@ -61,7 +64,7 @@ def _trials(data, starts: np.ndarray, **options) -> dict:
     for k, p in enumerate(starts):
         T_init = np.asarray(init_from_params(p), np.float64) @ T_true
         t0 = time.perf_counter()
-        res = refine_extrinsic(images, clouds, K, T_init, **options)
+        res, _ = refine_from_guess(images, clouds, K, T_init, **options)
         times.append(time.perf_counter() - t0)
         init.append(_error(T_init, T_true))
         final.append(_error(res.T_cam_lidar, T_true))
@@ -100,9 +103,13 @@ def main() -> None:
     ap.add_argument("--edge-percentile", type=float, default=None, help="edge_percentile (default: the library's)")
     ap.add_argument("--opt", action="append", default=[], metavar="NAME=VALUE",
                     help="any other refine_extrinsic option, a Python literal (repeatable): --opt max_correction_deg=12")
+    ap.add_argument("--search-deg", type=float, default=0.0,
+                    help="rotation search half-width before the alignment (align.search.refine_from_guess; 0 = none)")
+    ap.add_argument("--frame-ids", default="", help="kitti: comma-separated frame indices (default: all 11)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     opts = {"blur_levels_px": tuple(a.levels)} if a.levels else {}
+    opts["search_deg"] = a.search_deg
     if a.edge_percentile is not None:
         opts["edge_percentile"] = a.edge_percentile
     for item in a.opt:
@@ -115,7 +122,7 @@ def main() -> None:
             ap.error(f"--opt {item!r}: {value!r} is not a Python literal")
     rng = np.random.default_rng(a.seed)
     if a.mode == "kitti":
-        data = _kitti(a.kitti_dir)
+        data = _kitti(a.kitti_dir, a.frame_ids)
         out = _trials(data, _starts(rng, a.trials or 20, a.max_cm, a.max_deg), **opts)
     elif a.mode == "synthetic":
         data = _synthetic(a.frames)

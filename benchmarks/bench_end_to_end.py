@@ -54,6 +54,8 @@ def main() -> None:
     ap.add_argument("--max-deg", type=float, default=20.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--frames", default="", help="comma-separated frame indices of the sequence (default: all 11)")
+    ap.add_argument("--search-deg", type=float, default=0.0,
+                    help="rotation search half-width before each alignment (align.search; 0 = none)")
     ap.add_argument("--no-align-alone", action="store_true", help="skip the alignment-alone row")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
@@ -76,17 +78,17 @@ def main() -> None:
                            canvas_hw=chain.inputs.canvas_hw, resample=chain.inputs.resample)
         T_net = np.asarray(result["calibrated"]["T_cam_lidar"])
         t1 = time.perf_counter()
-        T_both = np.asarray(refine_geometrically(images, scans, K, T_net)["refined"]["T_cam_lidar"])
+        T_both = np.asarray(refine_geometrically(images, scans, K, T_net, search_deg=a.search_deg)["refined"]["T_cam_lidar"])
         t2 = time.perf_counter()
         row = {"start": _error(T_init, T_true), "network": _error(T_net, T_true), "network+align": _error(T_both, T_true),
                "network_in_basin": _in_basin(T_net, T_true), "network_s": t1 - t0, "align_s": t2 - t1}
         if not a.no_align_alone:
-            row["align alone"] = _error(refine_geometrically(images, scans, K, T_init)["refined"]["T_cam_lidar"], T_true)
+            row["align alone"] = _error(refine_geometrically(images, scans, K, T_init, search_deg=a.search_deg)["refined"]["T_cam_lidar"], T_true)
         rows.append(row)
         print(f"start {k:2d}: " + "  ".join(f"{name} {row[name][0]:6.1f} cm {row[name][1]:6.2f} deg"
                                           for name in ("start", "network", "network+align", "align alone") if name in row)
               + f"  ({row['network_s']:.0f} + {row['align_s']:.0f} s)", flush=True)
-    out = {"starts": a.starts, "max_cm": a.max_cm, "max_deg": a.max_deg, "seed": a.seed,
+    out = {"starts": a.starts, "max_cm": a.max_cm, "max_deg": a.max_deg, "seed": a.seed, "search_deg": a.search_deg,
            "frames": [f.frame_id for f in frames],
            "checkpoints": a.checkpoints, "rows": rows}
     for name in ("network", "network+align", "align alone"):

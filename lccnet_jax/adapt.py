@@ -16,24 +16,25 @@ extrinsic is read.
 
 Method (self-training with the edge alignment as the teacher; docs/ADAPTATION.md):
 
-1. **Teacher.** The targetless edge alignment (:mod:`lccnet_jax.align`) runs
-   over all frames from the initial extrinsic and from ``--hypotheses``
-   rotated copies of it (a 3 x 3 x 3 grid of ``+-hypothesis_deg`` about the
-   three axes, when ``--hypothesis_deg > 0``), and from the unadapted
-   chain's estimate. The teacher is the candidate with the best label-free
-   score (:func:`label_free_score`).
+1. **Teacher.** A rotation search around the guess (``--search_deg``, 12:
+   :func:`lccnet_jax.align.search.rotation_search`, scored by the
+   silhouette-vs-surface gradient contrast, which clutter does not reward),
+   then the targetless edge alignment (:mod:`lccnet_jax.align`) at its fine
+   blur levels, over all frames.
 2. **Fine-tuning.** Every stage is trained on the rig's frames, labelled
    with the teacher's extrinsic (``data.dataset = "rig"``), from its own
-   weights, on its own range, for ``--steps`` steps; it is validated on the
+   weights, on its own range, for its ``--steps``; it is validated on the
    same frames with fixed draws around the teacher (a label-free curve:
    the error against the teacher). Each stage is a train.py workdir under
    ``OUT/stages``: step-defined and resumable exactly; re-running the
    command resumes where it stopped.
-3. **Result.** The adapted chain runs from the initial extrinsic, the edge
-   alignment polishes its median, and the label-free score of the result is
-   compared with the initial extrinsic's. Only when it is better is
-   ``OUT/chain`` written (a stacked export that ``--checkpoints=OUT/chain``
-   loads); otherwise the command says so and writes no chain.
+3. **Result.** The adapted chain runs from the initial extrinsic, the
+   teacher's route (search, alignment) polishes its median, and the better
+   of that and the teacher by the label-free score
+   (:func:`label_free_score`) is the extrinsic found. Only when its score
+   beats the initial extrinsic's is ``OUT/chain`` written (a stacked export
+   that ``--checkpoints=OUT/chain`` loads); otherwise the command says so,
+   exits with 3 and writes no chain.
 
 Writes ``OUT/adaptation.json`` (the extrinsic found, the scores before and
 after, the teacher's candidates), ``OUT/adaptation_curve.png`` (each
@@ -68,11 +69,12 @@ def _flags() -> flags.FlagValues:
     flags.DEFINE_string("calib", None, "JSON {K, T_cam_lidar} or KITTI calib file: K and the initial extrinsic "
                         "(required; with --kitti_dir its calib.txt is NOT read as a guess)", flag_values=fv)
     cli.define_chain_flags(fv, required=True)
-    flags.DEFINE_integer("steps", 120, "fine-tuning steps per stage", flag_values=fv)
+    flags.DEFINE_list("steps", ["600", "300", "150", "150", "150"], "fine-tuning steps of each stage (one value: "
+                      "every stage)", flag_values=fv)
     flags.DEFINE_integer("batch_size", 8, "fine-tuning batch size", flag_values=fv)
-    flags.DEFINE_float("learning_rate", 1e-4, "fine-tuning learning rate (constant)", flag_values=fv)
-    flags.DEFINE_float("hypothesis_deg", 6.0, "teacher: also align from the 26 rotations of the initial extrinsic "
-                       "by -h/0/+h deg about each axis (0 = from the initial extrinsic only)", flag_values=fv)
+    flags.DEFINE_float("learning_rate", 3e-4, "fine-tuning learning rate (constant)", flag_values=fv)
+    flags.DEFINE_float("search_deg", 12.0, "teacher: search the rotation of the guess over +-this many degrees per "
+                       "axis before the edge alignment (align.search; 0 = align from the guess)", flag_values=fv)
     flags.DEFINE_integer("seed", 0, "fine-tuning seed (decalibration draws, shuffling)", flag_values=fv)
     flags.DEFINE_string("out_dir", "adapt_out", "output folder (re-running resumes it)", flag_values=fv)
     return fv
@@ -81,60 +83,49 @@ def _flags() -> flags.FlagValues:
 # ----------------------------------------------------------------------------- label-free score
 
 
-def label_free_score(images, clouds, K, T_cam_lidar) -> float:
-    """Mean over frames of :func:`lccnet_jax.align.edge_alignment_score` (higher = better aligned; 1 = chance).
+def label_free_score(images, clouds, K, T_cam_lidar, *, T_ref=None) -> float:
+    """:func:`lccnet_jax.align.search.contrast_score` of ``T_cam_lidar`` over the frames (higher = better aligned).
 
     Args:
       images: ``(H, W, 3)`` uint8 per frame; clouds: ``(N_i, 3)`` LiDAR-frame scans in scan order.
       K: ``(3, 3)``; T_cam_lidar: ``(4, 4)`` the extrinsic scored.
+      T_ref: the pose whose visible silhouettes a scored pose must keep (default: ``T_cam_lidar``).
     """
-    from lccnet_jax.align import edge_alignment_score
-    from lccnet_jax.align.edges import lidar_edge_points
+    from lccnet_jax.align.search import score_inputs, score_poses
 
-    scores = []
-    for image, cloud in zip(images, clouds):
-        try:
-            scores.append(edge_alignment_score(image, cloud, K, T_cam_lidar, edge_points=lidar_edge_points(cloud)[0]))
-        except DataError:  # no silhouette in view under this extrinsic: no better than chance
-            scores.append(1.0)
-    return float(np.mean(scores))
+    inputs = score_inputs(images, clouds, K, T_cam_lidar if T_ref is None else T_ref)
+    return float(score_poses(np.asarray(T_cam_lidar)[None], inputs, K)[0])
 
 
-def hypotheses(T_init: np.ndarray, deg: float) -> list[np.ndarray]:
-    """``T_init`` and its rotations by ``{-deg, 0, +deg}`` about the camera's x, y, z (27 with ``deg > 0``)."""
-    from scipy.spatial.transform import Rotation
+def teacher(images, clouds, K, T_init, *, search_deg: float, log=print) -> dict:
+    """The teacher's extrinsic: the rotation search around ``T_init``, then the edge alignment from its result.
 
-    if deg <= 0:
-        return [np.asarray(T_init, np.float64)]
-    out = []
-    for offset in itertools.product((0.0, -deg, deg), repeat=3):
-        S = np.eye(4)
-        S[:3, :3] = Rotation.from_euler("xyz", offset, degrees=True).as_matrix()
-        out.append(S @ T_init)
-    return out
-
-
-def teacher(images, clouds, K, T_init, *, starts: list[tuple[str, np.ndarray]], log=print) -> dict:
-    """The edge alignment from every start; the best result by :func:`label_free_score`.
+    With ``search_deg > 0``: :func:`lccnet_jax.align.search.rotation_search`
+    (``+-search_deg`` per axis), then :func:`lccnet_jax.align.refine_extrinsic`
+    at the fine blur levels ``(8, 4, 2)`` px only (the coarse ones reward
+    clutter on real images). With ``search_deg == 0``: the alignment from
+    ``T_init`` with its default levels.
 
     Returns:
-      ``{"T_cam_lidar", "score", "start", "candidates": [{"start", "score", "converged", "reasons"}]}``.
+      ``{"T_cam_lidar", "score", "search": {...} | None, "converged", "reasons"}``; the score is
+      :func:`label_free_score` (silhouettes kept relative to ``T_init``).
     """
-    from lccnet_jax.align import refine_extrinsic
+    from lccnet_jax.align.search import refine_from_guess
 
-    candidates = []
-    for i, (name, T_start) in enumerate(starts):
-        t0 = time.time()
-        res = refine_extrinsic(list(images), list(clouds), K, T_start)
-        T = np.asarray(res.T_cam_lidar, np.float64)
-        score = label_free_score(images, clouds, K, T)
-        candidates.append({"start": name, "T_cam_lidar": T.tolist(), "score": score,
-                           "converged": bool(res.convergence.converged), "reasons": list(res.convergence.reasons)})
-        log(f"teacher {i + 1}/{len(starts)} ({name}): score {score:.4f}, "
-            f"{'converged' if res.convergence.converged else 'not converged'} ({time.time() - t0:.1f} s)")
-    best = max(candidates, key=lambda c: c["score"])
-    return {"T_cam_lidar": best["T_cam_lidar"], "score": best["score"], "start": best["start"],
-            "candidates": candidates}
+    t0 = time.time()
+    res, found = refine_from_guess(list(images), list(clouds), K, T_init, search_deg=search_deg)
+    search = None
+    if found is not None:
+        search = {"offset_deg": np.asarray(found.offset_deg).tolist(), "score": found.score,
+                  "score_init": found.score_init, "poses_scored": found.poses_scored}
+        log(f"teacher: rotation search over +-{search_deg:g} deg ({found.poses_scored} poses): contrast score "
+            f"{found.score_init:.4f} -> {found.score:.4f} at {np.round(found.offset_deg, 2).tolist()} deg")
+    T = np.asarray(res.T_cam_lidar, np.float64)
+    score = label_free_score(images, clouds, K, T, T_ref=T_init)
+    log(f"teacher: edge alignment {'converged' if res.convergence.converged else 'did not converge'}, label-free "
+        f"score {score:.4f} ({time.time() - t0:.0f} s)")
+    return {"T_cam_lidar": T.tolist(), "score": score, "search": search, "converged": bool(res.convergence.converged),
+            "reasons": list(res.convergence.reasons)}
 
 
 # ----------------------------------------------------------------------------- stage configs
@@ -223,8 +214,12 @@ def _main(argv) -> int:
     fv = _flags()
     if cli.parse(fv, argv, prog=PROG, doc=__doc__) is None:
         return 0
-    if fv.steps < 1 or fv.batch_size < 1:
-        raise ConfigError(f"--steps and --batch_size must be >= 1, got {fv.steps}, {fv.batch_size}")
+    try:
+        steps = [int(v) for v in fv.steps]
+    except ValueError:
+        raise ConfigError(f"--steps must be integers (one per stage, or one for all), got {','.join(fv.steps)!r}") from None
+    if not steps or min(steps) < 1 or fv.batch_size < 1:
+        raise ConfigError(f"--steps and --batch_size must be >= 1, got {','.join(fv.steps)!r}, {fv.batch_size}")
     from lccnet_jax import checkpoints
     from lccnet_jax.data.kitti import read_image_rgb
     from lccnet_jax.data.rig import read_calibration, read_scan, write_rig_folder
@@ -242,60 +237,72 @@ def _main(argv) -> int:
     t_start = time.time()
     chain, inputs, _ = cli.load_chain(fv)
     prep = dict(num_points=inputs.num_points, canvas_hw=inputs.canvas_hw, resample=inputs.resample)
+    num_stages = int(np.shape(next(iter(_leaves(chain.variables))))[0])
+    if len(steps) not in (1, num_stages):
+        raise ConfigError(f"--steps has {len(steps)} values for a chain of {num_stages} stages; give one or {num_stages}")
+    steps = steps * num_stages if len(steps) == 1 else steps
 
     # 1. The teacher (kept in OUT/teacher.json: a resumed run does not redo it).
     teacher_json = out / "teacher.json"
     found = _load_json(teacher_json)
     score_init = label_free_score(images, scans, K, T_init)
+    log(f"label-free score of the initial extrinsic: {score_init:.4f}")
+    if found is not None and not (np.allclose(found.get("T_initial", np.nan), T_init, atol=1e-9)
+                                  and found.get("frames") == names):
+        raise ConfigError(f"{out} holds an adaptation from another guess or other frames ({teacher_json}); "
+                          "pass another --out_dir")
     if found is None:
-        log(f"label-free score of the initial extrinsic: {score_init:.4f}")
-        net = calibrate(chain.model, chain.variables, images, scans, K, T_init, names=names, **prep)
-        T_net = np.asarray(net["calibrated"]["T_cam_lidar"])
-        starts = [(f"initial rotated {i}" if i else "initial", T) for i, T in
-                  enumerate(hypotheses(T_init, fv.hypothesis_deg))] + [("unadapted chain", T_net)]
-        found = teacher(images, scans, K, T_init, starts=starts, log=log)
+        found = dict(teacher(images, scans, K, T_init, search_deg=fv.search_deg, log=log), T_initial=T_init.tolist(),
+                     frames=names)
         _write_json(teacher_json, found)
     T_teacher = np.asarray(found["T_cam_lidar"])
-    log(f"teacher: {found['start']}, label-free score {found['score']:.4f} (initial {score_init:.4f})")
 
     # 2. The stages, fine-tuned on the rig's frames labelled with the teacher.
     write_rig_folder(out / "rig", K=K, T_cam_lidar=T_teacher, images=image_paths, scans=scan_paths,
                      note="the edge alignment's extrinsic (lccnet_jax.adapt teacher), not a ground truth")
     from lccnet_jax.train.loop import train_and_evaluate
 
-    num_stages = int(np.shape(next(iter(_leaves(chain.variables))))[0])
     stage_dirs = []
     for k in range(num_stages):
         base = out / "base" / f"stage_{k + 1}"
         if not base.exists():
             checkpoints.save_converted(base, stage_variables(chain.variables, k), kind="lccnet",
                                        config=_model_config(chain.model), source=chain.sources[k] if k < len(chain.sources) else "")
-        c = stage_config(chain, k, out_dir=out, steps=fv.steps, batch_size=fv.batch_size,
+        c = stage_config(chain, k, out_dir=out, steps=steps[k], batch_size=fv.batch_size,
                          learning_rate=fv.learning_rate, seed=fv.seed)
-        log(f"stage {k + 1}/{num_stages}: fine-tuning for {fv.steps} steps at +-{c.range.max_translation_m} m / "
+        log(f"stage {k + 1}/{num_stages}: fine-tuning for {steps[k]} steps at +-{c.range.max_translation_m} m / "
             f"+-{c.range.max_rotation_deg} deg around the teacher ({c.workdir})")
         train_and_evaluate(c)
         stage_dirs.append(c.workdir)
 
-    # 3. The adapted chain from the initial extrinsic, polished by the alignment; scored without labels.
+    # 3. The adapted chain from the initial extrinsic, then the teacher's route from its estimate; scored without labels.
     adapted = checkpoints.load_chain(stage_dirs, step="latest")
-    from lccnet_jax.evaluation.calibration import refine_geometrically
-
     net = calibrate(adapted.model, adapted.variables, images, scans, K, T_init, names=names, **prep)
     T_net = np.asarray(net["calibrated"]["T_cam_lidar"])
-    geo = refine_geometrically(images, scans, K, T_net, names=names)
-    T_found = np.asarray(geo["refined"]["T_cam_lidar"])
-    score_net, score_found = (label_free_score(images, scans, K, T) for T in (T_net, T_found))
+    score_net = label_free_score(images, scans, K, T_net, T_ref=T_init)
+    try:
+        polished = teacher(images, scans, K, T_net, search_deg=fv.search_deg, log=log)
+        score_polished = label_free_score(images, scans, K, polished["T_cam_lidar"], T_ref=T_init)
+    except DataError as err:  # e.g. the adapted chain's estimate leaves too few edge points in view
+        log(f"the edge alignment from the adapted chain's estimate failed: {err}; keeping the teacher")
+        polished, score_polished = {"T_cam_lidar": T_teacher.tolist(), "error": str(err)}, -np.inf
+    use_teacher = found["score"] > score_polished
+    T_found = T_teacher if use_teacher else np.asarray(polished["T_cam_lidar"])
+    score_found = max(found["score"], score_polished)
     improved = bool(score_found > score_init)
     result = {
         "T_cam_lidar": T_found.tolist(), "T_cam_lidar_network": T_net.tolist(), "T_initial": T_init.tolist(),
         "T_teacher": T_teacher.tolist(), "K": np.asarray(K).tolist(), "frames": names,
+        "found_by": "teacher" if use_teacher else "adapted chain, then rotation search and edge alignment",
         "label_free_score": {"initial": score_init, "teacher": found["score"], "adapted_network": score_net,
-                             "adapted_network_aligned": score_found,
-                             "definition": "mean over frames of edge_alignment_score (1 = chance, higher = better)"},
-        "improved": improved, "teacher": {k: v for k, v in found.items() if k != "T_cam_lidar"},
-        "alignment": geo["convergence"], "stages": stage_dirs, "steps_per_stage": fv.steps,
-        "wall_s": time.time() - t_start,
+                             "adapted_network_aligned": score_polished if np.isfinite(score_polished) else None,
+                             "found": score_found,
+                             "definition": "align.search.contrast_score: mean over frames of the image gradient at "
+                                           "LiDAR silhouettes over that at the scan's points (1 = no contrast)"},
+        "improved": improved,
+        "teacher": {k: v for k, v in found.items() if k not in ("T_cam_lidar", "T_initial", "frames")},
+        "polish": {k: v for k, v in polished.items() if k != "T_cam_lidar"}, "stages": stage_dirs,
+        "steps_per_stage": steps, "wall_s": time.time() - t_start,
     }
     curve = _plot_curve(stage_dirs, out / "adaptation_curve.png")
     _write_overlays(out, names, images, scans, K, T_init, T_found)
@@ -305,8 +312,8 @@ def _main(argv) -> int:
                                                               adapted.inputs), force=True)
         result["chain"] = str(chain_dir)
     _write_json(out / "adaptation.json", result)
-    print(f"label-free score: initial {score_init:.4f} -> adapted chain + alignment {score_found:.4f} "
-          f"(teacher {found['score']:.4f})")
+    print(f"label-free score: initial {score_init:.4f} -> {score_found:.4f} (teacher {found['score']:.4f}, adapted "
+          f"chain {score_net:.4f}, adapted chain + search + alignment {score_polished:.4f})")
     print("T_cam_lidar found:\n" + str(np.round(T_found, 6)))
     if improved:
         print(f"wrote {out / 'chain'} (load it with --checkpoints={out / 'chain'}), {out / 'adaptation.json'}, {curve}")

@@ -51,6 +51,8 @@ def _flags() -> flags.FlagValues:
     cli.define_chain_flags(fv, required=False)
     flags.DEFINE_bool("refine", False, "after the network chain (or from --calib's extrinsic alone, without "
                       "--checkpoints), refine by targetless edge alignment over all frames", flag_values=fv)
+    flags.DEFINE_float("search_deg", 0.0, "with --refine: first search the rotation over +-this many degrees per axis "
+                       "(a tape-measure guess: 12), then align at the fine levels (align.search)", flag_values=fv)
     flags.DEFINE_integer("batch_size", 4, "frames per compiled call", flag_values=fv)
     flags.DEFINE_integer("num_overlays", 10, "overlay images written", flag_values=fv)
     flags.DEFINE_string("out_dir", "calib_out", "output folder", flag_values=fv)
@@ -103,7 +105,8 @@ def _main(argv) -> int:
         T_start = T_init
     if fv.refine:
         geo = result["geometric_refinement"] = refine_geometrically(
-            images, scans, K, T_start, names=names, progress=lambda line: print(line, file=sys.stderr, flush=True))
+            images, scans, K, T_start, names=names, progress=lambda line: print(line, file=sys.stderr, flush=True),
+            search_deg=fv.search_deg)
         _print_pose("refined T_cam_lidar (edge alignment)", geo["refined"])
         change = geo["change_from_start"]
         print(f"refinement moved it {change['translation_cm']:.2f} cm, {change['rotation_deg']:.3f} deg; "

@@ -1,8 +1,8 @@
 """Tests of label-free adaptation (lccnet_jax.adapt) and the rig data source it trains on (data.rig.RigFrames).
 
 References: numpy for the records (ego filter and ``R p + t`` written out
-here), scipy for the hypothesis rotations, the checkpoint loader of a stage
-workdir for the exported chain's variables; the command's one-line errors.
+here), the checkpoint loader of a stage workdir for the exported chain's
+variables, the score recomputed from the files; the command's one-line errors.
 """
 
 from __future__ import annotations
@@ -76,41 +76,30 @@ def test_rig_frames_records_match_numpy(rig_files, tmp_path):
         rig.RigFrames(tmp_path / "bad")
 
 
-def test_hypotheses_are_the_grid_of_rotations():
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("zyx", [30, 10, -5], degrees=True).as_matrix()
-    T[:3, 3] = [0.1, -0.2, 0.3]
-    out = adapt.hypotheses(T, 6.0)
-    assert len(out) == 27
-    np.testing.assert_array_equal(out[0], T)  # the initial extrinsic first
-    angles = sorted(np.degrees(Rotation.from_matrix(H[:3, :3] @ T[:3, :3].T).magnitude()) for H in out)
-    expected = sorted(np.degrees(Rotation.from_euler("xyz", np.array(o) * 6.0, degrees=True).magnitude())
-                      for o in np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1]), -1).reshape(-1, 3))
-    np.testing.assert_allclose(angles, expected, atol=1e-9)
-    for H in out:  # the camera centre's offset is rotated with it: t' = S t
-        S = H[:3, :3] @ T[:3, :3].T
-        np.testing.assert_allclose(H[:3, 3], S @ T[:3, 3], atol=1e-12)
-    assert len(adapt.hypotheses(T, 0.0)) == 1
-
-
 def test_adapt_command_writes_a_loadable_chain_and_resumes(rig_files, tiny_chain, tmp_path, capsys):
     images, scans, guess, K, T_guess = rig_files
     out = tmp_path / "out"
     argv = [*(f"--images={p}" for p in images), *(f"--scans={p}" for p in scans), f"--calib={guess}",
-            *(f"--checkpoints={p}" for p in tiny_chain), "--steps=2", "--batch_size=2", "--hypothesis_deg=0",
+            *(f"--checkpoints={p}" for p in tiny_chain), "--steps=2", "--batch_size=2", "--search_deg=2",
             f"--out_dir={out}"]
     rc = adapt.main(argv)
     captured = capsys.readouterr()
     assert rc in (0, 3), captured.err
     result = json.loads((out / "adaptation.json").read_text())
     teacher = json.loads((out / "teacher.json").read_text())
-    # The stages were trained on the teacher's extrinsic, which is the best candidate by the label-free score.
+    # The stages were trained on the teacher's extrinsic (the search, then the alignment), not on a ground truth.
     np.testing.assert_allclose(rig.RigFrames(out / "rig").T_cam_lidar, teacher["T_cam_lidar"], atol=1e-12)
-    assert teacher["score"] == max(c["score"] for c in teacher["candidates"])
-    assert [c["start"] for c in teacher["candidates"]] == ["initial", "unadapted chain"]
+    assert teacher["search"]["poses_scored"] == 5 ** 3 + 9 ** 3
     np.testing.assert_allclose(result["T_initial"], T_guess, atol=1e-12)
     scores = result["label_free_score"]
-    assert result["improved"] == (scores["adapted_network_aligned"] > scores["initial"])
+    # The extrinsic found is the better of the teacher and the polished adapted chain by the label-free score,
+    # and the score is the contrast score of that extrinsic (recomputed here).
+    assert scores["found"] == max(scores["teacher"], scores["adapted_network_aligned"] or -np.inf)
+    np.testing.assert_allclose(adapt.label_free_score(
+        [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in images],
+        [np.fromfile(p, "<f4").reshape(-1, 4)[:, :3] for p in scans], K, np.asarray(result["T_cam_lidar"]),
+        T_ref=T_guess), scores["found"], rtol=1e-5)
+    assert result["improved"] == (scores["found"] > scores["initial"])
     assert (out / "adaptation_curve.png").is_file() and (out / "overlay_000000.png").is_file()
     for k in (1, 2):
         assert (out / "stages" / f"stage_{k}" / "checkpoints" / "2").is_dir()
@@ -131,6 +120,14 @@ def test_adapt_command_writes_a_loadable_chain_and_resumes(rig_files, tiny_chain
     assert (out / "stages" / "stage_1" / "metrics.jsonl").read_text().count("\n") <= lines + 1
     again = json.loads((out / "adaptation.json").read_text())
     np.testing.assert_allclose(again["T_cam_lidar"], result["T_cam_lidar"], atol=1e-6)
+    # The same folder from another guess is refused, naming it; nothing in it is touched.
+    other = tmp_path / "other.json"
+    shifted = np.array(T_guess)
+    shifted[0, 3] += 0.05
+    other.write_text(json.dumps({"K": K.tolist(), "T_cam_lidar": shifted.tolist()}))
+    assert adapt.main([a if not a.startswith("--calib=") else f"--calib={other}" for a in argv]) == 1
+    assert "from another guess or other frames" in capsys.readouterr().err
+    assert json.loads((out / "adaptation.json").read_text()) == again
 
 
 def test_adapt_errors_are_one_line(rig_files, tiny_chain, tmp_path, capsys):
@@ -155,4 +152,6 @@ def test_adapt_errors_are_one_line(rig_files, tiny_chain, tmp_path, capsys):
     assert "under the initial extrinsic" in err and len(err.strip().splitlines()) == 1
     assert adapt.main([*pairs, *base[1:]]) == 1
     assert "pass --calib" in capsys.readouterr().err
+    assert adapt.main([*pairs, *base, "--steps=2,2,2"]) == 1
+    assert "--steps has 3 values for a chain of 2 stages" in capsys.readouterr().err
     assert not (tmp_path / "o" / "adaptation.json").exists()

@@ -231,7 +231,8 @@ def initial_result(images: Sequence[np.ndarray], scans: Sequence[np.ndarray], K:
 
 
 def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarray], K: np.ndarray,
-                         T_start: np.ndarray, *, names: Sequence[str] | None = None, progress=None) -> dict:
+                         T_start: np.ndarray, *, names: Sequence[str] | None = None, progress=None,
+                         search_deg: float = 0.0) -> dict:
     """Refines ``T_start`` by edge alignment over all frames (:func:`lccnet_jax.align.refine_extrinsic`).
 
     Args:
@@ -240,6 +241,8 @@ def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarra
       K: ``(3, 3)`` intrinsics; T_start: ``(4, 4)`` ``T_cam_lidar`` to start from.
       names: frame names for the per-frame residuals and the unused frames.
       progress: called with one line per optimisation round (None: silent).
+      search_deg: > 0: first search the rotation over ``+-search_deg`` per axis
+        (:func:`lccnet_jax.align.search.refine_from_guess`), then align at the fine levels only.
 
     Returns:
       A JSON-able dict: ``"refined"`` (4x4, translation, quaternion,
@@ -259,13 +262,16 @@ def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarra
 
     names = list(names) if names is not None else [str(i) for i in range(len(images))]
     T_start = check_extrinsic(T_start, "starting extrinsic")
-    res = align.refine_extrinsic(list(images), [np.asarray(s, np.float32) for s in scans], check_intrinsics(K, "intrinsics"),
-                                 T_start, progress=progress)
+    from lccnet_jax.align.search import refine_from_guess
+
+    res, found = refine_from_guess(list(images), [np.asarray(s, np.float32) for s in scans],
+                                   check_intrinsics(K, "intrinsics"), T_start, search_deg=search_deg, progress=progress)
     conv = res.convergence
     T_result = np.asarray(res.T_cam_lidar, np.float64)
     # The better of start and result by the objective (each over the edge points active at its own pose).
     keep_start = bool(np.isfinite(conv.objective_start) and conv.objective_end > conv.objective_start)
-    T = T_start if keep_start else T_result
+    T_begin = T_start if found is None else np.asarray(found.T_cam_lidar, np.float64)  # where the alignment began
+    T = T_begin if keep_start else T_result
     change_cm, change_deg = map(float, _deviation(T, T_start))
     out = {
         "refined": _rotation_summary(T),
@@ -282,6 +288,9 @@ def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarra
     }
     if keep_start:
         out["alignment_result"] = _rotation_summary(T_result)
+    if found is not None:
+        out["rotation_search"] = {"half_deg": float(search_deg), "offset_deg": np.asarray(found.offset_deg).tolist(),
+                                  "contrast_score": found.score, "contrast_score_start": found.score_init}
     return out
 
 

@@ -1,0 +1,101 @@
+"""Tests of the rotation search (lccnet_jax.align.search).
+
+References: a numpy loop for the contrast score (projection, floor to the
+pixel, visibility, means per frame), scipy for the grid's rotations, and a
+known rotation of a rendered synthetic scene for the search itself.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from lccnet_jax.align import search
+from lccnet_jax.align.edges import lidar_edge_points
+from lccnet_jax.align.score import gradient_magnitude
+from lccnet_jax.data.synthetic import SyntheticConfig, synthetic_frame
+
+SMALL = SyntheticConfig(image_hw=(125, 414), num_beams=32, azimuth_step_deg=0.4)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return [synthetic_frame(s, config=SMALL) for s in range(3)]
+
+
+def _numpy_score(frames, K, T, T_ref, share=0.3):
+    """The contrast score written out point by point."""
+    h, w = frames[0].image.shape[:2]
+
+    def mean_at(points, G, T):
+        values = []
+        for p in points.astype(np.float64):
+            x, y, z = T[:3, :3] @ p + T[:3, 3]
+            if z <= 0.1:  # geometry.NEAR_PLANE_M
+                continue
+            u, v = K[0, 0] * x / z + K[0, 2], K[1, 1] * y / z + K[1, 2]
+            c, r = int(np.floor(u)), int(np.floor(v))
+            if 0 <= c < w and 0 <= r < h:
+                values.append(G[r, c])
+        return (np.mean(values) if values else 0.0), len(values)
+
+    scores = []
+    for f in frames:
+        G = gradient_magnitude(f.image)
+        G = G / G.mean()
+        edges = search._subsample(lidar_edge_points(f.points_lidar)[0][:, :3].astype(np.float32), search.MAX_EDGE_POINTS)
+        surface = search._subsample(f.points_lidar.astype(np.float32), search.SURFACE_POINTS)
+        _, seen_ref = mean_at(edges, G, T_ref)
+        e, n = mean_at(edges, G, T)
+        s, _ = mean_at(surface, G, T)
+        scores.append(e / max(s, 1e-3) if n >= max(1.0, share * seen_ref) else 0.0)
+    return float(np.mean(scores))
+
+
+def test_contrast_score_matches_a_numpy_loop(frames):
+    K, T_true = frames[0].K, frames[0].T_cam_lidar
+    inputs = search.score_inputs([f.image for f in frames], [f.points_lidar for f in frames], K, T_true)
+    poses = search.rotated(T_true, np.array([[0.0, 0.0, 0.0], [2.0, -1.0, 0.5], [0.0, 25.0, 0.0]]))
+    got = search.score_poses(poses, inputs, K)
+    want = [_numpy_score(frames, K, T, T_true) for T in poses]
+    np.testing.assert_allclose(got, want, rtol=2e-4)  # float32 projection vs float64; a pixel flip is rare
+    assert got[0] > got[1] > 0 and got[0] > 1.2  # silhouettes on edges at the truth
+    assert got[2] == 0.0 or got[2] < got[0]      # looking 25 deg away keeps few silhouettes in view
+
+
+def test_rotation_grid_and_rotated_match_scipy():
+    grid = search.rotation_grid(2.0, 1.0)
+    assert grid.shape == (125, 3) and np.all(grid[0] == 0)
+    assert {tuple(r) for r in grid} == {(a, b, c) for a in (-2, -1, 0, 1, 2) for b in (-2, -1, 0, 1, 2) for c in (-2, -1, 0, 1, 2)}
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("zyx", [20, -5, 3], degrees=True).as_matrix()
+    T[:3, 3] = [0.3, -0.1, 0.2]
+    out = search.rotated(T, grid[:7])
+    for o, Tn in zip(grid[:7], out):
+        S = Rotation.from_euler("xyz", o, degrees=True).as_matrix()
+        np.testing.assert_allclose(Tn[:3, :3], S @ T[:3, :3], atol=1e-12)
+        np.testing.assert_allclose(Tn[:3, 3], S @ T[:3, 3], atol=1e-12)
+    with pytest.raises(ValueError, match="step_deg > 0"):
+        search.rotation_grid(2.0, 0.0)
+
+
+def test_rotation_search_recovers_a_known_rotation(frames):
+    """A guess rotated by (4, -3, 2.5) deg about the camera: the search returns within 0.5 deg of the truth."""
+    K, T_true = frames[0].K, frames[0].T_cam_lidar
+    T_guess = search.rotated(T_true, np.array([[4.0, -3.0, 2.5]]))[0]
+    found = search.rotation_search([f.image for f in frames], [f.points_lidar for f in frames], K, T_guess,
+                                   half_deg=6.0, step_deg=1.0, fine_step_deg=0.25)
+    R_err = found.T_cam_lidar[:3, :3] @ T_true[:3, :3].T
+    assert np.degrees(Rotation.from_matrix(R_err).magnitude()) < 0.5
+    assert found.score > found.score_init
+    np.testing.assert_allclose(found.T_cam_lidar[:3, 3], R_err @ T_true[:3, 3], atol=1e-9)  # rotated about the camera
+    assert found.poses_scored == 13 ** 3 + 9 ** 3
+
+
+def test_score_inputs_errors(frames):
+    K, T = frames[0].K, frames[0].T_cam_lidar
+    with pytest.raises(ValueError, match="one scan per image"):
+        search.score_inputs([frames[0].image], [], K, T)
+    with pytest.raises(ValueError, match="different sizes"):
+        search.score_inputs([frames[0].image, frames[0].image[:50]], [frames[0].points_lidar] * 2, K, T)
