@@ -99,3 +99,18 @@ def test_score_inputs_errors(frames):
         search.score_inputs([frames[0].image], [], K, T)
     with pytest.raises(ValueError, match="different sizes"):
         search.score_inputs([frames[0].image, frames[0].image[:50]], [frames[0].points_lidar] * 2, K, T)
+
+
+def test_refine_geometrically_with_a_search_records_it(frames):
+    """calibrate's refinement with --search_deg: the search's offset undoes the guess's rotation (0.5 deg)."""
+    from lccnet_jax.evaluation.calibration import refine_geometrically
+
+    K, T_true = frames[0].K, frames[0].T_cam_lidar
+    T_guess = search.rotated(T_true, np.array([[-2.0, 1.5, 1.0]]))[0]
+    geo = refine_geometrically([f.image for f in frames], [f.points_lidar for f in frames], K, T_guess, search_deg=3.0)
+    offset = Rotation.from_euler("xyz", geo["rotation_search"]["offset_deg"], degrees=True)
+    residual = offset * Rotation.from_euler("xyz", [-2.0, 1.5, 1.0], degrees=True)
+    assert np.degrees(residual.magnitude()) < 0.5
+    assert geo["rotation_search"]["contrast_score"] > geo["rotation_search"]["contrast_score_start"]
+    R_err = np.asarray(geo["refined"]["T_cam_lidar"])[:3, :3] @ T_true[:3, :3].T
+    assert np.degrees(Rotation.from_matrix(R_err).magnitude()) < 0.5
