@@ -62,12 +62,8 @@ MIN_FRAMES = 3
 
 def _flags() -> flags.FlagValues:
     fv = cli.new_flags()
-    flags.DEFINE_multi_string("images", [], "image file, once per scan (same order)", flag_values=fv)
-    flags.DEFINE_multi_string("scans", [], "scan file: KITTI .bin or .npy (N, 3|4)", flag_values=fv)
-    flags.DEFINE_string("kitti_dir", None, "folder with image_2/*.png, velodyne/*.bin (and calib.txt)", flag_values=fv)
-    flags.DEFINE_list("frames", [], "with --kitti_dir: frame names or numbers", flag_values=fv)
-    flags.DEFINE_string("calib", None, "JSON {K, T_cam_lidar} or KITTI calib file: K and the initial extrinsic "
-                        "(required; with --kitti_dir its calib.txt is NOT read as a guess)", flag_values=fv)
+    cli.define_rig_flags(fv, calib_help="JSON {K, T_cam_lidar} or KITTI calib file: K and the initial extrinsic "
+                         "(required; with --kitti_dir its calib.txt is NOT read as a guess)")
     cli.define_chain_flags(fv, required=True)
     flags.DEFINE_list("steps", ["600", "300", "150", "150", "150"], "fine-tuning steps of each stage (one value: "
                       "every stage)", flag_values=fv)
@@ -178,26 +174,13 @@ def stage_config(chain, k: int, *, out_dir: pathlib.Path, steps: int, batch_size
 
 
 def _pairs(fv):
-    from lccnet_jax.data.rig import kitti_dir_pairs
-
-    if not fv.calib:
-        raise ConfigError("pass --calib: K and the initial extrinsic (JSON {K, T_cam_lidar} or a KITTI calib file)")
-    if fv.kitti_dir:
-        if fv.images or fv.scans:
-            raise ConfigError("pass either --kitti_dir or --images/--scans, not both")
-        images, scans = kitti_dir_pairs(fv.kitti_dir, fv.frames)
-    else:
-        if not fv.images or not fv.scans:
-            raise ConfigError("pass --images and --scans (or --kitti_dir)")
-        if len(fv.images) != len(fv.scans):
-            raise ConfigError(f"got {len(fv.images)} images but {len(fv.scans)} scans; pass one scan per image")
-        images, scans = [pathlib.Path(p) for p in fv.images], [pathlib.Path(p) for p in fv.scans]
+    images, scans, calib = cli.rig_pairs(fv, calib_from_kitti_dir=False)
     if len(images) < MIN_FRAMES:
         raise ConfigError(f"got {len(images)} frame(s); adaptation needs at least {MIN_FRAMES} image + scan pairs")
     for p in list(images) + list(scans):
         if not pathlib.Path(p).expanduser().is_file():
             raise FileNotFoundError(f"file not found: {p}")
-    return images, scans
+    return images, scans, calib
 
 
 def _load_json(path: pathlib.Path):
@@ -226,8 +209,8 @@ def _main(argv) -> int:
     from lccnet_jax.evaluation.calibration import calibrate, check_in_view
     from lccnet_jax.refine import stage_variables
 
-    image_paths, scan_paths = _pairs(fv)
-    K, T_init = read_calibration(fv.calib)
+    image_paths, scan_paths, calib = _pairs(fv)
+    K, T_init = read_calibration(calib)
     images, scans = [read_image_rgb(p) for p in image_paths], [read_scan(p) for p in scan_paths]
     names = [pathlib.Path(p).stem for p in image_paths]
     check_in_view(names, images, scans, K, T_init)

@@ -42,12 +42,7 @@ PROG = "python -m lccnet_jax.calibrate"
 
 def _flags() -> flags.FlagValues:
     fv = cli.new_flags()
-    flags.DEFINE_multi_string("images", [], "image file, once per scan (same order)", flag_values=fv)
-    flags.DEFINE_multi_string("scans", [], "scan file: KITTI .bin or .npy (N, 3|4)", flag_values=fv)
-    flags.DEFINE_string("kitti_dir", None, "folder with image_2/*.png, velodyne/*.bin (and calib.txt)", flag_values=fv)
-    flags.DEFINE_list("frames", [], "with --kitti_dir: frame names or numbers", flag_values=fv)
-    flags.DEFINE_string("calib", None, "JSON {K, T_cam_lidar} or KITTI calib file: K and the initial extrinsic",
-                        flag_values=fv)
+    cli.define_rig_flags(fv, calib_help="JSON {K, T_cam_lidar} or KITTI calib file: K and the initial extrinsic")
     cli.define_chain_flags(fv, required=False)
     flags.DEFINE_bool("refine", False, "after the network chain (or from --calib's extrinsic alone, without "
                       "--checkpoints), refine by targetless edge alignment over all frames", flag_values=fv)
@@ -57,23 +52,6 @@ def _flags() -> flags.FlagValues:
     flags.DEFINE_integer("num_overlays", 10, "overlay images written", flag_values=fv)
     flags.DEFINE_string("out_dir", "calib_out", "output folder", flag_values=fv)
     return fv
-
-
-def _pairs(fv) -> tuple[list[pathlib.Path], list[pathlib.Path], pathlib.Path]:
-    from lccnet_jax.data.rig import kitti_dir_pairs
-
-    if fv.kitti_dir:
-        if fv.images or fv.scans:
-            raise ConfigError("pass either --kitti_dir or --images/--scans, not both")
-        images, scans = kitti_dir_pairs(fv.kitti_dir, fv.frames)
-        return images, scans, pathlib.Path(fv.calib or pathlib.Path(fv.kitti_dir).expanduser() / "calib.txt")
-    if not fv.images or not fv.scans:
-        raise ConfigError("pass --images and --scans (or --kitti_dir)")
-    if len(fv.images) != len(fv.scans):
-        raise ConfigError(f"got {len(fv.images)} images but {len(fv.scans)} scans; pass one scan per image")
-    if not fv.calib:
-        raise ConfigError("pass --calib (JSON {K, T_cam_lidar} or a KITTI calib file)")
-    return [pathlib.Path(p) for p in fv.images], [pathlib.Path(p) for p in fv.scans], pathlib.Path(fv.calib)
 
 
 def _main(argv) -> int:
@@ -88,7 +66,7 @@ def _main(argv) -> int:
     if not fv.checkpoints and not fv.refine:
         raise ConfigError("pass --checkpoints (the stage models), or --refine to refine the initial extrinsic by "
                           "edge alignment alone")
-    image_paths, scan_paths, calib = _pairs(fv)
+    image_paths, scan_paths, calib = cli.rig_pairs(fv, calib_from_kitti_dir=True)
     K, T_init = read_calibration(calib)
     images, scans = [read_image_rgb(p) for p in image_paths], [read_scan(p) for p in scan_paths]
     names = [p.stem for p in image_paths]

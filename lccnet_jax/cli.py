@@ -22,6 +22,7 @@ import difflib
 import importlib.util
 import inspect
 import os
+import pathlib
 import re
 import sys
 from typing import Callable, Sequence
@@ -51,6 +52,40 @@ def define_chain_flags(fv: flags.FlagValues, *, required: bool = True) -> None:
     flags.DEFINE_list("canvas_hw", None, "image canvas H,W (default: the checkpoint's training value)", flag_values=fv)
     if required:
         flags.mark_flag_as_required("checkpoints", flag_values=fv)
+
+
+def define_rig_flags(fv: flags.FlagValues, *, calib_help: str) -> None:
+    """A rig's frames and calibration: ``--images/--scans`` or ``--kitti_dir/--frames``, and ``--calib``."""
+    flags.DEFINE_multi_string("images", [], "image file, once per scan (same order)", flag_values=fv)
+    flags.DEFINE_multi_string("scans", [], "scan file: KITTI .bin or .npy (N, 3|4)", flag_values=fv)
+    flags.DEFINE_string("kitti_dir", None, "folder with image_2/*.png, velodyne/*.bin (and calib.txt)", flag_values=fv)
+    flags.DEFINE_list("frames", [], "with --kitti_dir: frame names or numbers", flag_values=fv)
+    flags.DEFINE_string("calib", None, calib_help, flag_values=fv)
+
+
+def rig_pairs(fv: flags.FlagValues, *, calib_from_kitti_dir: bool):
+    """``(image paths, scan paths, calibration path)`` of :func:`define_rig_flags`' flags.
+
+    ``calib_from_kitti_dir``: without ``--calib``, use ``--kitti_dir``'s ``calib.txt`` (else ``--calib`` is required).
+
+    Raises:
+      ConfigError: both or neither of ``--kitti_dir`` and ``--images/--scans``, lists of different lengths, or no
+        ``--calib`` where it is required.
+    """
+    from lccnet_jax.data.rig import kitti_dir_pairs
+
+    if not fv.calib and not (calib_from_kitti_dir and fv.kitti_dir):
+        raise ConfigError("pass --calib (JSON {K, T_cam_lidar} or a KITTI calib file)")
+    if fv.kitti_dir:
+        if fv.images or fv.scans:
+            raise ConfigError("pass either --kitti_dir or --images/--scans, not both")
+        images, scans = kitti_dir_pairs(fv.kitti_dir, fv.frames)
+        return images, scans, pathlib.Path(fv.calib or pathlib.Path(fv.kitti_dir).expanduser() / "calib.txt")
+    if not fv.images or not fv.scans:
+        raise ConfigError("pass --images and --scans (or --kitti_dir)")
+    if len(fv.images) != len(fv.scans):
+        raise ConfigError(f"got {len(fv.images)} images but {len(fv.scans)} scans; pass one scan per image")
+    return [pathlib.Path(p) for p in fv.images], [pathlib.Path(p) for p in fv.scans], pathlib.Path(fv.calib)
 
 
 def load_chain(fv: flags.FlagValues) -> tuple[checkpoints.Chain, checkpoints.Inputs, list[str]]:

@@ -253,10 +253,10 @@ def refine_from_guess(images: Sequence[np.ndarray], clouds: Sequence[np.ndarray]
     Returns:
       ``(align_result, search_result)``; ``search_result`` is None when ``search_deg == 0``.
     """
-    from lccnet_jax.align.refine import refine_extrinsic
+    from lccnet_jax import align  # the package's name, so that one replacement of it serves every caller
 
     if search_deg <= 0:
-        return refine_extrinsic(list(images), list(clouds), K, T_guess, **align_options), None
+        return align.refine_extrinsic(list(images), list(clouds), K, T_guess, **align_options), None
     found = rotation_search(images, clouds, K, T_guess, half_deg=search_deg)
     align_options.setdefault("blur_levels_px", FINE_LEVELS_PX)
-    return refine_extrinsic(list(images), list(clouds), K, found.T_cam_lidar, **align_options), found
+    return align.refine_extrinsic(list(images), list(clouds), K, found.T_cam_lidar, **align_options), found
