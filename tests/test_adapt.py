@@ -155,3 +155,13 @@ def test_adapt_errors_are_one_line(rig_files, tiny_chain, tmp_path, capsys):
     assert adapt.main([*pairs, *base, "--steps=2,2,2"]) == 1
     assert "--steps has 3 values for a chain of 2 stages" in capsys.readouterr().err
     assert not (tmp_path / "o" / "adaptation.json").exists()
+
+
+def test_config_check_names_a_missing_rig_folder(tmp_path):
+    from configs import common
+    from lccnet_jax.train.config import check_config
+
+    c = common.get_config()
+    c.data.dataset, c.data.data_dir = "rig", str(tmp_path / "nowhere")
+    with pytest.raises(FileNotFoundError, match=r"config.data.data_dir = .*nowhere.*: no rig.json"):
+        check_config(c)
