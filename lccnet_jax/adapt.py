@@ -288,7 +288,7 @@ def _main(argv) -> int:
         "steps_per_stage": steps, "wall_s": time.time() - t_start,
     }
     curve = _plot_curve(stage_dirs, out / "adaptation_curve.png")
-    _write_overlays(out, names, images, scans, K, T_init, T_found)
+    _write_overlays(out, names, images, scans, K, T_init, T_found, found_by=result["found_by"])
     if improved:
         chain_dir = out / "chain"
         checkpoints.save_stacked(chain_dir, checkpoints.Chain(adapted.model, adapted.variables, stage_dirs,
@@ -345,13 +345,13 @@ def _plot_curve(stage_dirs, out_png: pathlib.Path) -> pathlib.Path:
     return out_png
 
 
-def _write_overlays(out, names, images, scans, K, T_init, T_found, limit: int = 3) -> None:
+def _write_overlays(out, names, images, scans, K, T_init, T_found, *, found_by: str, limit: int = 3) -> None:
     """``OUT/overlay_<frame>.png``: the cloud under the initial and the found extrinsic (first ``limit`` frames)."""
     from lccnet_jax.visualize import clouds_under, save_overlay_panel
 
     for name, image, scan in list(zip(names, images, scans))[:limit]:
         save_overlay_panel(out / f"overlay_{name}.png", image, K, clouds_under(np.asarray(scan)[:, :3], [T_init, T_found]),
-                           ["initial extrinsic", "adapted chain + edge alignment"])
+                           ["initial extrinsic (the guess)", f"found: {found_by}"])
 
 
 main = cli.entry_point(PROG, _main)
