@@ -33,7 +33,9 @@ which.
     refine              jnp         the stage chain as one lax.scan, the multi-frame median
     align               jnp host    the pose-differentiable edge-alignment objective is pure
                                     jnp; edge extraction (numpy, OpenCV), the edge-alignment
-                                    score and the multi-frame refinement driver are host
+                                    score and the multi-frame refinement driver are host; the
+                                    rotation search (align.search) scores poses in jnp, its
+                                    inputs and grid are host
     checkpoints         host        one loader for every on-disk form (load, load_chain), exports
     visualize           host        points over images, depth colouring, overlay panels
     evaluation.metrics  host        the one error rule of a stage's residual
@@ -43,6 +45,8 @@ which.
     cli                 host        absl flags and one-line errors for the entry points
     calibrate           host        entry point: python -m lccnet_jax.calibrate
     convert             host        entry point: python -m lccnet_jax.convert
+    adapt               host        entry point: python -m lccnet_jax.adapt (fine-tunes the chain
+                                    with train's loop on a rig's frames)
 
 A row names a module or package under ``lccnet_jax``; an indented line
 continues the row above it. The entry scripts ``train.py`` and ``eval.py``
