@@ -93,7 +93,7 @@ def label_free_score(images, clouds, K, T_cam_lidar, *, T_ref=None) -> float:
     return float(score_poses(np.asarray(T_cam_lidar)[None], inputs, K)[0])
 
 
-def teacher(images, clouds, K, T_init, *, search_deg: float, log=print) -> dict:
+def teacher(images, clouds, K, T_init, *, search_deg: float, score, log=print) -> dict:
     """The teacher's extrinsic: the rotation search around ``T_init``, then the edge alignment from its result.
 
     With ``search_deg > 0``: :func:`lccnet_jax.align.search.rotation_search`
@@ -102,9 +102,11 @@ def teacher(images, clouds, K, T_init, *, search_deg: float, log=print) -> dict:
     clutter on real images). With ``search_deg == 0``: the alignment from
     ``T_init`` with its default levels.
 
+    ``score``: ``(4, 4) -> float``, the label-free score of a pose (the command's scores all share the
+    guess's visible silhouettes as their reference set).
+
     Returns:
-      ``{"T_cam_lidar", "score", "search": {...} | None, "converged", "reasons"}``; the score is
-      :func:`label_free_score` (silhouettes kept relative to ``T_init``).
+      ``{"T_cam_lidar", "score", "search": {...} | None, "converged", "reasons"}``.
     """
     from lccnet_jax.align.search import refine_from_guess
 
@@ -117,10 +119,10 @@ def teacher(images, clouds, K, T_init, *, search_deg: float, log=print) -> dict:
         log(f"teacher: rotation search over +-{search_deg:g} deg ({found.poses_scored} poses): contrast score "
             f"{found.score_init:.4f} -> {found.score:.4f} at {np.round(found.offset_deg, 2).tolist()} deg")
     T = np.asarray(res.T_cam_lidar, np.float64)
-    score = label_free_score(images, clouds, K, T, T_ref=T_init)
+    value = score(T)
     log(f"teacher: edge alignment {'converged' if res.convergence.converged else 'did not converge'}, label-free "
-        f"score {score:.4f} ({time.time() - t0:.0f} s)")
-    return {"T_cam_lidar": T.tolist(), "score": score, "search": search, "converged": bool(res.convergence.converged),
+        f"score {value:.4f} ({time.time() - t0:.0f} s)")
+    return {"T_cam_lidar": T.tolist(), "score": value, "search": search, "converged": bool(res.convergence.converged),
             "reasons": list(res.convergence.reasons)}
 
 
@@ -207,6 +209,8 @@ def _main(argv) -> int:
     from lccnet_jax.data.kitti import read_image_rgb
     from lccnet_jax.data.rig import read_calibration, read_scan, write_rig_folder
     from lccnet_jax.evaluation.calibration import calibrate, check_in_view
+    from lccnet_jax.models.lccnet import lccnet_config
+    from lccnet_jax.refine import num_stages as stage_count
     from lccnet_jax.refine import stage_variables
 
     image_paths, scan_paths, calib = _pairs(fv)
@@ -220,7 +224,7 @@ def _main(argv) -> int:
     t_start = time.time()
     chain, inputs, _ = cli.load_chain(fv)
     prep = dict(num_points=inputs.num_points, canvas_hw=inputs.canvas_hw, resample=inputs.resample)
-    num_stages = int(np.shape(next(iter(_leaves(chain.variables))))[0])
+    num_stages = stage_count(chain.variables)
     if len(steps) not in (1, num_stages):
         raise ConfigError(f"--steps has {len(steps)} values for a chain of {num_stages} stages; give one or {num_stages}")
     steps = steps * num_stages if len(steps) == 1 else steps
@@ -228,14 +232,18 @@ def _main(argv) -> int:
     # 1. The teacher (kept in OUT/teacher.json: a resumed run does not redo it).
     teacher_json = out / "teacher.json"
     found = _load_json(teacher_json)
-    score_init = label_free_score(images, scans, K, T_init)
+    from lccnet_jax.align.search import score_inputs, score_poses
+
+    reference = score_inputs(images, scans, K, T_init)  # once: every score below keeps the guess's silhouettes
+    score = lambda T: float(score_poses(np.asarray(T)[None], reference, K)[0])  # noqa: E731
+    score_init = score(T_init)
     log(f"label-free score of the initial extrinsic: {score_init:.4f}")
     if found is not None and not (np.allclose(found.get("T_initial", np.nan), T_init, atol=1e-9)
                                   and found.get("frames") == names):
         raise ConfigError(f"{out} holds an adaptation from another guess or other frames ({teacher_json}); "
                           "pass another --out_dir")
     if found is None:
-        found = dict(teacher(images, scans, K, T_init, search_deg=fv.search_deg, log=log), T_initial=T_init.tolist(),
+        found = dict(teacher(images, scans, K, T_init, search_deg=fv.search_deg, score=score, log=log), T_initial=T_init.tolist(),
                      frames=names)
         _write_json(teacher_json, found)
     T_teacher = np.asarray(found["T_cam_lidar"])
@@ -250,7 +258,7 @@ def _main(argv) -> int:
         base = out / "base" / f"stage_{k + 1}"
         if not base.exists():
             checkpoints.save_converted(base, stage_variables(chain.variables, k), kind="lccnet",
-                                       config=_model_config(chain.model), source=chain.sources[k] if k < len(chain.sources) else "")
+                                       config=lccnet_config(chain.model), source=chain.sources[k] if k < len(chain.sources) else "")
         c = stage_config(chain, k, out_dir=out, steps=steps[k], batch_size=fv.batch_size,
                          learning_rate=fv.learning_rate, seed=fv.seed)
         log(f"stage {k + 1}/{num_stages}: fine-tuning for {steps[k]} steps at +-{c.range.max_translation_m} m / "
@@ -262,10 +270,10 @@ def _main(argv) -> int:
     adapted = checkpoints.load_chain(stage_dirs, step="latest")
     net = calibrate(adapted.model, adapted.variables, images, scans, K, T_init, names=names, **prep)
     T_net = np.asarray(net["calibrated"]["T_cam_lidar"])
-    score_net = label_free_score(images, scans, K, T_net, T_ref=T_init)
+    score_net = score(T_net)
     try:
-        polished = teacher(images, scans, K, T_net, search_deg=fv.search_deg, log=log)
-        score_polished = label_free_score(images, scans, K, polished["T_cam_lidar"], T_ref=T_init)
+        polished = teacher(images, scans, K, T_net, search_deg=fv.search_deg, score=score, log=log)
+        score_polished = polished["score"]
     except DataError as err:  # e.g. the adapted chain's estimate leaves too few edge points in view
         log(f"the edge alignment from the adapted chain's estimate failed: {err}; keeping the teacher")
         polished, score_polished = {"T_cam_lidar": T_teacher.tolist(), "error": str(err)}, -np.inf
@@ -304,18 +312,6 @@ def _main(argv) -> int:
     print(f"the adaptation did not improve the label-free score ({score_init:.4f} -> {score_found:.4f}); no chain "
           f"written. See {out / 'adaptation.json'}")
     return 3
-
-
-def _leaves(tree):
-    import jax
-
-    return jax.tree_util.tree_leaves(tree)
-
-
-def _model_config(model) -> dict:
-    from lccnet_jax.models.lccnet import lccnet_config
-
-    return lccnet_config(model)
 
 
 def _plot_curve(stage_dirs, out_png: pathlib.Path) -> pathlib.Path:
