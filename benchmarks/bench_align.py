@@ -5,6 +5,7 @@ Usage:
   python benchmarks/bench_align.py kitti [--kitti-dir ../shared/kitti] [--trials 20] [--frame-ids 0,1,2,3,4,5]
   python benchmarks/bench_align.py kitti --max-cm 10 --max-deg 10 --search-deg 12   # tape-measure starts
   python benchmarks/bench_align.py basin [--frames 10] [--trials-per-level 8] [--png docs/images/align_basin.png]
+  python benchmarks/bench_align.py single [--frames 50] [--opt hold_weak_below=0.0]
 
 Each trial starts ``refine_extrinsic`` from ``T_init = H @ T_true`` with
 ``H = T(t) @ R_xyz(r)`` drawn per axis uniformly in ``+-max_translation`` /
@@ -16,7 +17,13 @@ odometry sequence 90 against the official calibration. Prints median / p90
 errors, the fraction within 2 cm / 0.2 deg, the wall time of the first call
 (compilation included) and the median of the others. ``basin``: success rate
 (within 2 cm / 0.2 deg) against the start's scale, up to +-50 cm / +-5 deg,
-as a PNG. ``--json PATH`` writes the figures.
+as a PNG. ``single``: every frame of synthetic seeds 1000.. (scenes no
+other mode uses) refined alone from its own start, drawn per axis uniformly
+within twice the network chain's median stage-5 error on the synthetic test
+split (X 3.0, Y 2.0, Z 3.9 cm, roll 0.21, pitch 0.56, yaw 0.09 deg;
+docs/RESULTS.md), so that the median start error per axis is the
+network's; prints the per-axis median error of the starts and of the
+results (``evaluation.metrics``). ``--json PATH`` writes the figures.
 """
 
 from __future__ import annotations
@@ -58,7 +65,7 @@ def _error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
     return float(errors[M.METRICS.index("Et_cm")]), float(errors[M.METRICS.index("ER_deg")])
 
 
-def _trials(data, starts: np.ndarray, **options) -> dict:
+def _trials(data, starts: np.ndarray, first: int = 0, **options) -> dict:
     images, clouds, K, T_true = data
     init, final, times = [], [], []
     for k, p in enumerate(starts):
@@ -68,7 +75,7 @@ def _trials(data, starts: np.ndarray, **options) -> dict:
         times.append(time.perf_counter() - t0)
         init.append(_error(T_init, T_true))
         final.append(_error(res.T_cam_lidar, T_true))
-        print(f"  trial {k:3d}: start {init[-1][0]:6.2f} cm {init[-1][1]:.3f} deg -> "
+        print(f"  trial {first + k:3d}: start {init[-1][0]:6.2f} cm {init[-1][1]:.3f} deg -> "
               f"{final[-1][0]:6.3f} cm {final[-1][1]:.4f} deg  ({times[-1]:.1f} s)  "
               f"correction {np.round(res.correction * np.r_[[100] * 3, [np.degrees(1)] * 3], 2).tolist()} (cm, deg)", flush=True)
     final = np.asarray(final)
@@ -83,6 +90,35 @@ def _trials(data, starts: np.ndarray, **options) -> dict:
     }
 
 
+# The network chain's median stage-5 error per axis on the synthetic test split (docs/RESULTS.md).
+NETWORK_MEDIAN_CM_DEG = (3.0, 2.0, 3.9, 0.21, 0.56, 0.09)
+
+
+def _single(n: int, rng, **options) -> dict:
+    """Each synthetic frame alone from a network-like start; per-axis medians of the start and result errors."""
+    from lccnet_jax.align import refine_extrinsic
+    from lccnet_jax.data.synthetic import synthetic_frame
+
+    half = 2.0 * np.asarray(NETWORK_MEDIAN_CM_DEG) * np.r_[[0.01] * 3, [np.pi / 180.0] * 3]
+    starts, ends, times = [], [], []
+    for k in range(n):
+        f = synthetic_frame(1000 + k)
+        d = rng.uniform(-1.0, 1.0, 6) * half
+        T_init = np.asarray(init_from_params(d), np.float64) @ f.T_cam_lidar
+        t0 = time.perf_counter()
+        res = refine_extrinsic([f.image], [f.points_lidar], f.K, T_init, **options)
+        times.append(time.perf_counter() - t0)
+        starts.append(M.error_metrics(M.residual_from_extrinsics(f.T_cam_lidar, T_init)))
+        ends.append(M.error_metrics(M.residual_from_extrinsics(f.T_cam_lidar, res.T_cam_lidar)))
+        print(f"  frame {k:3d}: " + " ".join(f"{m}={a:.2f}->{b:.2f}" for m, a, b in zip(M.METRICS, starts[-1], ends[-1]))
+              + f"  held {res.observability.held_directions.shape[0]}  ({times[-1]:.1f} s)", flush=True)
+    med_s, med_e = np.median(starts, axis=0), np.median(ends, axis=0)
+    print("median  " + " ".join(f"{m}: {a:.3f} -> {b:.3f}" for m, a, b in zip(M.METRICS, med_s, med_e)))
+    return {"frames": n, "metrics": list(M.METRICS), "median_start": med_s.tolist(), "median_result": med_e.tolist(),
+            "worse_axes": [m for m, a, b in zip(M.METRICS, med_s, med_e) if b > a],
+            "median_call_s": float(np.median(times[1:])) if n > 1 else None}
+
+
 def _starts(rng, n: int, max_cm: float, max_deg: float) -> np.ndarray:
     u = rng.uniform(-1.0, 1.0, size=(n, 6))
     return u * np.r_[[max_cm / 100.0] * 3, [np.radians(max_deg)] * 3]
@@ -90,8 +126,8 @@ def _starts(rng, n: int, max_cm: float, max_deg: float) -> np.ndarray:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("mode", choices=["synthetic", "kitti", "basin"])
-    ap.add_argument("--frames", type=int, default=10)
+    ap.add_argument("mode", choices=["synthetic", "kitti", "basin", "single"])
+    ap.add_argument("--frames", type=int, default=None, help="synthetic frames (default 10; single: 50)")
     ap.add_argument("--trials", type=int, default=None)
     ap.add_argument("--trials-per-level", type=int, default=8)
     ap.add_argument("--max-cm", type=float, default=20.0)
@@ -106,6 +142,8 @@ def main() -> None:
     ap.add_argument("--search-deg", type=float, default=0.0,
                     help="rotation search half-width before the alignment (align.search.refine_from_guess; 0 = none)")
     ap.add_argument("--frame-ids", default="", help="kitti: comma-separated frame indices (default: all 11)")
+    ap.add_argument("--first-trial", type=int, default=0,
+                    help="skip the trials before this one (same draws: resumes a stopped run)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     opts = {"blur_levels_px": tuple(a.levels)} if a.levels else {}
@@ -123,12 +161,15 @@ def main() -> None:
     rng = np.random.default_rng(a.seed)
     if a.mode == "kitti":
         data = _kitti(a.kitti_dir, a.frame_ids)
-        out = _trials(data, _starts(rng, a.trials or 20, a.max_cm, a.max_deg), **opts)
+        out = _trials(data, _starts(rng, a.trials or 20, a.max_cm, a.max_deg)[a.first_trial:], a.first_trial, **opts)
+    elif a.mode == "single":
+        opts.pop("search_deg")
+        out = _single(a.frames or 50, rng, **opts)
     elif a.mode == "synthetic":
-        data = _synthetic(a.frames)
-        out = _trials(data, _starts(rng, a.trials or 50, a.max_cm, a.max_deg), **opts)
+        data = _synthetic(a.frames or 10)
+        out = _trials(data, _starts(rng, a.trials or 50, a.max_cm, a.max_deg)[a.first_trial:], a.first_trial, **opts)
     else:
-        data = _synthetic(a.frames)
+        data = _synthetic(a.frames or 10)
         levels = [0.2, 0.4, 0.6, 0.8, 1.0]
         out = {"scale_of_50cm_5deg": levels, "success_rate": [], "median_cm": [], "median_deg": []}
         for s in levels:
@@ -146,7 +187,7 @@ def main() -> None:
         ax.set_xlabel("start error per axis: +-X cm and +-X/10 deg (uniform)")
         ax.set_ylabel(f"trials within {SUCCESS_CM:g} cm / {SUCCESS_DEG:g} deg (%)")
         ax.set_ylim(-5, 105)
-        ax.set_title(f"refine_extrinsic basin, {a.frames} synthetic frames, {a.trials_per_level} trials/point")
+        ax.set_title(f"refine_extrinsic basin, {a.frames or 10} synthetic frames, {a.trials_per_level} trials/point")
         ax.grid(alpha=0.3)
         fig.tight_layout()
         os.makedirs(os.path.dirname(a.png) or ".", exist_ok=True)

@@ -528,3 +528,92 @@ def test_convergence_report_accepts_a_minimum_and_names_what_is_wrong_elsewhere(
     far = align.refine_extrinsic(images, clouds, K, start(np.array([0.5, 0.4, -0.4, 10.0, 8.0, -9.0])))
     assert not far.convergence.converged and far.convergence.matched_share < 0.5, far.convergence
     assert any("of the active edge points lie within 6 px" in r for r in far.convergence.reasons), far.convergence
+
+
+def test_silhouette_pairs_and_segments_of_a_hand_built_box():
+    """The hand-built box of ``test_lidar_edge_points_of_a_hand_built_box`` (3 beams at -1/0/1 deg, a 5 m box
+    over the two lower beams for |azimuth| <= 2 deg, a 10 m wall): each pair's near return is a box return
+    and its far return a wall return beside it (along the beam, 0.5 deg away) or above it (across beams);
+    each segment runs at the near range from the near return (first sample) to the far return's ray (last),
+    evenly spaced. References: the scan indices and the geometry by hand (numpy), 1e-5 m."""
+    scan = _beams([-1.0, 0.0, 1.0], np.arange(-10.0, 10.01, 0.5), lambda b, a: 5.0 if b < 2 and abs(a) <= 2 else 10.0)
+    near, far, kind = align.lidar_edge_pairs(scan)
+    r = np.linalg.norm(scan, axis=1)
+    el, az, _ = _el_az_r(scan)
+    np.testing.assert_allclose(r[near], 5.0, rtol=1e-6)
+    np.testing.assert_allclose(r[far], 10.0, rtol=1e-6)
+    along, across = kind == 0, kind == 1
+    np.testing.assert_allclose(np.abs(az[far] - az[near])[along], 0.5, atol=1e-6)
+    np.testing.assert_allclose(el[near][along], el[far][along], atol=1e-6)
+    np.testing.assert_allclose((el[far] - el[near])[across], 1.0, atol=1e-6)
+    np.testing.assert_allclose(az[far][across], az[near][across], atol=1e-6)
+    points, kind_p = align.lidar_edge_points(scan)
+    np.testing.assert_array_equal(kind_p, kind)
+    segments, kind_s = align.lidar_silhouette_segments(scan, samples=5)
+    np.testing.assert_array_equal(kind_s, kind)
+    assert segments.shape == (len(near), 5, 3) and segments.dtype == np.float32
+    a = scan[near]
+    b = scan[far] / r[far, None] * r[near, None]
+    for k, s in enumerate(np.linspace(0.0, 1.0, 5)):
+        np.testing.assert_allclose(segments[:, k], a + s * (b - a), atol=1e-5)
+    with pytest.raises(ValueError, match="samples"):
+        align.lidar_silhouette_segments(scan, samples=1)
+
+
+def test_objective_of_segments_is_the_nearest_sample():
+    """With ``(F, P, S, 3)`` segments each silhouette pays the robust loss of its smallest field value over its
+    samples: against a numpy loop over the samples (scipy ``map_coordinates`` bilinear sampling), 1e-5."""
+    image, cloud = _scene(1)
+    segments, kind = align.lidar_silhouette_segments(cloud, samples=4)
+    field = align.edge_distance_field(align.grey_image(image), blur_px=2.0)
+    x = jnp.asarray([0.1, -0.1, 0.05, 0.2, -0.1, 0.1], jnp.float32)
+    weights = jnp.asarray(np.eye(2)[kind][None], jnp.float32)
+    got = float(obj.alignment_objective(x, jnp.asarray(T_CAM_LIDAR, jnp.float32), jnp.asarray(segments[None]), weights,
+                                        jnp.asarray(field[None]), jnp.asarray(K, jnp.float32), jnp.float32(4.0)))
+    T = np.asarray(obj.pose_from_params(x, jnp.eye(4)), np.float64) @ T_CAM_LIDAR
+    best = np.full(len(segments), np.inf)
+    for k in range(segments.shape[1]):
+        p = segments[:, k].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        u = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]
+        v = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
+        d = np.stack([map_coordinates(field[..., c].astype(np.float64), [v - 0.5, u - 0.5], order=1, mode="nearest")
+                      for c in range(2)], -1)[np.arange(len(kind)), kind]
+        best = np.minimum(best, d)
+    want = np.mean(best ** 2 / (best ** 2 + 16.0))
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+
+
+def test_weak_directions_against_numpy():
+    """``weak_directions`` splits numpy's eigenvectors of a hand-made Hessian by ``0.5 * N * lambda * sqrt(F)``
+    against the threshold; a negative eigenvalue is always weak."""
+    rng = np.random.default_rng(0)
+    Q, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+    lam = np.array([-0.01, 0.002, 0.01, 0.05, 1.0, 3.0])
+    H = Q @ np.diag(lam) @ Q.T
+    weak, strong = align.weak_directions(H, num_points=1000, num_frames=4, threshold=60.0)
+    # 0.5 * 1000 * sqrt(4) * lam = 1000 * lam: -10, 2, 10, 50 below 60; 1000, 3000 above
+    assert weak.shape == (6, 4) and strong.shape == (6, 2)
+    for k in range(4):
+        assert abs(abs(weak[:, k] @ Q[:, k]) - 1) < 1e-9
+    np.testing.assert_allclose(np.abs(strong.T @ Q[:, 4:]), np.eye(2), atol=1e-9)
+    assert align.weak_directions(H, 1000, 4, threshold=-20.0)[0].shape == (6, 0)
+
+
+def test_weakly_observed_directions_are_held_at_the_start():
+    """One six-box frame, refined from the true extrinsic: four of the six directions are pinned by fewer
+    than 50 points' worth of loss (a single small frame), and without the hold the refinement drifts along
+    them to 3 cm / 0.4 deg from the truth. With ``hold_weak_below=50`` the correction along each held
+    direction is the start's (zero: the truth, to 1e-6 scaled units), and the result is at least 3x closer
+    to the truth than without (the scene's own extrinsic is the reference)."""
+    image, cloud = _scene(2)
+    units = np.r_[[obj.TRANSLATION_UNIT_M] * 3, [obj.ROTATION_UNIT_RAD] * 3]
+    free = align.refine_extrinsic([image], [cloud], K, T_CAM_LIDAR)
+    held = align.refine_extrinsic([image], [cloud], K, T_CAM_LIDAR, hold_weak_below=50.0)
+    assert free.observability.held_directions.shape == (0, 6)
+    d = held.observability.held_directions / units  # back to scaled units, where the directions are orthonormal
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    assert d.shape == (4, 6)
+    np.testing.assert_allclose(d @ d.T, np.eye(4), atol=1e-6)
+    np.testing.assert_allclose(d @ (held.correction / units), 0.0, atol=1e-6)
+    assert np.linalg.norm(free.correction / units) > 0.5
+    assert np.linalg.norm(held.correction / units) < np.linalg.norm(free.correction / units) / 3

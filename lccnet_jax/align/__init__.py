@@ -12,13 +12,15 @@
   well silhouettes sit on image gradients at one extrinsic, no ground truth.
 """
 
-from lccnet_jax.align.edges import beam_index, edge_distance_field, grey_image, lidar_edge_points
+from lccnet_jax.align.edges import (beam_index, edge_distance_field, grey_image, lidar_edge_pairs, lidar_edge_points,
+                                   lidar_silhouette_segments)
 from lccnet_jax.align.objective import active_points, alignment_objective, bilinear_sample, pose_from_params, robust_loss
-from lccnet_jax.align.refine import AXES, AlignResult, Convergence, Observability, refine_extrinsic
+from lccnet_jax.align.refine import (AXES, HOLD_WEAK_AFTER_NETWORK, AlignResult, Convergence, Observability, refine_extrinsic,
+                                    weak_directions)
 from lccnet_jax.align.score import edge_alignment_score, gradient_magnitude
 
 __all__ = [
-    "AXES", "AlignResult", "beam_index", "Convergence", "Observability", "active_points", "alignment_objective", "bilinear_sample",
-    "edge_alignment_score", "edge_distance_field", "gradient_magnitude", "grey_image", "lidar_edge_points",
-    "pose_from_params", "refine_extrinsic", "robust_loss",
+    "AXES", "HOLD_WEAK_AFTER_NETWORK", "AlignResult", "beam_index", "Convergence", "Observability", "active_points", "alignment_objective", "bilinear_sample",
+    "edge_alignment_score", "edge_distance_field", "gradient_magnitude", "grey_image", "lidar_edge_pairs", "lidar_edge_points",
+    "lidar_silhouette_segments", "pose_from_params", "refine_extrinsic", "robust_loss", "weak_directions",
 ]

@@ -66,15 +66,15 @@ def _nearest_in_beam(az: np.ndarray, beam: np.ndarray, target_beam: np.ndarray) 
 ALONG_BEAM, ACROSS_BEAM = 0, 1
 
 
-def lidar_edge_points(
+def lidar_edge_pairs(
     points_lidar: np.ndarray,
     *,
     min_jump_m: float = 0.5,
     min_jump_ratio: float = 0.05,
     across_beam_ratio: float = 0.3,
     max_azimuth_gap_deg: float = 1.0,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Silhouette points of one scan from its depth jumps (host, numpy).
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The neighbouring returns of one scan that straddle a silhouette (host, numpy).
 
     A pair of neighbouring returns ``(i, j)`` marks a silhouette when ``j`` is
     farther than ``i`` by more than a threshold and ``|az_j - az_i| <=
@@ -89,13 +89,7 @@ def lidar_edge_points(
       ``~ r^2 * dtheta / h``): the tops and bottoms of objects, without which
       vertical offsets are barely observable.
 
-    An along-beam silhouette lies between the two rays, so such a pair gives
-    the point at the near range ``r_i`` on the bisector of the two ray
-    directions (the near return itself lies inside the object by up to one
-    azimuth step, which shrinks every silhouette and biases the depth axis).
-    An across-beam pair gives the near return itself: on the synthetic scenes
-    the bisector there moved the optimum by ~3 cm vertically, the near return
-    by < 1 cm (benchmarks/bench_align.py).
+    The silhouette itself lies somewhere between the two rays.
 
     Args:
       points_lidar: ``(N, 3)`` LiDAR-frame points, metres, in scan order.
@@ -105,10 +99,10 @@ def lidar_edge_points(
       max_azimuth_gap_deg: largest azimuth difference of neighbours, degrees.
 
     Returns:
-      ``points``: ``(M, 3)`` float32 LiDAR-frame silhouette points, one per
-      pair, ordered along-beam pairs (previous, then next neighbour), then
-      across-beam pairs (beam below in index, then above), each in scan order
-      of ``i``.
+      ``near``, ``far``: ``(M,)`` int64 indices of the near and the far
+      return of each pair, ordered along-beam pairs (previous, then next
+      neighbour), then across-beam pairs (beam below in index, then above),
+      each in scan order of ``near``.
       ``kind``: ``(M,)`` int32, ``ALONG_BEAM`` (0: a roughly vertical
       silhouette in the image) or ``ACROSS_BEAM`` (1: roughly horizontal).
     """
@@ -122,27 +116,81 @@ def lidar_edge_points(
     max_gap = np.deg2rad(max_azimuth_gap_deg)
     along = np.maximum(min_jump_m, min_jump_ratio * r)
     across = np.maximum(min_jump_m, across_beam_ratio * r)
-    pairs = []
+    near, far, kind = [], [], []
     for shift in (1, -1):
         j = np.clip(np.arange(n) - shift, 0, n - 1)
         gap = np.abs(np.mod(az[j] - az + np.pi, 2 * np.pi) - np.pi)
         ok = (np.arange(n) - shift >= 0) & (np.arange(n) - shift < n)
-        pairs.append((ok & (beam[j] == beam) & (gap <= max_gap) & (r[j] - r > along), j))
+        i = np.flatnonzero(ok & (beam[j] == beam) & (gap <= max_gap) & (r[j] - r > along))
+        near.append(i), far.append(j[i]), kind.append(np.full(len(i), ALONG_BEAM, np.int32))
     for step in (1, -1):
         j, gap = _nearest_in_beam(az, beam, beam + step)
         ok = j >= 0
         j = np.where(ok, j, 0)
-        pairs.append((ok & (gap <= max_gap) & (r[j] - r > across), j))
-    out, kind = [], []
-    for k, (mask, j) in enumerate(pairs):
-        i = np.flatnonzero(mask)
-        kind.append(np.full(len(i), ALONG_BEAM if k < 2 else ACROSS_BEAM, np.int32))
-        if k >= 2:  # across beams: the near return itself
-            out.append(p[i])
-            continue
-        bis = p[i] / r[i, None] + p[j[i]] / r[j[i], None]
-        out.append(bis / np.linalg.norm(bis, axis=1, keepdims=True) * r[i, None])
-    return np.concatenate(out).astype(np.float32), np.concatenate(kind)
+        i = np.flatnonzero(ok & (gap <= max_gap) & (r[j] - r > across))
+        near.append(i), far.append(j[i]), kind.append(np.full(len(i), ACROSS_BEAM, np.int32))
+    return np.concatenate(near), np.concatenate(far), np.concatenate(kind)
+
+
+def lidar_edge_points(points_lidar: np.ndarray, **thresholds) -> tuple[np.ndarray, np.ndarray]:
+    """Silhouette points of one scan from its depth jumps (host, numpy): one per :func:`lidar_edge_pairs` pair.
+
+    An along-beam silhouette lies between the two rays, so such a pair gives
+    the point at the near range ``r_i`` on the bisector of the two ray
+    directions (the near return itself lies inside the object by up to one
+    azimuth step, which shrinks every silhouette and biases the depth axis).
+    An across-beam pair gives the near return itself: on the synthetic scenes
+    the bisector there moved the optimum by ~3 cm vertically, the near return
+    by < 1 cm (benchmarks/bench_align.py).
+
+    Args:
+      points_lidar: ``(N, 3)`` LiDAR-frame points, metres, in scan order.
+      **thresholds: :func:`lidar_edge_pairs`'s jump and gap thresholds.
+
+    Returns:
+      ``points``: ``(M, 3)`` float32 LiDAR-frame silhouette points, in the
+      order of :func:`lidar_edge_pairs`.
+      ``kind``: ``(M,)`` int32, ``ALONG_BEAM`` or ``ACROSS_BEAM``.
+    """
+    near, far, kind = lidar_edge_pairs(points_lidar, **thresholds)
+    p = np.asarray(points_lidar, dtype=np.float64)
+    r = np.linalg.norm(p, axis=1)
+    bis = p[near] / r[near, None] + p[far] / r[far, None]
+    bis = bis / np.linalg.norm(bis, axis=1, keepdims=True) * r[near, None]
+    out = np.where((kind == ALONG_BEAM)[:, None], bis, p[near])
+    return out.astype(np.float32).reshape(-1, 3), kind
+
+
+def lidar_silhouette_segments(points_lidar: np.ndarray, *, samples: int = 7, **thresholds) -> tuple[np.ndarray, np.ndarray]:
+    """Where each silhouette of one scan can lie: a chord across the gap between its two returns (host, numpy).
+
+    A pair of :func:`lidar_edge_pairs` says only that the silhouette passes
+    between its near ray and its far ray: anywhere in the angular gap (one
+    azimuth step along a beam, one beam step across beams). The segment runs
+    at the near range ``r_i`` from the near return ``p_i`` to the far ray's
+    direction, ``samples`` points evenly spaced; the alignment lets the image
+    edge cross the segment anywhere (the minimum of the edge distance over
+    the samples), so no place inside the gap is favoured.
+
+    Args:
+      points_lidar: ``(N, 3)`` LiDAR-frame points, metres, in scan order.
+      samples: points per segment, >= 2; the first is the near return.
+      **thresholds: :func:`lidar_edge_pairs`'s jump and gap thresholds.
+
+    Returns:
+      ``segments``: ``(M, samples, 3)`` float32 LiDAR-frame points, in the
+      order of :func:`lidar_edge_pairs`.
+      ``kind``: ``(M,)`` int32, ``ALONG_BEAM`` or ``ACROSS_BEAM``.
+    """
+    if samples < 2:
+        raise ValueError(f"samples must be >= 2, got {samples}")
+    near, far, kind = lidar_edge_pairs(points_lidar, **thresholds)
+    p = np.asarray(points_lidar, dtype=np.float64)
+    r = np.linalg.norm(p, axis=1)
+    a = p[near]
+    b = p[far] / r[far, None] * r[near, None]
+    s = np.linspace(0.0, 1.0, samples)[None, :, None]
+    return (a[:, None] + s * (b - a)[:, None]).astype(np.float32).reshape(-1, samples, 3), kind
 
 
 def grey_image(image: np.ndarray) -> np.ndarray:

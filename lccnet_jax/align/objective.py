@@ -74,9 +74,20 @@ def robust_loss(d: Array, scale: Array) -> Array:
 
 
 def edge_distances(x: Array, T_ref: Array, points_lidar: Array, field: Array, K: Array) -> Array:
-    """``(P, C)`` field values (pixels to the nearest image edge per orientation) at each projected point of one frame."""
-    uv, _ = project_points(transform_points(pose_from_params(x, T_ref), points_lidar), K)
-    return bilinear_sample(field, uv)
+    """``(P, C)`` distances (pixels to the nearest image edge per orientation) of each silhouette of one frame.
+
+    ``points_lidar`` is ``(P, S, 3)``: ``S`` samples along each silhouette's
+    segment (:func:`lccnet_jax.align.edges.lidar_silhouette_segments`); the
+    distance of a silhouette is the smallest over its samples, so an image
+    edge anywhere across the segment matches it. ``(P, 3)`` is one point per
+    silhouette (``S = 1``).
+    """
+    samples = points_lidar.reshape(-1, 3)
+    uv, _ = project_points(transform_points(pose_from_params(x, T_ref), samples), K)
+    d = bilinear_sample(field, uv)
+    if points_lidar.ndim == 2:
+        return d
+    return jnp.min(d.reshape(points_lidar.shape[:-1] + d.shape[-1:]), axis=-2)
 
 
 def frame_losses(x: Array, T_ref: Array, points: Array, weights: Array, fields: Array, K: Array, scale: Array) -> tuple[Array, Array]:
@@ -85,7 +96,8 @@ def frame_losses(x: Array, T_ref: Array, points: Array, weights: Array, fields: 
     Args:
       x: ``(6,)`` scaled correction.
       T_ref: ``(4, 4)`` reference ``T_cam_lidar``.
-      points: ``(F, P, 3)`` LiDAR-frame edge points, padded.
+      points: ``(F, P, S, 3)`` LiDAR-frame silhouette segments (or ``(F, P, 3)``
+        points), padded.
       weights: ``(F, P, C)`` float: point ``p`` pays ``weights[f, p, c]``
         times the loss on channel ``c`` of the field (one-hot by the point's
         edge kind; 0 for padding and inactive points).

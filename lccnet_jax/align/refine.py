@@ -23,8 +23,10 @@ fields (OpenCV), padding frames to common point counts.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
+import os
 import time
 from typing import Callable, NamedTuple
 
@@ -34,7 +36,7 @@ import numpy as np
 import optax
 
 from lccnet_jax.align import objective as obj
-from lccnet_jax.align.edges import edge_distance_field, grey_image, lidar_edge_points
+from lccnet_jax.align.edges import edge_distance_field, grey_image, lidar_edge_points, lidar_silhouette_segments
 from lccnet_jax.errors import ConfigError, DataError
 from lccnet_jax.geometry import check_extrinsic, check_intrinsics, project_points, transform_points, visible_mask
 
@@ -54,6 +56,9 @@ class Observability:
       axis_curvature: ``{axis: hessian[i, i]}``.
       weakest_direction: ``{axis: component}`` of the eigenvector of the
         smallest eigenvalue: the direction the frames constrain least.
+      held_directions: ``(k, 6)`` unit directions (``tx ty tz`` m, ``rx ry
+        rz`` rad) along which the correction was held at the start
+        (``hold_weak_below``); ``k = 0`` when none was.
     """
 
     hessian: np.ndarray
@@ -61,11 +66,15 @@ class Observability:
     eigenvectors: np.ndarray
     axis_curvature: dict
     weakest_direction: dict
+    held_directions: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 6)))
 
 
 MATCH_RADIUS_SCALES = 3.0  # an active edge point within this many finest robust scales of an image edge is matched
 MIN_MATCHED_SHARE = 0.5  # fewer matched active edge points than this share: not converged
 AT_BOUND = 0.99  # a correction at this share of the trust region's half-width is at its wall
+# hold_weak_below for a start the network chain has already brought within a few cm / tenths of a degree:
+# on single synthetic frames it keeps every axis's median error at or below the start's (docs/ALIGN.md).
+HOLD_WEAK_AFTER_NETWORK = 300.0
 SADDLE_TOLERANCE = 0.05  # an eigenvalue below -this * the largest |eigenvalue| (scaled units): not a minimum
 
 
@@ -167,19 +176,24 @@ def _pad(arrays: list[np.ndarray], minimum: int) -> tuple[np.ndarray, np.ndarray
     return out, valid
 
 
-def _prepare_frame(i, cloud, K, T_init, hw, view_margin):
-    """Edge points and the scan, both cropped to the view of ``T_init`` widened by ``view_margin``."""
+def _prepare_frame(i, cloud, K, T_init, hw, view_margin, samples):
+    """Silhouettes (``(M, S, 3)`` samples, their kinds) and the scan, both cropped to the view of ``T_init`` widened
+    by ``view_margin``."""
     pts = np.asarray(cloud, dtype=np.float32)[:, :3]
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if len(pts) == 0:
         raise DataError(f"clouds[{i}] has no finite points")
-    edges, kinds = lidar_edge_points(pts)
-    if len(edges) == 0:
+    if samples > 1:
+        segments, kinds = lidar_silhouette_segments(pts, samples=samples)
+    else:
+        points, kinds = lidar_edge_points(pts)
+        segments = points[:, None]
+    if len(segments) == 0:
         raise DataError(f"clouds[{i}]: no depth-jump edge points (is the cloud in scan order?)")
-    edge_near, edge_in = _views(edges, T_init, K, hw, view_margin)
+    edge_near, edge_in = _views(np.ascontiguousarray(segments[:, 0]), T_init, K, hw, view_margin)
     if not edge_in.any():
-        raise DataError(f"clouds[{i}]: none of its {len(edges)} edge points projects into the image at T_init")
-    return edges[edge_near], kinds[edge_near], pts[_views(pts, T_init, K, hw, view_margin)[0]]
+        raise DataError(f"clouds[{i}]: none of its {len(segments)} edge points projects into the image at T_init")
+    return segments[edge_near], kinds[edge_near], pts[_views(pts, T_init, K, hw, view_margin)[0]]
 
 
 @functools.partial(jax.jit, static_argnames=("image_hw", "margin"))
@@ -206,10 +220,15 @@ def _active(x, T_ref, edge_pts, edge_valid, cloud, cloud_valid, K, *, image_hw):
 
 
 @functools.partial(jax.jit, static_argnames=("adam_steps", "lbfgs_steps"))
-def _optimise(x, T_ref, points, weights, fields, K, scale, lr, bound, free, *, adam_steps, lbfgs_steps):
-    """One round: Adam then L-BFGS on the fixed active set, iterates clipped to ``+-bound``; ``free == 0`` entries stay."""
+def _optimise(x, T_ref, points, weights, fields, K, scale, lr, bound, moves, *, adam_steps, lbfgs_steps):
+    """One round: Adam then L-BFGS on the fixed active set, iterates clipped to ``+-bound``.
+
+    ``moves`` is a ``(6, 6)`` projection (scaled units): the pose is
+    ``x + moves @ (p - x)``, so only the directions it spans move (a 0/1
+    diagonal frees single axes).
+    """
     x_fixed = x
-    f = lambda p: obj.alignment_objective(free * p + (1 - free) * x_fixed, T_ref, points, weights, fields, K, scale)  # noqa: E731
+    f = lambda p: obj.alignment_objective(x_fixed + moves @ (p - x_fixed), T_ref, points, weights, fields, K, scale)  # noqa: E731
     adam = optax.adam(optax.cosine_decay_schedule(lr, max(adam_steps, 1), alpha=0.05))
 
     def adam_body(_, carry):
@@ -228,8 +247,8 @@ def _optimise(x, T_ref, points, weights, fields, K, scale, lr, bound, free, *, a
         return jnp.clip(optax.apply_updates(p, upd), -bound, bound), st
 
     x, _ = jax.lax.fori_loop(0, lbfgs_steps, lbfgs_body, (x, lbfgs.init(x)))
-    x = free * x + (1 - free) * x_fixed
-    return x, f(x)
+    x = x_fixed + moves @ (x - x_fixed)
+    return x, obj.alignment_objective(x, T_ref, points, weights, fields, K, scale)
 
 
 @jax.jit
@@ -243,21 +262,29 @@ def _residuals(x, T_ref, points, weights, fields, K, scale):
 class _Frames(NamedTuple):
     """The frames padded to common sizes: edge points with their kind as a one-hot, the cropped scans."""
 
-    edge_pts: np.ndarray  # (F, n, 3) float32
+    edge_pts: np.ndarray  # (F, n, 3) float32: each silhouette's near return (its first sample), for the active set
+    edge_samples: np.ndarray  # (F, n, S, 3) float32: samples across each silhouette's gap, for the objective
     edge_valid: np.ndarray  # (F, n) bool
     onehot: np.ndarray  # (F, n, 2) float32: which edge-distance field each point reads
     cloud: np.ndarray  # (F, m, 3) float32
     cloud_valid: np.ndarray  # (F, m) bool
 
 
-def _prepare_frames(clouds, K, T_init, hw, view_margin) -> _Frames:
-    prepared = [_prepare_frame(i, c, K, T_init, hw, view_margin) for i, c in enumerate(clouds)]
-    edge_pts, edge_valid = _pad([p[0] for p in prepared], 512)
+def _prepare_frames(clouds, K, T_init, hw, view_margin, samples) -> _Frames:
+    prepared = [_prepare_frame(i, c, K, T_init, hw, view_margin, samples) for i, c in enumerate(clouds)]
+    S = prepared[0][0].shape[1]
+    n = max(512, 1 << int(np.ceil(np.log2(max(max(len(p[0]) for p in prepared), 1)))))
+    edge_samples = np.zeros((len(prepared), n, S, 3), np.float32)
+    edge_valid = np.zeros((len(prepared), n), bool)
+    for f, p in enumerate(prepared):
+        edge_samples[f, : len(p[0])] = p[0]
+        edge_valid[f, : len(p[0])] = True
+    edge_pts = np.ascontiguousarray(edge_samples[:, :, 0])
     onehot = np.zeros(edge_valid.shape + (2,), np.float32)
     for f, p in enumerate(prepared):
         onehot[f, np.arange(len(p[1])), p[1]] = 1.0
     cloud, cloud_valid = _pad([p[2] for p in prepared], 4096)
-    return _Frames(edge_pts, edge_valid, onehot, cloud, cloud_valid)
+    return _Frames(edge_pts, edge_samples, edge_valid, onehot, cloud, cloud_valid)
 
 
 def _active_weights(x, T_ref, frames: _Frames, K_j, hw, level, min_points):
@@ -292,14 +319,21 @@ def _coarse_to_fine(frames: _Frames, greys, T_ref, K_j, hw, bound, *, blur_level
     x = jnp.zeros(6, jnp.float32)
     history = []
     t0 = time.perf_counter()
+    # The edge fields do not depend on the pose: all levels' are computed on host threads (OpenCV releases the
+    # GIL) while the device runs the earlier levels.
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, min(len(greys), os.cpu_count() or 1)))
+    pending = [[pool.submit(edge_distance_field, g, blur_px=level / 4.0, edge_percentile=edge_percentile) for g in greys]
+               for level in blur_levels_px]
+    pool.shutdown(wait=False)
     for k, level in enumerate(blur_levels_px):
-        free = jnp.asarray(_free_axes(level, translation_below_px))
-        fields = jnp.asarray(np.stack([edge_distance_field(g, blur_px=level / 4.0, edge_percentile=edge_percentile) for g in greys]))
+        moves = jnp.diag(jnp.asarray(_free_axes(level, translation_below_px)))
+        fields = jnp.asarray(np.stack([f.result() for f in pending[k]]))
+        pending[k] = None
         for _ in range(rounds):
             weights, use, unused = _active_weights(x, T_ref, frames, K_j, hw, level, min_points)
             x, value = _optimise(
-                x, T_ref, frames.edge_pts, weights, fields, K_j, jnp.float32(level), jnp.float32(0.003 * level), bound, free,
-                adam_steps=adam_steps, lbfgs_steps=lbfgs_steps,
+                x, T_ref, frames.edge_samples, weights, fields, K_j, jnp.float32(level), jnp.float32(0.003 * level), bound,
+                moves, adam_steps=adam_steps, lbfgs_steps=lbfgs_steps,
             )
             history.append(float(value))
             if progress is not None:
@@ -309,22 +343,83 @@ def _coarse_to_fine(frames: _Frames, greys, T_ref, K_j, hw, bound, *, blur_level
     return x, weights, fields, use, history, unused
 
 
-def _observability(hess) -> Observability:
+@jax.jit
+def _hessian(x, T_ref, points, weights, fields, K, scale):
+    return jax.hessian(lambda p: obj.alignment_objective(p, T_ref, points, weights, fields, K, scale))(x)
+
+
+def weak_directions(hess: np.ndarray, num_points: float, num_frames: int, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """The directions the frames pin down too weakly to move the start along them.
+
+    The objective is the mean robust loss over ``num_points`` edge points,
+    each in ``[0, 1)``, so ``0.5 * num_points * lambda`` is how many points'
+    worth of loss a step of one scaled unit (10 cm or 1 deg) along an
+    eigenvector of eigenvalue ``lambda`` costs. What moves a weakly pinned
+    optimum is mostly each frame's own bias (clutter near its silhouettes, the
+    few objects it has), which averages out over independent frames like
+    noise, as ``1 / sqrt(num_frames)``. A direction is weak when
+    ``0.5 * num_points * lambda * sqrt(num_frames) < threshold``, or its
+    eigenvalue is negative.
+
+    Args:
+      hess: ``(6, 6)`` Hessian of the mean objective in its scaled units
+        (:data:`lccnet_jax.align.objective.TRANSLATION_UNIT_M`, ``ROTATION_UNIT_RAD``).
+      num_points: active edge points the mean is over.
+      num_frames: frames they come from.
+      threshold: points' worth of loss.
+
+    Returns:
+      ``(weak, strong)``: ``(6, k)`` and ``(6, 6 - k)`` orthonormal
+      eigenvectors (scaled units), weakest first.
+    """
+    evals, evecs = np.linalg.eigh(0.5 * (hess + hess.T))
+    weak = 0.5 * num_points * evals * np.sqrt(max(num_frames, 1)) < threshold
+    return evecs[:, weak], evecs[:, ~weak]
+
+
+def _hold_weak_directions(x, frames: _Frames, fields, T_ref, K_j, hw, bound, weights, *, level, threshold, rounds, min_points,
+                          adam_steps, lbfgs_steps, history, progress=None):
+    """Puts the correction back to the start along the weak directions of the finest level's Hessian at ``x``,
+    then re-optimises along the others (``rounds`` rounds). Returns ``(x, weights, use, unused, weak)``, ``weak``
+    the ``(6, k)`` held directions (scaled units; ``k = 0``: nothing held, ``x`` unchanged)."""
+    scale = jnp.float32(level)
+    hess = np.asarray(_hessian(x, T_ref, frames.edge_samples, weights, fields, K_j, scale), np.float64)
+    num_frames = int(np.count_nonzero(np.asarray(jnp.sum(weights, axis=(1, 2))) > 0))
+    weak, strong = weak_directions(hess, float(jnp.sum(weights)), num_frames, threshold)
+    if weak.shape[1] == 0:
+        return x, None, None, None, weak
+    moves = jnp.asarray(strong @ strong.T, jnp.float32)
+    x = moves @ x
+    for r in range(rounds):
+        weights, use, unused = _active_weights(x, T_ref, frames, K_j, hw, level, min_points)
+        x, value = _optimise(x, T_ref, frames.edge_samples, weights, fields, K_j, scale, jnp.float32(0.003 * level), bound,
+                             moves, adam_steps=adam_steps, lbfgs_steps=lbfgs_steps)
+        history.append(float(value))
+        if progress is not None:
+            progress(f"align: {weak.shape[1]} weak direction(s) held at the start, round {r + 1}/{rounds}: "
+                     f"objective {history[-1]:.4f}")
+    return x, weights, use, unused, weak
+
+
+def _observability(hess, held) -> Observability:
     hess_phys = np.asarray(hess, np.float64) / np.outer(_UNITS, _UNITS)
     evals, evecs = np.linalg.eigh(0.5 * (hess_phys + hess_phys.T))
+    held_phys = (np.asarray(held, np.float64) * _UNITS[:, None]).T
+    held_phys /= np.maximum(np.linalg.norm(held_phys, axis=1, keepdims=True), 1e-300)
     return Observability(
         hessian=hess_phys,
         eigenvalues=evals,
         eigenvectors=evecs,
         axis_curvature={a: float(hess_phys[k, k]) for k, a in enumerate(AXES)},
         weakest_direction={a: float(evecs[k, 0]) for k, a in enumerate(AXES)},
+        held_directions=held_phys,
     )
 
 
 def _result(x, T_ref, T_init, frames: _Frames, weights, fields, K_j, use, finest_px, history, unused, *, hw, bound,
-            free, min_points) -> AlignResult:
+            free, min_points, held) -> AlignResult:
     """Residuals and the Hessian at the final pose and the finest level, as an :class:`AlignResult`."""
-    frame_loss, dist, hess = _residuals(x, T_ref, frames.edge_pts, weights, fields, K_j, jnp.float32(finest_px))
+    frame_loss, dist, hess = _residuals(x, T_ref, frames.edge_samples, weights, fields, K_j, jnp.float32(finest_px))
     frame_loss, weights_np = np.asarray(frame_loss, np.float64), np.asarray(weights) > 0
     dist = np.sum(np.asarray(dist) * weights_np, axis=-1)  # each point's own channel
     weights_np = weights_np.any(axis=-1)
@@ -332,8 +427,12 @@ def _result(x, T_ref, T_init, frames: _Frames, weights, fields, K_j, use, finest
     frame_loss[~use] = np.nan
     correction = np.asarray(x, np.float64) * _UNITS
     T = np.asarray(obj.pose_from_params(jnp.asarray(x, jnp.float32), jnp.eye(4, dtype=jnp.float32)), np.float64)
-    observability = _observability(hess)
-    convergence = _convergence(x, T_ref, frames, weights, fields, K_j, finest_px, hess, dist[weights_np], hw=hw,
+    hess_x = np.asarray(hess, np.float64)
+    observability = _observability(hess_x, held)
+    # Whether the end is a minimum is asked along the directions the refinement moved, not the held ones.
+    moved = np.linalg.svd(np.eye(6) - held @ held.T)[0][:, : 6 - held.shape[1]]  # orthonormal complement of held
+    hess_moved = moved.T @ hess_x @ moved
+    convergence = _convergence(x, T_ref, frames, weights, fields, K_j, finest_px, hess_moved, dist[weights_np], hw=hw,
                                bound=bound, free=free, min_points=min_points)
     return AlignResult(
         T_cam_lidar=T @ T_init,
@@ -352,16 +451,16 @@ def _convergence(x, T_ref, frames: _Frames, weights, fields, K_j, finest_px, hes
                  min_points) -> Convergence:
     """The checks of :class:`Convergence` at the result ``x`` (scaled units) and the finest level."""
     scale = jnp.float32(finest_px)
-    end = float(obj.alignment_objective(x, T_ref, frames.edge_pts, weights, fields, K_j, scale))
+    end = float(obj.alignment_objective(x, T_ref, frames.edge_samples, weights, fields, K_j, scale))
     x0 = jnp.zeros(6, jnp.float32)
     try:
         weights0, _, _ = _active_weights(x0, T_ref, frames, K_j, hw, finest_px, min_points)
-        start = float(obj.alignment_objective(x0, T_ref, frames.edge_pts, weights0, fields, K_j, scale))
+        start = float(obj.alignment_objective(x0, T_ref, frames.edge_samples, weights0, fields, K_j, scale))
     except DataError:  # no frame has min_points active edge points at the start
         start = float("nan")
     reasons = []
     evals = np.linalg.eigvalsh(0.5 * (np.asarray(hess, np.float64) + np.asarray(hess, np.float64).T))
-    if evals[0] < -SADDLE_TOLERANCE * np.abs(evals).max():
+    if evals.size and evals[0] < -SADDLE_TOLERANCE * np.abs(evals).max():
         reasons.append(f"not a minimum: the Hessian has {int((evals < 0).sum())} negative eigenvalue(s) "
                        f"(smallest {evals[0]:.3g}, largest {evals[-1]:.3g}, scaled units)")
     wall = (np.abs(np.asarray(x)) >= AT_BOUND * np.asarray(bound)) & (np.asarray(free) > 0)
@@ -393,6 +492,8 @@ def refine_extrinsic(
     view_margin: float = 0.25,
     edge_percentile: float = 85.0,
     translation_below_px: float = 10.0,
+    silhouette_samples: int = 1,
+    hold_weak_below: float = 0.0,
     progress: Callable[[str], None] | None = None,
 ) -> AlignResult:
     """Refines one extrinsic shared by all frames from image and LiDAR edges.
@@ -419,6 +520,18 @@ def refine_extrinsic(
       edge_percentile: image gradient percentile of the Canny high threshold
         (:func:`lccnet_jax.align.edges.edge_distance_field`); higher keeps
         fewer, stronger image edges.
+      silhouette_samples: 1: each LiDAR silhouette is one point
+        (:func:`lccnet_jax.align.edges.lidar_edge_points`); more: a segment of
+        that many samples across the gap between its two returns
+        (:func:`lccnet_jax.align.edges.lidar_silhouette_segments`), matched
+        where an image edge crosses it.
+      hold_weak_below: after the finest level, the correction is put back to
+        the start along every eigenvector of the objective's Hessian that a
+        unit step (10 cm or 1 deg) along costs fewer than this many points'
+        worth of loss, times ``sqrt(frames)`` (:func:`weak_directions`), and
+        the other directions are refined again: what the frames do not pin
+        down stays where the start had it (``observability.held_directions``).
+        0: off.
       progress: called with one line after every round (level, round,
         objective, frames used, seconds so far); None: silent.
 
@@ -439,7 +552,7 @@ def refine_extrinsic(
         raise ConfigError(f"blur_levels_px must be positive pixel scales, got {blur_levels_px}")
     if max_correction_m <= 0 or max_correction_deg <= 0:
         raise ConfigError(f"max_correction_m and max_correction_deg must be > 0, got {max_correction_m}, {max_correction_deg}")
-    frames = _prepare_frames(clouds, K, T_init, hw, view_margin)
+    frames = _prepare_frames(clouds, K, T_init, hw, view_margin, silhouette_samples)
     greys = [grey_image(im) for im in images]
     T_ref = jnp.asarray(T_init, jnp.float32)
     K_j = jnp.asarray(K, jnp.float32)
@@ -450,5 +563,12 @@ def refine_extrinsic(
         lbfgs_steps=lbfgs_steps, progress=progress,
     )
     finest = blur_levels_px[-1]
+    held = np.zeros((6, 0))
+    if hold_weak_below > 0:
+        x, w, u, un, held = _hold_weak_directions(
+            x, frames, fields, T_ref, K_j, hw, bound, weights, level=finest, threshold=hold_weak_below, rounds=rounds,
+            min_points=min_points, adam_steps=adam_steps, lbfgs_steps=lbfgs_steps, history=history, progress=progress)
+        if held.shape[1]:
+            weights, use, unused = w, u, un
     return _result(x, T_ref, T_init, frames, weights, fields, K_j, use, finest, history, unused, hw=hw, bound=bound,
-                   free=_free_axes(finest, translation_below_px), min_points=min_points)
+                   free=_free_axes(finest, translation_below_px), min_points=min_points, held=held)

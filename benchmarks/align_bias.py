@@ -1,0 +1,245 @@
+"""Where the edge alignment's optimum is biased: experiments on synthetic scenes, whose truth is exact.
+
+Usage:
+  python benchmarks/align_bias.py [--frames 10] [--variants canny/scan,oracle/scan,...] [--json PATH]
+
+Every variant runs ``refine_extrinsic`` from the true extrinsic over the
+same synthetic frames (seeds 0.., the default generator: one KITTI rig,
+375 x 1242) and prints where it ends: the correction (tx, ty, tz in cm and
+rx, ry, rz in degrees, camera frame) and the project's error rule
+(``evaluation.metrics``). The optimum does not depend on the start
+(docs/ALIGN.md), so the end point from the truth is the objective's bias.
+A variant is ``IMAGE/LIDAR``, each side either the library's or an oracle
+that only a synthetic scene can give:
+
+- image side ``canny``: the library's Canny edge-distance field of the
+  rendered image; ``oracle``: the same distance field, but of the camera's
+  true silhouettes (depth discontinuities of the rendered depth map between
+  neighbouring pixels, placed midway between their centres), no texture, no
+  edge detector;
+- LiDAR side ``scan``: the library's silhouette points
+  (``align.lidar_edge_points``); ``exact``: for every one of its pairs of
+  returns (``align.lidar_edge_pairs``), the silhouette found between the two
+  rays by bisection, ray-casting the scene (2**-16 of the gap), at the near
+  surface's range; ``mid``: the library's points, but the across-beam ones
+  on the bisector of the two rays like the along-beam ones; ``seg``: the
+  library's silhouette segments (``align.lidar_silhouette_segments``, the
+  gap between the two rays, 7 samples unless ``--opt silhouette_samples=``);
+  ``exact-along`` / ``exact-across``: exact on that kind of pair only, the
+  library's placement on the other. A suffix ``:along`` or ``:across``
+  keeps only that kind of pair (``scan:along``).
+
+The library's own objective with each side swapped tells which side carries
+the bias. The variants are injected by swapping the two feature functions
+that ``align.refine`` calls, for this script only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import lccnet_jax.align.refine as refine_mod
+from lccnet_jax.align import edges
+from lccnet_jax.data.synthetic import raycast
+from lccnet_jax.data.synthetic.frame import synthetic_frame_and_labels
+from lccnet_jax.evaluation import metrics as M
+
+_UNITS = np.r_[[100.0] * 3, [np.degrees(1.0)] * 3]
+
+
+def _key(a: np.ndarray) -> str:
+    return hashlib.md5(np.ascontiguousarray(a).tobytes()).hexdigest()
+
+
+def oracle_field(depth: np.ndarray, *, blur_px: float, min_jump_m: float = 0.3, min_jump_ratio: float = 0.05) -> np.ndarray:
+    """``(H, W, 2)`` distances (pixels) to the camera's true silhouettes, channels as ``edges.edge_distance_field``.
+
+    A silhouette runs between two neighbouring pixels whose depths (sky =
+    infinitely far) differ by more than ``max(min_jump_m, min_jump_ratio *
+    near)``. Both pixels are marked and the distance transform plus half a
+    pixel is the distance to the line between them (exact for axis-aligned
+    silhouettes): horizontal neighbours give channel 0 (vertical edges),
+    vertical neighbours channel 1. Then the library's smoothing of
+    ``blur_px / 4`` (at least 0.5 px).
+    """
+    import cv2
+
+    z = np.where(depth > 0, depth, np.inf).astype(np.float64)
+    out = []
+    for axis in (1, 0):
+        a = z[:, :-1] if axis == 1 else z[:-1, :]
+        b = z[:, 1:] if axis == 1 else z[1:, :]
+        near, far = np.minimum(a, b), np.maximum(a, b)
+        with np.errstate(invalid="ignore"):  # inf - inf where both are sky
+            jump = np.isfinite(near) & ((far - near) > np.maximum(min_jump_m, min_jump_ratio * near))
+        mark = np.zeros(z.shape, bool)
+        if axis == 1:
+            mark[:, :-1] |= jump
+            mark[:, 1:] |= jump
+        else:
+            mark[:-1, :] |= jump
+            mark[1:, :] |= jump
+        dt = cv2.distanceTransform((~mark).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) + 0.5
+        out.append(cv2.GaussianBlur(dt.astype(np.float32), (0, 0), max(max(blur_px, 1.0) / 4.0, 0.5)))
+    return np.stack(out, -1)
+
+
+def _silhouette_marks(depth: np.ndarray, min_jump_m: float = 0.3, min_jump_ratio: float = 0.05) -> np.ndarray:
+    """``(H, W)`` bool: pixels next to a depth discontinuity of the rendered depth map (either side)."""
+    z = np.where(depth > 0, depth, np.inf).astype(np.float64)
+    mark = np.zeros(z.shape, bool)
+    for a, b, sa, sb in ((z[:, :-1], z[:, 1:], np.s_[:, :-1], np.s_[:, 1:]), (z[:-1, :], z[1:, :], np.s_[:-1, :], np.s_[1:, :])):
+        near, far = np.minimum(a, b), np.maximum(a, b)
+        with np.errstate(invalid="ignore"):
+            jump = np.isfinite(near) & ((far - near) > np.maximum(min_jump_m, min_jump_ratio * near))
+        mark[sa] |= jump
+        mark[sb] |= jump
+    return mark
+
+
+def canny_on_silhouettes_field(grey: np.ndarray, depth: np.ndarray, *, blur_px: float, edge_percentile: float = 85.0,
+                               radius_px: int = 3) -> np.ndarray:
+    """The library's field, but only of the Canny edge pixels within ``radius_px`` of a true silhouette."""
+    import cv2
+
+    near = cv2.dilate(_silhouette_marks(depth).astype(np.uint8), np.ones((2 * radius_px + 1,) * 2, np.uint8)) > 0
+    sigma = max(float(blur_px), 1.0)
+    blurred = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), sigma)
+
+    def one(b, keep):
+        b = np.ascontiguousarray(b)
+        gx = cv2.Sobel(b, cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(b, cv2.CV_32F, 0, 1, ksize=3)
+        high = max(float(np.percentile(np.hypot(gx, gy), edge_percentile)), 1e-3)
+        e = (cv2.Canny(gx.astype(np.int16), gy.astype(np.int16), 0.5 * high, high, L2gradient=True) > 0) & keep
+        out = []
+        for ch in (e & (np.abs(gx) >= 0.5 * np.abs(gy)), e & (np.abs(gy) >= 0.5 * np.abs(gx))):
+            out.append(cv2.distanceTransform((~ch).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) if ch.any()
+                       else np.full(b.shape, float(max(b.shape)), np.float32))
+        return np.stack(out, -1)
+
+    dist = 0.5 * (one(blurred, near) + one(blurred[::-1, ::-1], near[::-1, ::-1])[::-1, ::-1])
+    smooth = max(sigma / 4.0, 0.5)
+    return np.stack([cv2.GaussianBlur(np.ascontiguousarray(dist[..., c]), (0, 0), smooth) for c in range(2)], -1).astype(np.float32)
+
+
+def exact_silhouettes(points: np.ndarray, range_clean: np.ndarray, scene, *, iterations: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """The library's pairs with each silhouette located exactly by bisection ray-casting; ``(M, 3)``, ``(M,)``."""
+    near, far, kind = edges.lidar_edge_pairs(points)
+    d = points / np.linalg.norm(points, axis=1, keepdims=True)
+    d_near, d_far = d[near], d[far]
+    split = 0.5 * (range_clean[near] + range_clean[far])
+    R = np.asarray(scene.T_world_lidar, np.float64)[:3, :3]
+    origin = jnp.asarray(np.asarray(scene.T_world_lidar)[:3, 3], jnp.float32)
+    cast = jax.jit(raycast.cast_rays)
+    lo, hi = np.zeros(len(near)), np.ones(len(near))
+    t_lo = range_clean[near].astype(np.float64)
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        dm = (1 - mid)[:, None] * d_near + mid[:, None] * d_far
+        dm /= np.linalg.norm(dm, axis=1, keepdims=True)
+        t, _ = cast(scene, origin, jnp.asarray(dm @ R.T, jnp.float32))
+        t = np.asarray(t, np.float64)
+        is_near = t < split
+        lo, t_lo = np.where(is_near, mid, lo), np.where(is_near, t, t_lo)
+        hi = np.where(is_near, hi, mid)
+    dl = (1 - lo)[:, None] * d_near + lo[:, None] * d_far
+    dl /= np.linalg.norm(dl, axis=1, keepdims=True)
+    return (dl * t_lo[:, None]).astype(np.float32), kind
+
+
+def midpoint_silhouettes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The library's points with the across-beam ones on the bisector of their two rays too."""
+    near, far, kind = edges.lidar_edge_pairs(points)
+    p = np.asarray(points, np.float64)
+    r = np.linalg.norm(p, axis=1)
+    bis = p[near] / r[near, None] + p[far] / r[far, None]
+    return (bis / np.linalg.norm(bis, axis=1, keepdims=True) * r[near, None]).astype(np.float32), kind
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=10)
+    ap.add_argument("--variants", default="canny/scan,oracle/scan,canny/exact,oracle/exact,canny/mid,oracle/mid")
+    ap.add_argument("--opt", action="append", default=[], metavar="NAME=VALUE",
+                    help="a refine_extrinsic option, a Python literal (repeatable)")
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args()
+    import ast
+
+    opts = {}
+    for item in a.opt:
+        name, _, value = item.partition("=")
+        opts[name] = ast.literal_eval(value)
+
+    data = [synthetic_frame_and_labels(s) for s in range(a.frames)]
+    frames = [f for f, _ in data]
+    images = [f.image for f in frames]
+    clouds = [f.points_lidar for f in frames]
+    K, T_true = frames[0].K, frames[0].T_cam_lidar
+    grey_index = {_key(edges.grey_image(im)): i for i, im in enumerate(images)}
+    cloud_index = {_key(np.asarray(c, np.float32)[:, :3]): i for i, c in enumerate(clouds)}
+    exact_cache: dict[int, tuple] = {}
+
+    library_points, library_field = edges.lidar_edge_points, edges.edge_distance_field
+    rows = []
+    for variant in a.variants.split(","):
+        image_side, lidar_side = variant.split("/")
+
+        def points_fn(pts, _side=lidar_side):
+            i = cloud_index[_key(pts)]
+            side, _, keep = _side.partition(":")
+            if side in ("exact", "exact-along", "exact-across") and i not in exact_cache:
+                exact_cache[i] = exact_silhouettes(np.asarray(pts, np.float64), data[i][1].point_range_clean.astype(np.float64),
+                                                   data[i][1].scene)
+            if side == "scan":
+                out, kind = library_points(pts)
+            elif side == "mid":
+                out, kind = midpoint_silhouettes(pts)
+            elif side == "exact":
+                out, kind = exact_cache[i]
+            else:  # exact on one kind of pair, the library's placement on the other
+                lib, kind = library_points(pts)
+                exact_kind = edges.ALONG_BEAM if side == "exact-along" else edges.ACROSS_BEAM
+                out = np.where((kind == exact_kind)[:, None], exact_cache[i][0], lib)
+            if keep:
+                sel = kind == (edges.ALONG_BEAM if keep == "along" else edges.ACROSS_BEAM)
+                out, kind = out[sel], kind[sel]
+            return out, kind
+
+        def field_fn(grey, *, blur_px, edge_percentile=85.0, _side=image_side):
+            if _side == "canny":
+                return library_field(grey, blur_px=blur_px, edge_percentile=edge_percentile)
+            if _side == "canny-sil":
+                return canny_on_silhouettes_field(grey, data[grey_index[_key(grey)]][1].pixel_depth, blur_px=blur_px,
+                                                  edge_percentile=edge_percentile)
+            return oracle_field(data[grey_index[_key(grey)]][1].pixel_depth, blur_px=blur_px)
+
+        refine_mod.lidar_edge_points, refine_mod.edge_distance_field = points_fn, field_fn
+        t0 = time.perf_counter()
+        run_opts = {"silhouette_samples": 7, **opts} if lidar_side.startswith("seg") else {**opts, "silhouette_samples": 1}
+        res = refine_mod.refine_extrinsic(images, clouds, K, T_true, **run_opts)
+        wall = time.perf_counter() - t0
+        refine_mod.lidar_edge_points, refine_mod.edge_distance_field = library_points, library_field
+        err = M.error_metrics(M.residual_from_extrinsics(T_true, res.T_cam_lidar))
+        row = {"variant": variant, "Et_cm": float(err[M.METRICS.index("Et_cm")]), "ER_deg": float(err[M.METRICS.index("ER_deg")]),
+               "correction_cm_deg": np.round(res.correction * _UNITS, 3).tolist(), "wall_s": wall,
+               "converged": res.convergence.converged}
+        rows.append(row)
+        c = row["correction_cm_deg"]
+        print(f"{variant:14s}  Et {row['Et_cm']:6.3f} cm  ER {row['ER_deg']:.4f} deg   "
+              f"t [{c[0]:6.2f} {c[1]:6.2f} {c[2]:6.2f}] cm  r [{c[3]:7.3f} {c[4]:7.3f} {c[5]:7.3f}] deg  ({wall:.0f} s)", flush=True)
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
