@@ -58,6 +58,7 @@ def _main(argv) -> int:
     fv = _flags()
     if cli.parse(fv, argv, prog=PROG, doc=__doc__) is None:
         return 0
+    from lccnet_jax.align import HOLD_WEAK_AFTER_NETWORK
     from lccnet_jax.data.kitti import read_image_rgb
     from lccnet_jax.data.rig import read_calibration, read_scan
     from lccnet_jax.evaluation.calibration import (calibrate, convergence_line, initial_result, refine_geometrically,
@@ -84,7 +85,7 @@ def _main(argv) -> int:
     if fv.refine:
         geo = result["geometric_refinement"] = refine_geometrically(
             images, scans, K, T_start, names=names, progress=lambda line: print(line, file=sys.stderr, flush=True),
-            search_deg=fv.search_deg)
+            search_deg=fv.search_deg, hold_weak_below=HOLD_WEAK_AFTER_NETWORK if fv.checkpoints else 0.0)
         _print_pose("refined T_cam_lidar (edge alignment)", geo["refined"])
         change = geo["change_from_start"]
         print(f"refinement moved it {change['translation_cm']:.2f} cm, {change['rotation_deg']:.3f} deg; "

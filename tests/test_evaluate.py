@@ -486,12 +486,14 @@ def test_refine_adds_the_edge_alignment_row_that_recovers_a_known_extrinsic(tmp_
     predicts the identity and the stage row equals the initial row. Every
     frame starts 7 cm / 1.1 deg off; tolerances as the alignment's own
     recovery test: two frames together end < 4 cm / 0.25 deg; a frame alone
-    removes at least 40 % of its start error (one small frame leaves roll weakly pinned).
+    removes at least 40 % of its start error (one small frame leaves roll weakly pinned). The hold of weakly
+    observed directions that follows a network's estimate by default is off here: in these 320x200 frames
+    every direction is below its threshold (tests/test_align.py tests the hold).
     """
     model, stacked, batch, params = _two_box_scenes([0.0, 0.0, 0.0])
     run = ev.evaluate(model, stacked, [batch], params, ev.EvalOptions(
-        batch_size=2, multi_frame_trials=1, multi_frame_frames=2, num_overlays=1, timing_repeats=0, refine={},
-        refine_frames=2))
+        batch_size=2, multi_frame_trials=1, multi_frame_frames=2, num_overlays=1, timing_repeats=0,
+        refine={"hold_weak_below": 0.0}, refine_frames=2))
     assert run.names == ["initial", "stage 1", "refined"]
     initial, stage, refined = run.errors  # (3, frames, metrics)
     np.testing.assert_allclose(stage, initial, atol=1e-3)  # the identity chain
@@ -527,6 +529,16 @@ def test_refine_from_the_initial_extrinsic_is_the_alignment_alone():
     assert run.overlays[0][4][2] == "aligned extrinsic"
     with pytest.raises(ConfigError, match="refine_start"):
         ev.EvalOptions(batch_size=2, refine={}, refine_start="network")
+
+
+def test_alignment_after_the_network_holds_weak_directions_by_default():
+    """From the chain's estimate the alignment keeps weakly observed directions at it
+    (``align.HOLD_WEAK_AFTER_NETWORK``) unless the options say otherwise; from the initial extrinsic it does not."""
+    from lccnet_jax.align import HOLD_WEAK_AFTER_NETWORK
+
+    assert ev.alignment_options({}, "chain") == {"hold_weak_below": HOLD_WEAK_AFTER_NETWORK} and HOLD_WEAK_AFTER_NETWORK > 0
+    assert ev.alignment_options({"hold_weak_below": 0.0, "rounds": 1}, "chain") == {"hold_weak_below": 0.0, "rounds": 1}
+    assert ev.alignment_options({"rounds": 1}, "initial") == {"rounds": 1}
 
 
 def test_in_basin_is_every_axis_within_30_cm_and_3_deg():

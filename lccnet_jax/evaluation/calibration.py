@@ -232,7 +232,7 @@ def initial_result(images: Sequence[np.ndarray], scans: Sequence[np.ndarray], K:
 
 def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarray], K: np.ndarray,
                          T_start: np.ndarray, *, names: Sequence[str] | None = None, progress=None,
-                         search_deg: float = 0.0) -> dict:
+                         search_deg: float = 0.0, hold_weak_below: float = 0.0) -> dict:
     """Refines ``T_start`` by edge alignment over all frames (:func:`lccnet_jax.align.refine_extrinsic`).
 
     Args:
@@ -243,6 +243,8 @@ def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarra
       progress: called with one line per optimisation round (None: silent).
       search_deg: > 0: first search the rotation over ``+-search_deg`` per axis
         (:func:`lccnet_jax.align.search.refine_from_guess`), then align at the fine levels only.
+      hold_weak_below: > 0: keep ``T_start`` along the directions the frames pin down weakly
+        (``refine_extrinsic``'s option; ``align.HOLD_WEAK_AFTER_NETWORK`` for a network's estimate).
 
     Returns:
       A JSON-able dict: ``"refined"`` (4x4, translation, quaternion,
@@ -265,7 +267,8 @@ def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarra
     from lccnet_jax.align.search import refine_from_guess
 
     res, found = refine_from_guess(list(images), [np.asarray(s, np.float32) for s in scans],
-                                   check_intrinsics(K, "intrinsics"), T_start, search_deg=search_deg, progress=progress)
+                                   check_intrinsics(K, "intrinsics"), T_start, search_deg=search_deg, progress=progress,
+                                   hold_weak_below=hold_weak_below)
     conv = res.convergence
     T_result = np.asarray(res.T_cam_lidar, np.float64)
     # The better of start and result by the objective (each over the edge points active at its own pose).
@@ -284,7 +287,9 @@ def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarra
                    for n, px, c in zip(names, res.frame_median_px, res.frame_points)],
         "unused_frames": [{"frame": names[i], "reason": reason} for i, reason in res.unused_frames],
         "observability": {"eigenvalues": np.asarray(res.observability.eigenvalues).tolist(),
-                          "weakest_direction": {k: float(v) for k, v in res.observability.weakest_direction.items()}},
+                          "weakest_direction": {k: float(v) for k, v in res.observability.weakest_direction.items()},
+                          "held_at_start": [dict(zip(align.AXES, map(float, d)))
+                                            for d in res.observability.held_directions]},
     }
     if keep_start:
         out["alignment_result"] = _rotation_summary(T_result)

@@ -300,7 +300,8 @@ class _Collected:
         T = T_start
         if visible > M.MIN_VISIBLE_POINTS:
             try:
-                T = refine_extrinsic([image], [cloud], K, T_start, **self.options.refine).T_cam_lidar
+                T = refine_extrinsic([image], [cloud], K, T_start,
+                                     **alignment_options(self.options.refine, self.options.refine_start)).T_cam_lidar
             except DataError as err:  # e.g. no silhouette of the scan in view of the start
                 self.refine_failed.append({"index": index, "reason": str(err)})
         return M.residual_from_extrinsics(T_true, T)
@@ -377,7 +378,7 @@ def _scored(got: _Collected, G_trials: np.ndarray, k: int, options: EvalOptions,
     if options.refine is not None:
         start = options.refine_start
         E_refined = np.stack(got.E_refined)
-        refined_info = {"options": dict(options.refine), "failed_frames": got.refine_failed, "start": start}
+        refined_info = {"options": alignment_options(options.refine, start), "failed_frames": got.refine_failed, "start": start}
         residuals = np.concatenate([residuals, E_refined[None]], axis=0)
         names = names + [ALIGNMENT_ROWS[start]]
         timing["refine_wall_s"] = got.refine_s
@@ -453,7 +454,8 @@ def _multi_frame_summary(mf: list[dict], G_trials: np.ndarray, *, frames: int, n
         if refine is not None:
             chosen = np.concatenate(trial["index"])[ok][: int(refine_frames)]
             start = median[-1] if refine_start == "chain" else G_trials[j] @ T_true[ok][0]
-            T_refined, reason = _refine_trial([frame_data[int(i)] for i in chosen], start, refine)
+            T_refined, reason = _refine_trial([frame_data[int(i)] for i in chosen], start,
+                                              alignment_options(refine, refine_start))
             if reason:
                 failed.append({"trial": j, "reason": reason})
             E = np.concatenate([E, M.residual_from_extrinsics(T_true[ok][0], T_refined)[None]])
@@ -463,6 +465,15 @@ def _multi_frame_summary(mf: list[dict], G_trials: np.ndarray, *, frames: int, n
     if refine is not None:
         out.update(refine_frames=int(refine_frames), refine_failed_trials=failed)
     return out
+
+
+def alignment_options(options: dict, start: str) -> dict:
+    """``refine_extrinsic``'s options for a start from the chain (``start="chain"``: weakly observed directions
+    held at the network's estimate, ``align.HOLD_WEAK_AFTER_NETWORK``, unless ``options`` says otherwise) or from
+    the initial extrinsic (as given)."""
+    from lccnet_jax.align import HOLD_WEAK_AFTER_NETWORK
+
+    return {"hold_weak_below": HOLD_WEAK_AFTER_NETWORK, **options} if start == "chain" else dict(options)
 
 
 def _refine_trial(frames: list[tuple], T_start: np.ndarray, options: dict) -> tuple[np.ndarray, str]:
