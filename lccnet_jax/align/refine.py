@@ -14,7 +14,9 @@ optimisation: Adam (cosine-decayed step) followed by L-BFGS with a zoom line
 search (optax), all inside ``lax.fori_loop``. The trust region is a box on
 the correction of ``T_init``: every iterate is clipped to
 ``+-max_correction_m`` per translation axis and ``+-max_correction_deg``
-per rotation axis.
+per rotation axis. With ``hold_weak_below`` the correction is then put back
+to the start along the directions the frames pin down weakly (the
+Hessian's, :func:`weak_directions`) and refined along the others.
 
 Host work: input checks, LiDAR edge extraction (once per scan), cropping the
 scans to the view of ``T_init`` (with a margin), the image edge-distance
