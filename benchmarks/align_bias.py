@@ -2,6 +2,7 @@
 
 Usage:
   python benchmarks/align_bias.py [--frames 10] [--variants canny/scan,oracle/scan,...] [--json PATH]
+  python benchmarks/align_bias.py --png docs/images/align_bias_crop.png --variants ""   # the picture only
 
 Every variant runs ``refine_extrinsic`` from the true extrinsic over the
 same synthetic frames (seeds 0.., the default generator: one KITTI rig,
@@ -27,10 +28,16 @@ that only a synthetic scene can give:
   gap between the two rays, 7 samples unless ``--opt silhouette_samples=``);
   ``exact-along`` / ``exact-across``: exact on that kind of pair only, the
   library's placement on the other. A suffix ``:along`` or ``:across``
-  keeps only that kind of pair (``scan:along``).
+  keeps only that kind of pair (``scan:along``); ``+steep`` (``mid+steep``)
+  keeps only the across-beam pairs whose near return lies on a surface
+  steeper than 45 deg (:func:`occluding_pairs`): the others are surfaces seen
+  at grazing incidence, not occluding contours.
 
 The library's own objective with each side swapped tells which side carries
-the bias. The variants are injected by swapping the two feature functions
+the bias. ``--png PATH`` draws where the across-beam silhouettes of frame 0
+lie (its densest patch, magnified): the near returns (red), the bisector of
+each gap (yellow) and the exact silhouette (green) over the image, its true
+silhouette pixels (magenta) and its horizontal Canny edges (blue). The variants are injected by swapping the two feature functions
 that ``align.refine`` calls, for this script only.
 """
 
@@ -164,6 +171,79 @@ def midpoint_silhouettes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (bis / np.linalg.norm(bis, axis=1, keepdims=True) * r[near, None]).astype(np.float32), kind
 
 
+def occluding_pairs(points: np.ndarray, *, min_slope: float = 1.0) -> np.ndarray:
+    """``(M,)`` bool over ``edges.lidar_edge_pairs``: False for an across-beam pair whose near return lies on a
+    surface flatter than ``min_slope`` (rise over run between it and the return of the adjacent beam on its other
+    side, nearest in azimuth): a surface seen at grazing incidence (the ground far ahead, a roof) rather than an
+    occluding contour. Along-beam pairs are all kept."""
+    near, far, kind = edges.lidar_edge_pairs(points)
+    p = np.asarray(points, np.float64)
+    az = np.arctan2(p[:, 1], p[:, 0])
+    beam = edges.beam_index(p)
+    keep = np.ones(len(near), bool)
+    across = np.flatnonzero(kind == edges.ACROSS_BEAM)
+    i, j = near[across], far[across]
+    side = np.sign(beam[j] - beam[i])
+    other = np.full(len(i), -1)
+    for s_ in (1, -1):
+        k, gap = edges._nearest_in_beam(az, beam, beam - s_)
+        m = side == s_
+        other[m] = np.where(gap[i[m]] <= np.deg2rad(1.0), k[i[m]], -1)
+    rise = np.abs(p[i, 2] - p[other, 2])
+    run = np.abs(np.hypot(p[i, 0], p[i, 1]) - np.hypot(p[other, 0], p[other, 1]))
+    keep[across] = (other >= 0) & (rise > min_slope * run)
+    return keep
+
+
+def draw_crop(frame, labels, path: str, *, size=(160, 60), zoom: int = 6) -> None:
+    """The picture of ``--png``: frame 0's across-beam silhouettes at its densest patch, magnified."""
+    import cv2
+
+    pts = np.asarray(frame.points_lidar, np.float64)[:, :3]
+    exact, kind = exact_silhouettes(pts, labels.point_range_clean.astype(np.float64), labels.scene)
+    mid, _ = midpoint_silhouettes(pts)
+    near, _, _ = edges.lidar_edge_pairs(pts)
+    T, K = frame.T_cam_lidar, frame.K
+
+    def project(p):
+        c = p @ T[:3, :3].T + T[:3, 3]
+        return (c @ K.T)[:, :2] / c[:, 2:3], c[:, 2]
+
+    grey = edges.grey_image(frame.image)
+    H, W = grey.shape
+    uv_exact, z = project(exact.astype(np.float64))
+    sel = (kind == edges.ACROSS_BEAM) & (z > 0) & (uv_exact[:, 0] >= 0) & (uv_exact[:, 0] < W) & (uv_exact[:, 1] >= 0) \
+        & (uv_exact[:, 1] < H)
+    w, h = size
+    hist, xe, ye = np.histogram2d(uv_exact[sel, 0], uv_exact[sel, 1], bins=[W // w, H // h], range=[[0, W], [0, H]])
+    i, j = np.unravel_index(np.argmax(hist), hist.shape)
+    inside = sel & (uv_exact[:, 0] >= xe[i]) & (uv_exact[:, 0] < xe[i + 1]) & (uv_exact[:, 1] >= ye[j]) \
+        & (uv_exact[:, 1] < ye[j + 1])
+    x0 = int(np.clip(np.median(uv_exact[inside, 0]) - w / 2, 0, W - w))
+    y0 = int(np.clip(np.median(uv_exact[inside, 1]) - h / 2, 0, H - h))
+    rgb = np.repeat(grey[..., None], 3, axis=-1)
+    marks = _silhouette_marks(labels.pixel_depth)
+    rgb[marks] = 0.5 * rgb[marks] + [110, 0, 110]
+    blurred = cv2.GaussianBlur(grey, (0, 0), 1.0)
+    gx, gy = cv2.Sobel(blurred, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(blurred, cv2.CV_32F, 0, 1, ksize=3)
+    high = float(np.percentile(np.hypot(gx, gy), 85.0))
+    canny = cv2.Canny(gx.astype(np.int16), gy.astype(np.int16), 0.5 * high, high, L2gradient=True) > 0
+    rgb[canny & (np.abs(gy) >= 0.5 * np.abs(gx))] = [40, 90, 255]
+    big = cv2.resize(np.clip(rgb[y0:y0 + h, x0:x0 + w], 0, 255).astype(np.uint8), None, fx=zoom, fy=zoom,
+                     interpolation=cv2.INTER_NEAREST)
+    for points, colour, radius in ((pts[near], (230, 40, 40), 3), (mid.astype(np.float64), (240, 220, 0), 3),
+                                   (exact.astype(np.float64), (40, 220, 40), 2)):
+        uv, _ = project(points)
+        for u, v in uv[sel]:
+            if x0 <= u < x0 + w and y0 <= v < y0 + h:
+                cv2.circle(big, (int((u - x0) * zoom), int((v - y0) * zoom)), radius, colour, -1)
+    cv2.putText(big, "red: near return  yellow: bisector  green: exact  blue: Canny (horizontal)  magenta: true silhouette",
+                (6, 16),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.imwrite(path, cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
+    print(f"wrote {path} (frame 0, pixels {x0}..{x0 + w} x {y0}..{y0 + h}, magnified {zoom}x)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=10)
@@ -171,6 +251,7 @@ def main() -> None:
     ap.add_argument("--opt", action="append", default=[], metavar="NAME=VALUE",
                     help="a refine_extrinsic option, a Python literal (repeatable)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--png", default=None, help="also draw frame 0's across-beam silhouettes (see the docstring)")
     a = ap.parse_args()
     import ast
 
@@ -187,15 +268,18 @@ def main() -> None:
     grey_index = {_key(edges.grey_image(im)): i for i, im in enumerate(images)}
     cloud_index = {_key(np.asarray(c, np.float32)[:, :3]): i for i, c in enumerate(clouds)}
     exact_cache: dict[int, tuple] = {}
+    if a.png:
+        draw_crop(frames[0], data[0][1], a.png)
 
     library_points, library_field = edges.lidar_edge_points, edges.edge_distance_field
     rows = []
-    for variant in a.variants.split(","):
+    for variant in filter(None, a.variants.split(",")):
         image_side, lidar_side = variant.split("/")
 
         def points_fn(pts, _side=lidar_side):
             i = cloud_index[_key(pts)]
             side, _, keep = _side.partition(":")
+            side, steep = (side[: -len("+steep")], True) if side.endswith("+steep") else (side, False)
             if side in ("exact", "exact-along", "exact-across") and i not in exact_cache:
                 exact_cache[i] = exact_silhouettes(np.asarray(pts, np.float64), data[i][1].point_range_clean.astype(np.float64),
                                                    data[i][1].scene)
@@ -211,6 +295,9 @@ def main() -> None:
                 out = np.where((kind == exact_kind)[:, None], exact_cache[i][0], lib)
             if keep:
                 sel = kind == (edges.ALONG_BEAM if keep == "along" else edges.ACROSS_BEAM)
+                out, kind = out[sel], kind[sel]
+            if steep:
+                sel = occluding_pairs(pts)
                 out, kind = out[sel], kind[sel]
             return out, kind
 
