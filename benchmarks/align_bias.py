@@ -59,6 +59,7 @@ from lccnet_jax.data.synthetic.frame import synthetic_frame_and_labels
 from lccnet_jax.evaluation import metrics as M
 
 _UNITS = np.r_[[100.0] * 3, [np.degrees(1.0)] * 3]
+_CAST = jax.jit(raycast.cast_rays)  # one compilation for every frame's bisection
 
 
 def _key(a: np.ndarray) -> str:
@@ -145,14 +146,13 @@ def exact_silhouettes(points: np.ndarray, range_clean: np.ndarray, scene, *, ite
     split = 0.5 * (range_clean[near] + range_clean[far])
     R = np.asarray(scene.T_world_lidar, np.float64)[:3, :3]
     origin = jnp.asarray(np.asarray(scene.T_world_lidar)[:3, 3], jnp.float32)
-    cast = jax.jit(raycast.cast_rays)
     lo, hi = np.zeros(len(near)), np.ones(len(near))
     t_lo = range_clean[near].astype(np.float64)
     for _ in range(iterations):
         mid = 0.5 * (lo + hi)
         dm = (1 - mid)[:, None] * d_near + mid[:, None] * d_far
         dm /= np.linalg.norm(dm, axis=1, keepdims=True)
-        t, _ = cast(scene, origin, jnp.asarray(dm @ R.T, jnp.float32))
+        t, _ = _CAST(scene, origin, jnp.asarray(dm @ R.T, jnp.float32))
         t = np.asarray(t, np.float64)
         is_near = t < split
         lo, t_lo = np.where(is_near, mid, lo), np.where(is_near, t, t_lo)

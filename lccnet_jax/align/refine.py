@@ -257,8 +257,7 @@ def _optimise(x, T_ref, points, weights, fields, K, scale, lr, bound, moves, *, 
 def _residuals(x, T_ref, points, weights, fields, K, scale):
     num, den = obj.frame_losses(x, T_ref, points, weights, fields, K, scale)
     d = jax.vmap(lambda p, fl: obj.edge_distances(x, T_ref, p, fl, K))(points, fields)
-    hess = jax.hessian(lambda p: obj.alignment_objective(p, T_ref, points, weights, fields, K, scale))(x)
-    return num / jnp.maximum(den, 1.0), d, hess
+    return num / jnp.maximum(den, 1.0), d, _hessian(x, T_ref, points, weights, fields, K, scale)
 
 
 class _Frames(NamedTuple):
@@ -379,17 +378,18 @@ def weak_directions(hess: np.ndarray, num_points: float, num_frames: int, thresh
     return evecs[:, weak], evecs[:, ~weak]
 
 
-def _hold_weak_directions(x, frames: _Frames, fields, T_ref, K_j, hw, bound, weights, *, level, threshold, rounds, min_points,
-                          adam_steps, lbfgs_steps, history, progress=None):
+def _hold_weak_directions(x, frames: _Frames, fields, T_ref, K_j, hw, bound, weights, use, unused, *, level, threshold,
+                          rounds, min_points, adam_steps, lbfgs_steps, history, progress=None):
     """Puts the correction back to the start along the weak directions of the finest level's Hessian at ``x``,
-    then re-optimises along the others (``rounds`` rounds). Returns ``(x, weights, use, unused, weak)``, ``weak``
-    the ``(6, k)`` held directions (scaled units; ``k = 0``: nothing held, ``x`` unchanged)."""
+    then re-optimises along the others (``rounds`` rounds). Returns ``(x, weights, use, unused, weak, strong)``:
+    the last round's state (the given one when nothing is weak) and the ``(6, k)`` held and ``(6, 6 - k)`` moved
+    directions (scaled units)."""
     scale = jnp.float32(level)
     hess = np.asarray(_hessian(x, T_ref, frames.edge_samples, weights, fields, K_j, scale), np.float64)
     num_frames = int(np.count_nonzero(np.asarray(jnp.sum(weights, axis=(1, 2))) > 0))
     weak, strong = weak_directions(hess, float(jnp.sum(weights)), num_frames, threshold)
     if weak.shape[1] == 0:
-        return x, None, None, None, weak
+        return x, weights, use, unused, weak, strong
     moves = jnp.asarray(strong @ strong.T, jnp.float32)
     x = moves @ x
     for r in range(rounds):
@@ -400,7 +400,7 @@ def _hold_weak_directions(x, frames: _Frames, fields, T_ref, K_j, hw, bound, wei
         if progress is not None:
             progress(f"align: {weak.shape[1]} weak direction(s) held at the start, round {r + 1}/{rounds}: "
                      f"objective {history[-1]:.4f}")
-    return x, weights, use, unused, weak
+    return x, weights, use, unused, weak, strong
 
 
 def _observability(hess, held) -> Observability:
@@ -419,7 +419,7 @@ def _observability(hess, held) -> Observability:
 
 
 def _result(x, T_ref, T_init, frames: _Frames, weights, fields, K_j, use, finest_px, history, unused, *, hw, bound,
-            free, min_points, held) -> AlignResult:
+            free, min_points, held, moved) -> AlignResult:
     """Residuals and the Hessian at the final pose and the finest level, as an :class:`AlignResult`."""
     frame_loss, dist, hess = _residuals(x, T_ref, frames.edge_samples, weights, fields, K_j, jnp.float32(finest_px))
     frame_loss, weights_np = np.asarray(frame_loss, np.float64), np.asarray(weights) > 0
@@ -431,8 +431,8 @@ def _result(x, T_ref, T_init, frames: _Frames, weights, fields, K_j, use, finest
     T = np.asarray(obj.pose_from_params(jnp.asarray(x, jnp.float32), jnp.eye(4, dtype=jnp.float32)), np.float64)
     hess_x = np.asarray(hess, np.float64)
     observability = _observability(hess_x, held)
-    # Whether the end is a minimum is asked along the directions the refinement moved, not the held ones.
-    moved = np.linalg.svd(np.eye(6) - held @ held.T)[0][:, : 6 - held.shape[1]]  # orthonormal complement of held
+    # Whether the end is a minimum is asked along the directions the refinement moved (``moved``, an orthonormal
+    # basis), not the held ones.
     hess_moved = moved.T @ hess_x @ moved
     convergence = _convergence(x, T_ref, frames, weights, fields, K_j, finest_px, hess_moved, dist[weights_np], hw=hw,
                                bound=bound, free=free, min_points=min_points)
@@ -565,12 +565,11 @@ def refine_extrinsic(
         lbfgs_steps=lbfgs_steps, progress=progress,
     )
     finest = blur_levels_px[-1]
-    held = np.zeros((6, 0))
+    held, moved = np.zeros((6, 0)), np.eye(6)
     if hold_weak_below > 0:
-        x, w, u, un, held = _hold_weak_directions(
-            x, frames, fields, T_ref, K_j, hw, bound, weights, level=finest, threshold=hold_weak_below, rounds=rounds,
-            min_points=min_points, adam_steps=adam_steps, lbfgs_steps=lbfgs_steps, history=history, progress=progress)
-        if held.shape[1]:
-            weights, use, unused = w, u, un
+        x, weights, use, unused, held, moved = _hold_weak_directions(
+            x, frames, fields, T_ref, K_j, hw, bound, weights, use, unused, level=finest, threshold=hold_weak_below,
+            rounds=rounds, min_points=min_points, adam_steps=adam_steps, lbfgs_steps=lbfgs_steps, history=history,
+            progress=progress)
     return _result(x, T_ref, T_init, frames, weights, fields, K_j, use, finest, history, unused, hw=hw, bound=bound,
-                   free=_free_axes(finest, translation_below_px), min_points=min_points, held=held)
+                   free=_free_axes(finest, translation_below_px), min_points=min_points, held=held, moved=moved)
