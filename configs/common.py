@@ -151,19 +151,37 @@ def use_kitti(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     return c
 
 
+def use_kitti_raw(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """Real KITTI raw drives at the CPU scale: the CPU recipe and network, every point of each scan.
+
+    ``kitti_raw`` config ``2011_09_26`` (train drive 0005, validation the
+    day's second drive, split by drive), read from ``~/kitti_raw`` (the raw
+    layout; ``--config.data.manual_dir`` elsewhere). Validation scores every
+    validation frame.
+    """
+    c.data.dataset = "kitti_raw"
+    c.data.builder_config = "2011_09_26"
+    c.data.manual_dir = "~/kitti_raw"
+    c.data.num_points = 131072  # a full HDL-64E scan has about 120k points: keep them all, as the original does
+    c.val.num_examples = 0
+    return c
+
+
 def range_config(index: int, source: str) -> ml_collections.ConfigDict:
-    """Range model ``index`` on ``source`` ("kitti" or "synthetic").
+    """Range model ``index`` on ``source`` ("kitti", "kitti_raw" or "synthetic").
 
     Range 1 starts from scratch; range k > 1 from ``runs/<source>_range_<k-1>``
     (the previous range's workdir), without the rotation warm-up and, on
     KITTI, for about 50 epochs instead of 120, as the paper does; on
     synthetic scenes for 400 steps (range 1: 1600).
     """
-    if source not in ("kitti", "synthetic"):
-        raise ValueError(f"config source must be 'kitti' or 'synthetic', got {source!r}")
+    if source not in ("kitti", "kitti_raw", "synthetic"):
+        raise ValueError(f"config source must be 'kitti', 'kitti_raw' or 'synthetic', got {source!r}")
     c = get_config()
     if source == "kitti":
         use_kitti(c)
+    elif source == "kitti_raw":
+        use_kitti_raw(c)
     set_range(c, index)
     c.name = f"{source}_range_{index}"
     c.workdir = f"runs/{c.name}"

@@ -21,10 +21,11 @@ pytestmark = pytest.mark.filterwarnings("ignore:the load_module:DeprecationWarni
 CONFIGS = pathlib.Path(__file__).resolve().parents[1] / "configs"
 # The paper's range models, k -> (max translation m, max rotation deg), docs/REFERENCE.md.
 PAPER_RANGES = {1: (1.5, 20.0), 2: (1.0, 10.0), 3: (0.5, 5.0), 4: (0.2, 2.0), 5: (0.1, 1.0)}
-# (file[:argument], the paper's range it must train). kitti.py:N and synthetic.py:N pick range N.
+# (file[:argument], the paper's range it must train). kitti.py:N, kitti_raw.py:N and synthetic.py:N pick range N.
 CASES = [
     ("common.py", 1), ("smoke.py", 1), ("smoke.py:synthetic", 1), ("gpu.py", 1), ("synthetic.py", 1),
     *((f"synthetic.py:{k}", k) for k in range(1, 6)), *((f"kitti.py:{k}", k) for k in range(1, 6)),
+    *((f"kitti_raw.py:{k}", k) for k in range(1, 6)),
 ]
 
 
@@ -48,6 +49,8 @@ def test_config_files_load_and_validate(spec, index, tmp_path):
     c.workdir, c.data.data_dir = str(tmp_path / "run"), str(tmp_path)
     if c.data.dataset == "kitti_odometry":  # not built: needs the raw folder
         (tmp_path / "sequences").mkdir()
+        c.data.manual_dir = str(tmp_path)
+    if c.data.dataset == "kitti_raw":  # not built: needs the raw folder of date folders
         c.data.manual_dir = str(tmp_path)
     if c.init_from:  # range k > 1 starts from range k - 1's workdir
         assert c.init_from.endswith(f"range_{index - 1}")

@@ -36,6 +36,8 @@ from lccnet_jax.data import (
 )
 from lccnet_jax.geometry import depth_image, project_points
 
+from kitti_fixtures import hand_parse, write_raw_from_object  # noqa: E402  (tests/ is on sys.path)
+
 # The data folder's README.md: points with z > 0 landing inside the image, full cloud,
 # P2 @ R0_rect @ Tr_velo_to_cam (object) and P2 @ Tr (odometry).
 README_OBJECT_COUNTS = {
@@ -74,18 +76,6 @@ def _count_in_image(points_xyz: np.ndarray, P: np.ndarray, image_hw: tuple[int, 
 def _hom(top: np.ndarray) -> np.ndarray:
     out = np.eye(4)
     out[: top.shape[0], : top.shape[1]] = top
-    return out
-
-
-def _hand_parse(path: pathlib.Path) -> dict[str, np.ndarray]:
-    out = {}
-    for line in path.read_text().splitlines():
-        if ":" in line:
-            key, rest = line.split(":", 1)
-            try:
-                out[key] = np.array([float(x) for x in rest.split()])
-            except ValueError:
-                pass
     return out
 
 
@@ -202,7 +192,7 @@ def test_projection_matches_cv2_project_points(object_frames, odometry_frames, w
 
 def test_calibration_matches_hand_computation(kitti_dir, object_frames, odometry_frames):
     for split, i in [("training", 0), ("training", 1), ("testing", 3)]:
-        c = _hand_parse(kitti_dir / "object" / split / "calib" / f"{i:06d}.txt")
+        c = hand_parse(kitti_dir / "object" / split / "calib" / f"{i:06d}.txt")
         P2 = c["P2"].reshape(3, 4)
         R0 = c["R0_rect"].reshape(3, 3)
         R_v, t_v = c["Tr_velo_to_cam"].reshape(3, 4)[:, :3], c["Tr_velo_to_cam"].reshape(3, 4)[:, 3]
@@ -214,7 +204,7 @@ def test_calibration_matches_hand_computation(kitti_dir, object_frames, odometry
         np.testing.assert_allclose(frame.T_cam_lidar[:3, :3], R0 @ R_v, rtol=0, atol=1e-15)
         np.testing.assert_allclose(frame.T_cam_lidar[:3, 3], expected_t, rtol=0, atol=1e-15)
         np.testing.assert_array_equal(frame.T_cam_lidar[3], [0, 0, 0, 1])
-    c = _hand_parse(kitti_dir / "odometry" / "sequences" / "90" / "calib.txt")
+    c = hand_parse(kitti_dir / "odometry" / "sequences" / "90" / "calib.txt")
     P2, Tr = c["P2"].reshape(3, 4), c["Tr"].reshape(3, 4)
     frame = odometry_frames[0]
     np.testing.assert_array_equal(frame.K, P2[:, :3])
@@ -277,55 +267,8 @@ _RAW_DATE = "2011_09_26"
 _RAW_DRIVE = "2011_09_26_drive_0001_sync"
 
 
-def _fmt(values) -> str:
-    """KITTI raw files write 7 significant digits (``%e``); check nothing is lost."""
-    values = np.asarray(values, np.float64).ravel()
-    text = " ".join(f"{v:e}" for v in values)
-    assert np.array_equal([float(t) for t in text.split()], values)
-    return text
-
-
-def _write_raw_from_object(
-    object_split: pathlib.Path, root: pathlib.Path, object_ids: list[int]
-) -> pathlib.Path:
-    """Builds ``<root>/<date>/...`` in the real raw format from object calib files."""
-    c = _hand_parse(object_split / "calib" / f"{object_ids[0]:06d}.txt")
-    date_dir = root / _RAW_DATE
-    date_dir.mkdir(parents=True)
-    cam_lines = ["calib_time: 09-Jan-2012 13:57:47", "corner_dist: 9.950000e-02"]
-    for cam in range(4):
-        cam_lines += [
-            f"S_{cam:02d}: {_fmt([1392, 512])}",
-            f"K_{cam:02d}: {_fmt([984.2439, 0, 690, 0, 980.8141, 233.1966, 0, 0, 1])}",
-            f"D_{cam:02d}: {_fmt([-0.3728755, 0.2037299, 0.002219027, 0.001383707, -0.07233722])}",
-            f"R_{cam:02d}: {_fmt(np.eye(3))}",
-            f"T_{cam:02d}: {_fmt([0.0, 0.0, 0.0])}",
-            f"S_rect_{cam:02d}: {_fmt([1242, 375])}",
-            f"R_rect_{cam:02d}: {_fmt(c['R0_rect'] if cam == 0 else np.eye(3))}",
-            f"P_rect_{cam:02d}: {_fmt(c[f'P{cam}'])}",
-        ]
-    (date_dir / "calib_cam_to_cam.txt").write_text("\n".join(cam_lines) + "\n")
-    Tr = c["Tr_velo_to_cam"].reshape(3, 4)
-    velo_lines = [
-        "calib_time: 15-Mar-2012 11:37:16",
-        f"R: {_fmt(Tr[:, :3])}",
-        f"T: {_fmt(Tr[:, 3])}",
-        "delta_f: 0.000000e+00 0.000000e+00",
-        "delta_c: 0.000000e+00 0.000000e+00",
-    ]
-    (date_dir / "calib_velo_to_cam.txt").write_text("\n".join(velo_lines) + "\n")
-    drive = date_dir / _RAW_DRIVE
-    (drive / "velodyne_points" / "data").mkdir(parents=True)
-    (drive / "image_02" / "data").mkdir(parents=True)
-    for k, i in enumerate(object_ids):
-        velo_dst = drive / "velodyne_points" / "data" / f"{k:010d}.bin"
-        shutil.copy(object_split / "velodyne" / f"{i:06d}.bin", velo_dst)
-        shutil.copy(object_split / "image_2" / f"{i:06d}.png", drive / "image_02" / "data" / f"{k:010d}.png")
-    return drive
-
-
 def test_raw_layout_matches_object(kitti_dir, object_frames, tmp_path):
-    _write_raw_from_object(kitti_dir / "object" / "training", tmp_path, [1, 3])
+    write_raw_from_object(kitti_dir / "object" / "training", tmp_path, [1, 3], date=_RAW_DATE, drive=_RAW_DRIVE)
     raw = KittiRaw(tmp_path, _RAW_DATE, 1)
     assert raw.frame_ids == ["0000000000", "0000000001"] and raw.sequence == _RAW_DRIVE
     raw_frames = [raw[0], raw.load("0000000001")]
@@ -484,7 +427,7 @@ def test_object_and_raw_calib_errors(kitti_dir, tmp_path):
         obj[0]
 
     raw_root = tmp_path / "raw"
-    _write_raw_from_object(src, raw_root, [2])
+    write_raw_from_object(src, raw_root, [2], date=_RAW_DATE, drive=_RAW_DRIVE)
     velo = raw_root / _RAW_DATE / "calib_velo_to_cam.txt"
     cam = raw_root / _RAW_DATE / "calib_cam_to_cam.txt"
     _edit_calib(velo, "T", "T: 0.1 0.2")

@@ -17,9 +17,17 @@ import pytest
 import tensorflow_datasets as tfds
 
 from lccnet_jax.data import pipeline, tfds_kitti, tfds_synthetic  # noqa: F401  (registers the builders)
-from lccnet_jax.data.kitti import KittiOdometry
-from lccnet_jax.data.tfds_kitti import KittiOdometryBuilder, KittiOdometryConfig, check_odometry_root, example_to_frame
+from lccnet_jax.data.kitti import KittiObject, KittiOdometry, KittiRaw
+from lccnet_jax.data.tfds_kitti import (
+    KittiOdometryBuilder,
+    KittiOdometryConfig,
+    KittiRawConfig,
+    check_odometry_root,
+    example_to_frame,
+)
 from lccnet_jax.errors import ConfigError, DataError
+
+from kitti_fixtures import write_raw_from_object  # noqa: E402  (tests/ is on sys.path)
 
 SAMPLE_CONFIG = KittiOdometryConfig(
     name="test_seq90", train_sequences=(), validation_sequences=(), test_sequences=("90",)
@@ -128,6 +136,77 @@ def test_default_builder_builds_the_benchmark_layout(tmp_path, odometry_root):
     record = builder.as_data_source("train")[4]  # sequence 05, sample frame 000005
     _assert_frames_equal(example_to_frame(record), KittiOdometry(tmp_path / "kitti", "05")[0])
     assert "tensorflow" not in sys.modules
+
+
+# ----------------------------------------------------------------------------- kitti_raw
+
+_DRIVE_A, _DRIVE_B = "2011_09_26_drive_0001_sync", "2011_09_26_drive_0002_sync"
+_DRIVE_OTHER_DAY = "2011_09_28_drive_0001_sync"
+
+
+def _fake_raw(root, kitti_dir):
+    """Three drives of two days in the raw layout, from the object sample: training/000000 is a 2011_09_28 frame,
+    000001-000003 share the 2011_09_26 calibration (../shared/kitti/README.md)."""
+    split = kitti_dir / "object" / "training"
+    write_raw_from_object(split, root, [1, 3], date="2011_09_26", drive=_DRIVE_A)
+    write_raw_from_object(split, root, [2], date="2011_09_26", drive=_DRIVE_B)
+    write_raw_from_object(split, root, [0], date="2011_09_28", drive=_DRIVE_OTHER_DAY)
+    return root
+
+
+def test_raw_builder_splits_by_drive_and_each_frame_keeps_its_days_calibration(tmp_path, kitti_dir):
+    """Records equal KittiRaw's frames, drive by drive in order; the 2011_09_28 frame carries its own K and
+    T_cam2_velo, equal to what the object reader reads from the frame's own calib file (an independent parse)."""
+    root = _fake_raw(tmp_path / "raw", kitti_dir)
+    config = KittiRawConfig(name="t", train_drives=(_DRIVE_A, _DRIVE_OTHER_DAY), test_drives=(_DRIVE_B,))
+    builder = tfds.builder("kitti_raw", data_dir=str(tmp_path / "data"), config=config)
+    builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=str(root)))
+    assert sorted(builder.info.splits.keys()) == ["test", "train"]
+    want = {
+        "train": list(KittiRaw(root, "2011_09_26", _DRIVE_A)) + list(KittiRaw(root, "2011_09_28", 1)),
+        "test": list(KittiRaw(root, "2011_09_26", 2)),
+    }
+    for split, frames in want.items():
+        source = builder.as_data_source(split)
+        assert len(source) == len(frames)
+        for i, frame in enumerate(frames):
+            _assert_frames_equal(example_to_frame(source[i]), frame)
+    other_day = example_to_frame(builder.as_data_source("train")[2])
+    obj = KittiObject(kitti_dir / "object", "training").load("000000")
+    np.testing.assert_allclose(other_day.K, obj.K, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(other_day.T_cam_lidar, obj.T_cam_lidar, rtol=0, atol=1e-6)
+    assert not np.allclose(other_day.T_cam_lidar, example_to_frame(builder.as_data_source("train")[0]).T_cam_lidar)
+    assert "tensorflow" not in sys.modules
+
+
+def test_raw_config_and_folder_errors(tmp_path, kitti_dir):
+    with pytest.raises(ConfigError, match="in both train_drives and validation_drives"):
+        KittiRawConfig(name="x", train_drives=(_DRIVE_A,), validation_drives=(_DRIVE_A,))
+    with pytest.raises(ConfigError, match="<YYYY_MM_DD>_drive_<NNNN>_sync, got '0005'"):
+        KittiRawConfig(name="x", train_drives=("0005",))
+    with pytest.raises(TypeError, match="sequence of drive names"):
+        KittiRawConfig(name="x", train_drives=_DRIVE_A)
+    with pytest.raises(ConfigError, match="every split is empty"):
+        KittiRawConfig(name="x")
+    root = _fake_raw(tmp_path / "raw", kitti_dir)
+
+    def build(*drives):
+        config = KittiRawConfig(name="e", train_drives=drives)
+        builder = tfds.builder("kitti_raw", data_dir=str(tmp_path / "data"), config=config)
+        builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=str(root)))
+
+    with pytest.raises(FileNotFoundError, match="2011_09_26_drive_0009_sync"):
+        build(_DRIVE_A, "2011_09_26_drive_0009_sync")
+    with pytest.raises(FileNotFoundError, match="2011_09_30"):
+        build("2011_09_30_drive_0001_sync")
+    (root / "2011_09_26" / _DRIVE_B / "image_02" / "data" / "0000000000.png").unlink()
+    with pytest.raises(DataError, match="no \\*.png image in .*2011_09_26_drive_0002_sync"):
+        build(_DRIVE_B)
+    (root / "2011_09_26" / "calib_velo_to_cam.txt").unlink()
+    with pytest.raises(FileNotFoundError, match="calib_velo_to_cam.txt"):
+        build(_DRIVE_A)
+    assert not (tmp_path / "data" / "kitti_raw" / "e").exists() or not any(
+        (tmp_path / "data" / "kitti_raw" / "e").glob("*/*.array_record*"))
 
 
 def test_config_rejects_a_bare_string_and_no_split():

@@ -94,6 +94,7 @@ PathLike = str | os.PathLike
 
 BUILDERS = {
     "kitti_odometry": ("lccnet_jax.data.tfds_kitti", "KittiOdometryBuilder"),
+    "kitti_raw": ("lccnet_jax.data.tfds_kitti", "KittiRawBuilder"),
     "lccnet_synthetic": ("lccnet_jax.data.tfds_synthetic", "LccnetSyntheticBuilder"),
 }
 
@@ -103,7 +104,7 @@ BUILDERS = {
 
 
 def get_builder(name: str, *, data_dir: PathLike, config=None):
-    """The TFDS builder ``name`` (``kitti_odometry`` / ``lccnet_synthetic``) on ``data_dir``.
+    """The TFDS builder ``name`` (``kitti_odometry``, ``kitti_raw``, ``lccnet_synthetic``) on ``data_dir``.
 
     Args:
       name: builder name.
@@ -143,12 +144,12 @@ def open_source(name: str, *, data_dir: PathLike, config=None, split: str, manua
     """Builds the dataset if needed and returns the data source of one split.
 
     Args:
-      name: ``"kitti_odometry"`` or ``"lccnet_synthetic"``.
+      name: ``"kitti_odometry"``, ``"kitti_raw"`` or ``"lccnet_synthetic"``.
       data_dir: TFDS data folder.
       config: config name or ``BuilderConfig`` instance (None: the default).
       split: ``"train"``, ``"validation"`` or ``"test"`` (or a TFDS split
         expression such as ``"train[:100]"``).
-      manual_dir: for ``kitti_odometry``, the KITTI odometry folder holding
+      manual_dir: for the KITTI builders, the odometry folder holding ``sequences/`` or the raw folder holding date folders;
         ``sequences/``; unused when the dataset is already built.
 
     Returns:

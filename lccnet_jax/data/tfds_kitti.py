@@ -1,5 +1,5 @@
-"""TFDS builder ``kitti_odometry`` over a user's KITTI odometry folder, and the
-record features shared with ``lccnet_synthetic``.
+"""TFDS builders ``kitti_odometry`` and ``kitti_raw`` over a user's KITTI
+folders, and the record features shared with ``lccnet_synthetic``.
 
 Host code: numpy, OpenCV, file reads and TFDS.
 
@@ -14,6 +14,13 @@ module registers the name (``tfds.list_builders()`` would import TensorFlow)::
     builder.download_and_prepare(
         download_config=tfds.download.DownloadConfig(manual_dir="path/to/kitti/odometry"))
     source = builder.as_data_source("test")
+
+``kitti_raw`` reads the raw (synced + rectified) layout instead: the manual
+dir holds date folders ``<date>/{calib_cam_to_cam.txt, calib_velo_to_cam.txt,
+<date>_drive_NNNN_sync/{image_02,velodyne_points}/data/}``, and each split is a
+list of whole drives (consecutive frames of one drive are near copies, so a
+split never cuts a drive). Every frame carries its own date's calibration; a
+split may mix dates. See :class:`KittiRawConfig`.
 
 Splits of the ``default`` config: train = sequences 01-21 except 06,
 validation = 06, test = 00. The original code validated on its test sequence
@@ -58,6 +65,7 @@ import dataclasses
 import logging
 import os
 import pathlib
+import re
 from collections.abc import Iterator, Sequence
 
 import cv2
@@ -240,27 +248,50 @@ def check_odometry_root(root: PathLike, sequences: Sequence[str | int]) -> None:
             raise FileNotFoundError(f"KITTI odometry scans not found: {velo_dir} (the 'velodyne laser data' download)")
         if not image_dir.is_dir():
             raise FileNotFoundError(f"KITTI odometry images not found: {image_dir} (the 'color' download, image_2)")
-        scans = {p.stem for p in velo_dir.glob("*.bin")}
-        images = {p.stem for p in image_dir.glob("*.png")}
-        if not scans:
-            raise DataError(f"KITTI odometry sequence {seq_dir}: no *.bin scan in {velo_dir}")
-        if not images:
-            raise DataError(f"KITTI odometry sequence {seq_dir}: no *.png image in {image_dir}")
-        for missing, have, folder, ext in (
-            (scans - images, "scans", image_dir, "png"),
-            (images - scans, "images", velo_dir, "bin"),
-        ):
-            if missing:
-                names = sorted(missing)
-                shown = ", ".join(f"{n}.{ext}" for n in names[:5]) + (", ..." if len(names) > 5 else "")
-                raise DataError(
-                    f"KITTI odometry sequence {seq_dir}: {len(names)} {have} without a partner in {folder} "
-                    f"(missing: {shown})"
-                )
+        _check_pairs(velo_dir, image_dir, where=f"KITTI odometry sequence {seq_dir}")
+
+
+def _check_pairs(velo_dir: pathlib.Path, image_dir: pathlib.Path, *, where: str) -> None:
+    """Raises DataError unless ``velo_dir/*.bin`` and ``image_dir/*.png`` are non-empty and pair up by name."""
+    scans = {p.stem for p in velo_dir.glob("*.bin")}
+    images = {p.stem for p in image_dir.glob("*.png")}
+    if not scans:
+        raise DataError(f"{where}: no *.bin scan in {velo_dir}")
+    if not images:
+        raise DataError(f"{where}: no *.png image in {image_dir}")
+    for missing, have, folder, ext in (
+        (scans - images, "scans", image_dir, "png"),
+        (images - scans, "images", velo_dir, "bin"),
+    ):
+        if missing:
+            names = sorted(missing)
+            shown = ", ".join(f"{n}.{ext}" for n in names[:5]) + (", ..." if len(names) > 5 else "")
+            raise DataError(f"{where}: {len(names)} {have} without a partner in {folder} (missing: {shown})")
 
 
 # --------------------------------------------------------------------------
-# The builder.
+# The builders.
+
+
+def _reader_examples(reader, split: str, skipped: list, *, log_name: str) -> Iterator[tuple[str, dict]]:
+    """``(key, record)`` of every frame of one reader (a sequence or a drive), in frame order.
+
+    A frame with no point outside the ego box is skipped and appended to
+    ``skipped``; a corrupt image or scan raises naming the file.
+    """
+    sequence = reader.sequence
+    for frame_id in reader.frame_ids:
+        K, T_cam_lidar = reader.calibration(frame_id)
+        scan_path, image_path = reader.scan_path(frame_id), reader.image_path(frame_id)
+        scan = kitti.read_velodyne_bin(scan_path)
+        if not kitti.outside_ego_box(scan).any():
+            reason = f"no point outside the ego box ({scan.shape[0]} points in {scan_path})"
+            _log.warning("%s %s: skipping frame %s/%s: %s", log_name, split, sequence, frame_id, reason)
+            skipped.append({"sequence": sequence, "frame_id": frame_id, "reason": reason})
+            continue
+        png, image = kitti.read_image_file(image_path)  # decodes: a corrupt image fails here, named
+        frame = kitti.make_frame(image, scan, K, T_cam_lidar, sequence=sequence, frame_id=frame_id, source=scan_path)
+        yield f"{sequence}_{frame_id}", frame_to_example(frame, image_png=png if is_rgb8_png(png) else None)
 
 
 @dataclasses.dataclass(eq=False)
@@ -349,22 +380,161 @@ class KittiOdometryBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuilder
     ) -> Iterator[tuple[str, dict]]:
         skipped = self.info.metadata["skipped_frames"][split]
         for sequence in sequences:
-            reader = kitti.KittiOdometry(root, sequence)
-            for frame_id in reader.frame_ids:
-                K, T_cam_lidar = reader.calibration(frame_id)
-                scan_path, image_path = reader.scan_path(frame_id), reader.image_path(frame_id)
-                scan = kitti.read_velodyne_bin(scan_path)
-                if not kitti.outside_ego_box(scan).any():
-                    reason = f"no point outside the ego box ({scan.shape[0]} points in {scan_path})"
-                    _log.warning("kitti_odometry %s: skipping frame %s/%s: %s", split, sequence, frame_id, reason)
-                    skipped.append({"sequence": sequence, "frame_id": frame_id, "reason": reason})
-                    continue
-                png, image = kitti.read_image_file(image_path)  # decodes: a corrupt image fails here, named
-                frame = kitti.make_frame(
-                    image, scan, K, T_cam_lidar, sequence=sequence, frame_id=frame_id, source=scan_path
-                )
-                yield f"{sequence}_{frame_id}", frame_to_example(frame, image_png=png if is_rgb8_png(png) else None)
+            yield from _reader_examples(kitti.KittiOdometry(root, sequence), split, skipped, log_name="kitti_odometry")
         if skipped:
             _log.warning(
                 "kitti_odometry %s: skipped %d frames (see info.metadata['skipped_frames'])", split, len(skipped)
             )
+
+
+# --------------------------------------------------------------------------
+# The raw layout: splits by drive.
+
+
+def drive_date(drive: str) -> str:
+    """The date folder of a raw drive folder name (``2011_09_26_drive_0005_sync`` -> ``2011_09_26``).
+
+    Raises:
+      ConfigError: the name is not ``<YYYY_MM_DD>_drive_<NNNN>_sync``.
+    """
+    match = re.fullmatch(r"(\d{4}_\d{2}_\d{2})_drive_\d{4}_sync", str(drive))
+    if match is None:
+        raise ConfigError(f"raw drive names are <YYYY_MM_DD>_drive_<NNNN>_sync, got {drive!r}")
+    return match.group(1)
+
+
+def check_raw_root(root: PathLike, drives: Sequence[str]) -> None:
+    """Checks that every drive under the raw ``root`` is complete enough to build.
+
+    Each drive needs its date's two calib files and an ``image_02/data`` and
+    ``velodyne_points/data`` whose ``*.png`` and ``*.bin`` pair up one to one.
+
+    Raises:
+      FileNotFoundError: ``root``, a date or drive folder, a calib file or a
+        data folder is missing (the message names the path).
+      DataError: a folder is empty, scans and images do not pair up, or a calib
+        file is malformed.
+    """
+    root = pathlib.Path(root)
+    hint = (
+        "point the builder's manual_dir at the KITTI raw folder holding "
+        "<date>/{calib_cam_to_cam.txt, calib_velo_to_cam.txt, <date>_drive_NNNN_sync/} (see MANUAL_DOWNLOAD_INSTRUCTIONS)"
+    )
+    if not root.is_dir():
+        raise FileNotFoundError(f"KITTI raw manual dir not found: {root}; {hint}")
+    for drive in drives:
+        date_dir = root / drive_date(drive)
+        if not date_dir.is_dir():
+            raise FileNotFoundError(f"KITTI raw date folder not found: {date_dir} (found in {root}: {kitti._listing(root)}); {hint}")
+        for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt"):
+            if not (date_dir / name).is_file():
+                raise FileNotFoundError(f"KITTI raw calibration not found: {date_dir / name} (the date's 'calibration' download)")
+        kitti_calib.raw_calibration(date_dir / "calib_cam_to_cam.txt", date_dir / "calib_velo_to_cam.txt")
+        drive_dir = date_dir / drive
+        if not drive_dir.is_dir():
+            raise FileNotFoundError(f"KITTI raw drive not found: {drive_dir} (found in {date_dir}: {kitti._listing(date_dir)})")
+        velo_dir, image_dir = drive_dir / "velodyne_points" / "data", drive_dir / "image_02" / "data"
+        for folder, what in ((velo_dir, "scans"), (image_dir, "images (image_02)")):
+            if not folder.is_dir():
+                raise FileNotFoundError(f"KITTI raw {what} not found: {folder} (the drive's 'synced+rectified data')")
+        _check_pairs(velo_dir, image_dir, where=f"KITTI raw drive {drive_dir}")
+
+
+@dataclasses.dataclass(eq=False)
+class KittiRawConfig(tfds.core.BuilderConfig):
+    """Which raw drives go into which split (whole drives, never single frames).
+
+    Attributes:
+      train_drives, validation_drives, test_drives: drive folder names
+        (``"2011_09_26_drive_0005_sync"``); the date folder is read from the name.
+    """
+
+    train_drives: tuple[str, ...] = ()
+    validation_drives: tuple[str, ...] = ()
+    test_drives: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        seen: dict[str, str] = {}
+        for field in ("train_drives", "validation_drives", "test_drives"):
+            value = getattr(self, field)
+            if isinstance(value, str):
+                raise TypeError(f"KittiRawConfig.{field} must be a sequence of drive names, got {value!r}")
+            value = tuple(str(d) for d in value)
+            for drive in value:
+                drive_date(drive)
+                if drive in seen:
+                    raise ConfigError(f"KittiRawConfig {self.name!r}: drive {drive} is in both {seen[drive]} and {field}")
+                seen[drive] = field
+            setattr(self, field, value)
+        if not seen:
+            raise ConfigError(f"KittiRawConfig {self.name!r}: every split is empty")
+
+    @property
+    def splits(self) -> dict[str, tuple[str, ...]]:
+        """``{split: drives}`` for the non-empty splits."""
+        splits = {"train": self.train_drives, "validation": self.validation_drives, "test": self.test_drives}
+        return {name: drives for name, drives in splits.items() if drives}
+
+    def content(self) -> dict:
+        """The fields that determine the records (stored in the dataset's metadata)."""
+        return {"splits": {name: list(drives) for name, drives in self.splits.items()}}
+
+
+class KittiRawBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuilder):
+    """KITTI raw drives (image_02, LiDAR cloud in cam2, the date's calibration), split by drive."""
+
+    name = "kitti_raw"
+    VERSION = tfds.core.Version("1.0.0")
+    RELEASE_NOTES = {"1.0.0": "First release: splits by drive; the same record features as kitti_odometry."}
+    BUILDER_CONFIGS = [
+        KittiRawConfig(
+            name="2011_09_26",
+            description="train 2011_09_26 drive 0005 (154 frames), validation the day's second drive, laid out "
+            "as drive 0000 (78 frames)",
+            train_drives=("2011_09_26_drive_0005_sync",),
+            validation_drives=("2011_09_26_drive_0000_sync",),
+        ),
+        KittiRawConfig(
+            name="2011_09_26_swap",
+            description="the two drives of 2011_09_26 the other way round: train drive 0000, validation drive 0005",
+            train_drives=("2011_09_26_drive_0000_sync",),
+            validation_drives=("2011_09_26_drive_0005_sync",),
+        ),
+    ]
+    DEFAULT_CONFIG_NAME = "2011_09_26"
+    MANUAL_DOWNLOAD_INSTRUCTIONS = """\
+    Download KITTI raw drives (https://www.cvlibs.net/datasets/kitti/raw_data.php), the 'synced+rectified data'
+    and 'calibration' of each date, and unpack them so that one folder holds
+    <date>/calib_cam_to_cam.txt, <date>/calib_velo_to_cam.txt and
+    <date>/<date>_drive_NNNN_sync/{image_02,velodyne_points}/data/; pass that folder as manual_dir.
+    """
+
+    def _info(self) -> tfds.core.DatasetInfo:
+        return self.dataset_info_from_configs(
+            description="KITTI raw drives for LiDAR-camera calibration: cam2 image, cloud in cam2, K, T_cam2_velo",
+            features=frame_features(),
+            homepage="https://www.cvlibs.net/datasets/kitti/raw_data.php",
+            citation=(
+                "@article{Geiger2013IJRR, author={Andreas Geiger and Philip Lenz and Christoph Stiller and "
+                "Raquel Urtasun}, title={Vision meets Robotics: The KITTI Dataset}, journal={IJRR}, year={2013}}"
+            ),
+            disable_shuffling=True,
+            metadata=tfds.core.MetadataDict(),
+        )
+
+    def _split_generators(self, dl_manager: tfds.download.DownloadManager):
+        try:
+            root = pathlib.Path(os.fspath(dl_manager.manual_dir))
+        except AssertionError as err:  # tfds raises AssertionError when the folder is absent
+            raise FileNotFoundError(f"kitti_raw: {err}") from None
+        config: KittiRawConfig = self.builder_config
+        check_raw_root(root, [d for drives in config.splits.values() for d in drives])
+        self.info.metadata["config"] = config.content()
+        self.info.metadata["skipped_frames"] = {split: [] for split in config.splits}
+        return {split: self._generate_examples(root, drives, split) for split, drives in config.splits.items()}
+
+    def _generate_examples(self, root: pathlib.Path, drives: Sequence[str], split: str) -> Iterator[tuple[str, dict]]:
+        skipped = self.info.metadata["skipped_frames"][split]
+        for drive in drives:
+            reader = kitti.KittiRaw(root, drive_date(drive), drive)
+            yield from _reader_examples(reader, split, skipped, log_name="kitti_raw")

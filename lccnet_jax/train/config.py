@@ -21,7 +21,7 @@ from lccnet_jax.train.state import SCHEDULES
 
 # The five range models of LCCNet, (max_translation_m, max_rotation_deg).
 RANGES = {1: (1.5, 20.0), 2: (1.0, 10.0), 3: (0.5, 5.0), 4: (0.2, 2.0), 5: (0.1, 1.0)}
-DATASETS = ("lccnet_synthetic", "kitti_odometry", "random", "rig")
+DATASETS = ("lccnet_synthetic", "kitti_odometry", "kitti_raw", "random", "rig")
 # random: noise frames for smoke tests; rig: the frames of one rig listed in data_dir/rig.json (data.rig)
 
 
@@ -132,15 +132,19 @@ def _check_data_dir(c) -> None:
         if not (pathlib.Path(c.data.data_dir).expanduser() / RIG_JSON).is_file():
             raise FileNotFoundError(f"config.data.data_dir = {c.data.data_dir!r}: no {RIG_JSON} for data.dataset='rig'")
         return
-    if c.data.dataset != "kitti_odometry":
+    if c.data.dataset not in ("kitti_odometry", "kitti_raw"):
         return
     from lccnet_jax.data.pipeline import get_builder
 
     builder = get_builder(c.data.dataset, data_dir=pathlib.Path(c.data.data_dir).expanduser(), config=c.data.builder_config or None)
     built = (pathlib.Path(builder.data_dir) / "dataset_info.json").exists()
     manual = pathlib.Path(c.data.manual_dir).expanduser() if c.data.manual_dir else None
-    if not built and (manual is None or not (manual / "sequences").is_dir()):
+    odometry = c.data.dataset == "kitti_odometry"
+    laid_out = manual is not None and ((manual / "sequences").is_dir() if odometry else manual.is_dir())
+    if not built and not laid_out:
+        what = "has no sequences/ folder" if odometry else "is not a folder"
         raise FileNotFoundError(
-            f"config.data: kitti_odometry is not built in {builder.data_dir} and config.data.manual_dir = "
-            f"{c.data.manual_dir!r} has no sequences/ folder; point data.manual_dir at the KITTI odometry folder"
+            f"config.data: {c.data.dataset} is not built in {builder.data_dir} and config.data.manual_dir = "
+            f"{c.data.manual_dir!r} {what}; point data.manual_dir at the KITTI "
+            f"{'odometry folder' if odometry else 'raw folder holding the date folders'}"
         )
