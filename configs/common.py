@@ -53,6 +53,8 @@ def get_config() -> ml_collections.ConfigDict:
     c.data.num_points = 65536  # points per cloud after padding / cropping (KITTI: 131072 keeps every point)
     c.data.resample = "antialias"  # canvas -> input: "antialias" or "original" (the original's resize)
     c.data.jitter = 0.1  # colour jitter strength (train only)
+    c.data.rig_rotation_deg = 0.0  # train only: camera turned about its centre, up to this per axis (data.rig_change)
+    c.data.rig_crop = 0.0  # train only: up to this fraction of each image side cropped (moves the principal point)
     c.data.worker_count = 0  # grain worker processes (0 = in-process)
     c.data.read_threads = 4
 

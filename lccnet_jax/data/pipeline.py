@@ -86,6 +86,7 @@ import numpy as np
 from grain import DataLoaderIterator
 
 from lccnet_jax.data.batch import make_example, stack_batch
+from lccnet_jax.data.rig_change import change_rig, check_rig_change
 from lccnet_jax.errors import ConfigError, DataError
 from lccnet_jax.geometry import CANVAS_HW, check_extrinsic, check_intrinsics
 
@@ -335,9 +336,11 @@ class PrepareExample:
     """Record + generator -> one example of the batch contract (:func:`lccnet_jax.data.batch.make_example`)."""
 
     def __init__(
-        self, *, train: bool, num_points: int, canvas_hw: tuple[int, int], seed: int, jitter: float, name: str
+        self, *, train: bool, num_points: int, canvas_hw: tuple[int, int], seed: int, jitter: float, name: str,
+        rig_rotation_deg: float = 0.0, rig_crop: float = 0.0,
     ):
         self.train = train
+        self.rig_rotation_deg, self.rig_crop = float(rig_rotation_deg), float(rig_crop)
         self.num_points = num_points
         self.canvas_hw = tuple(canvas_hw)
         self.seed = seed
@@ -348,11 +351,14 @@ class PrepareExample:
         index = element["index"]
         if not self.train:
             rng = np.random.default_rng([self.seed, index])
-        image = element["image"]
+        image, points, K, T = element["image"], element["points_cam"], element["K"], element["T_cam_lidar"]
+        if self.train and (self.rig_rotation_deg > 0 or self.rig_crop > 0):
+            image, points, K, T = change_rig(image, points, K, T, rng, max_rotation_deg=self.rig_rotation_deg,
+                                             max_crop=self.rig_crop)
         if self.train and self.jitter > 0:
             image = color_jitter(image, rng, brightness=self.jitter, contrast=self.jitter, saturation=self.jitter)
         try:
-            return make_example(image, element["points_cam"], K=element["K"], T_cam_lidar=element["T_cam_lidar"],
+            return make_example(image, points, K=K, T_cam_lidar=T,
                                 index=index, num_points=self.num_points, canvas_hw=self.canvas_hw, rng=rng)
         except DataError as err:
             raise DataError(f"{self.name}: record {index}: {err}") from None
@@ -449,6 +455,8 @@ def make_dataset(
     jitter: float = 0.1,
     read_threads: int = 4,
     worker_buffer_size: int = 2,
+    rig_rotation_deg: float = 0.0,
+    rig_crop: float = 0.0,
 ) -> DataLoaderIterator:
     """The batch iterator of one split (see the module docstring for the contract).
 
@@ -476,6 +484,11 @@ def make_dataset(
         prepares one whole batch, so this is also the number of batches read
         ahead.
       worker_buffer_size: batches buffered per worker process.
+      rig_rotation_deg, rig_crop: train only: each example's camera turned
+        about its centre by angles up to this many degrees per axis, then
+        cropped by up to this fraction of each side, the cloud and extrinsic
+        moved with it (:func:`lccnet_jax.data.rig_change.change_rig`; before
+        the colour jitter; 0: off).
 
     Returns:
       grain's ``DataLoaderIterator``: ``next`` -> batch dict, ``get_state()`` ->
@@ -497,8 +510,10 @@ def make_dataset(
     stream = grain.IndexSampler(
         num_records=len(records), shuffle=train, seed=int(seed), num_epochs=num_epochs, shard_options=grain.NoSharding()
     )
+    check_rig_change(max_rotation_deg=rig_rotation_deg, max_crop=rig_crop)
     prepare = PrepareExample(
-        train=train, num_points=int(num_points), canvas_hw=tuple(canvas_hw), seed=int(seed), jitter=jitter, name=name
+        train=train, num_points=int(num_points), canvas_hw=tuple(canvas_hw), seed=int(seed), jitter=jitter, name=name,
+        rig_rotation_deg=rig_rotation_deg, rig_crop=rig_crop,
     )
     batches = GlobalBatches(
         records, stream, stream_length=stream_length, prepare=prepare, batch_size=int(batch_size),

@@ -78,6 +78,10 @@ def check_config(c, *, num_devices: int = 1) -> None:
     _positive_int(c, "data.worker_count", allow_zero=True)
     if not 0 <= c.data.jitter < 1:
         _fail("data.jitter", c.data.jitter, "must be in [0, 1)")
+    if not 0 <= c.data.rig_rotation_deg <= 30:
+        _fail("data.rig_rotation_deg", c.data.rig_rotation_deg, "must be in [0, 30] degrees per axis")
+    if not 0 <= c.data.rig_crop < 0.5:
+        _fail("data.rig_crop", c.data.rig_crop, "must be a fraction in [0, 0.5) of each image side")
     _check_data_dir(c)
     # Model and optimiser.
     if not c.model.width > 0:

@@ -369,6 +369,7 @@ def _train_iterator(config, source, mesh, data_state: bytes | None, *, checkpoin
         num_points=config.data.num_points, seed=config.seed, train=True, canvas_hw=tuple(config.data.canvas_hw),
         worker_count=config.data.worker_count, shard_index=jax.process_index(), shard_count=jax.process_count(),
         jitter=config.data.jitter, read_threads=config.data.read_threads,
+        rig_rotation_deg=config.data.rig_rotation_deg, rig_crop=config.data.rig_crop,
     )
     if data_state is not None:
         try:
