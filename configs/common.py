@@ -55,6 +55,9 @@ def get_config() -> ml_collections.ConfigDict:
     c.data.jitter = 0.1  # colour jitter strength (train only)
     c.data.rig_rotation_deg = 0.0  # train only: camera turned about its centre, up to this per axis (data.rig_change)
     c.data.rig_crop = 0.0  # train only: up to this fraction of each image side cropped (moves the principal point)
+    c.data.mix_dataset = ""  # a second TFDS dataset whose train split is mixed into training (validation: the first's)
+    c.data.mix_builder_config = ""  # its builder config
+    c.data.mix_share = 0.0  # its share of the training examples (0 = no mixing)
     c.data.worker_count = 0  # grain worker processes (0 = in-process)
     c.data.read_threads = 4
 

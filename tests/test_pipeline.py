@@ -193,6 +193,31 @@ def test_resume_from_state_repeats_the_uninterrupted_stream():
     _assert_batches_equal(_take(fresh, 5), uninterrupted[4:])
 
 
+# (n_a, n_b, share, k_a, k_b): k_b / k_a = share / (1 - share) * n_a / n_b rounded to whole repeats, by hand.
+@pytest.mark.parametrize("n_a,n_b,share,k_a,k_b", [(154, 1600, 0.5, 10, 1), (10, 3, 0.25, 1, 1), (7, 7, 0.5, 1, 1),
+                                                   (3, 40, 0.9, 1, 1), (100, 10, 0.5, 1, 10)])
+def test_mixed_source_positions_and_share(n_a, n_b, share, k_a, k_b):
+    """Positions are whole repeats of the first source, then of the second (a list built by hand)."""
+    a, b = [("a", i) for i in range(n_a)], [("b", i) for i in range(n_b)]
+    mixed = pipeline.MixedSource(a, b, share=share, name="a+b")
+    assert [mixed[i] for i in range(len(mixed))] == a * k_a + b * k_b
+    assert mixed.share == pytest.approx(k_b * n_b / (k_a * n_a + k_b * n_b))
+    with pytest.raises(IndexError):
+        mixed[len(mixed)]
+
+
+def test_mixed_source_feeds_and_resumes_like_one_source():
+    mixed = pipeline.MixedSource(ArraySource(n=5, seed=1), ArraySource(n=9, seed=2), share=0.5, name="first+second")
+    uninterrupted = _take(_dataset(mixed), 8)
+    it = _dataset(mixed)
+    _take(it, 3)
+    fresh = _dataset(mixed)
+    fresh.set_state(it.get_state())
+    _assert_batches_equal(_take(fresh, 5), uninterrupted[3:])
+    with pytest.raises(ValueError, match="share must be in"):
+        pipeline.MixedSource(ArraySource(n=5), ArraySource(n=5), share=1.0, name="x")
+
+
 def test_train_batches_follow_the_contract_and_copy_the_records():
     source = ArraySource(sizes=[30, 100, 64, 65, 10, 200, 1, 64, 63, 90])
     seen = set()

@@ -78,6 +78,7 @@ import importlib
 import json
 import os
 import sys
+import types
 from collections.abc import Mapping
 
 import cv2
@@ -255,6 +256,48 @@ def color_jitter(
 
 # --------------------------------------------------------------------------
 # grain pieces.
+
+
+class MixedSource:
+    """Two record sources as one, the second making up a fixed share of the positions.
+
+    Positions ``[0, k_a n_a)`` are ``first[i % n_a]`` and the next ``k_b n_b``
+    are ``second[(i - k_a n_a) % n_b]``, with whole repeat counts ``k_a, k_b >= 1``
+    chosen so that the second source's share of the positions is as close as
+    they allow to ``share``; the training shuffle then draws that share of every
+    epoch from ``second``. A plain random-access source (``len``, ``[i]``), so
+    :func:`make_dataset` and its saved states treat it as any other.
+
+    Args:
+      first, second: record sources (e.g. :func:`open_source` of two datasets).
+      share: the second source's share of the positions, in ``(0, 1)``.
+      name: names the mixture in errors and in the iterator state.
+    """
+
+    def __init__(self, first, second, *, share: float, name: str):
+        if not 0.0 < share < 1.0:
+            raise ConfigError(f"the mixed source's share must be in (0, 1), got {share!r}")
+        n_a, n_b = len(first), len(second)
+        if n_a == 0 or n_b == 0:
+            raise DataError(f"{name}: cannot mix an empty source ({n_a} and {n_b} records)")
+        ratio = share / (1.0 - share) * n_a / n_b  # k_b / k_a
+        self._k_a, self._k_b = (1, max(1, round(ratio))) if ratio >= 1 else (max(1, round(1 / ratio)), 1)
+        self._first, self._second, self._n_a, self._n_b = first, second, n_a, n_b
+        self.share = self._k_b * n_b / (self._k_a * n_a + self._k_b * n_b)
+        self.dataset_info = types.SimpleNamespace(name=name)
+
+    def __len__(self) -> int:
+        return self._k_a * self._n_a + self._k_b * self._n_b
+
+    def __repr__(self) -> str:
+        return f"MixedSource({self.dataset_info.name}, {self._k_a} x {self._n_a} + {self._k_b} x {self._n_b})"
+
+    def __getitem__(self, index: int) -> dict:
+        index = int(index)
+        if not 0 <= index < len(self):
+            raise IndexError(f"{self.dataset_info.name}: position {index} out of range for {len(self)}")
+        split = self._k_a * self._n_a
+        return self._first[index % self._n_a] if index < split else self._second[(index - split) % self._n_b]
 
 
 class FrameRecords(grain.RandomAccessDataSource):

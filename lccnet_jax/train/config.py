@@ -78,6 +78,10 @@ def check_config(c, *, num_devices: int = 1) -> None:
     _positive_int(c, "data.worker_count", allow_zero=True)
     if not 0 <= c.data.jitter < 1:
         _fail("data.jitter", c.data.jitter, "must be in [0, 1)")
+    if not 0 <= c.data.mix_share < 1:
+        _fail("data.mix_share", c.data.mix_share, "must be a share in [0, 1)")
+    if c.data.mix_share > 0 and c.data.mix_dataset not in ("lccnet_synthetic", "kitti_odometry", "kitti_raw"):
+        _fail("data.mix_dataset", c.data.mix_dataset, "must name a built TFDS dataset when data.mix_share > 0")
     if not 0 <= c.data.rig_rotation_deg <= 30:
         _fail("data.rig_rotation_deg", c.data.rig_rotation_deg, "must be in [0, 30] degrees per axis")
     if not 0 <= c.data.rig_crop < 0.5:

@@ -49,7 +49,7 @@ from lccnet_jax import checkpoints
 from lccnet_jax.checkpoints.shapes import shape_mismatches
 from lccnet_jax.data import decal_csv
 from lccnet_jax.data.batch import pad_batch
-from lccnet_jax.data.pipeline import make_dataset, open_source
+from lccnet_jax.data.pipeline import MixedSource, make_dataset, open_source
 from lccnet_jax.errors import CheckpointError, NonFiniteTrainingError
 from lccnet_jax.evaluation import metrics as M
 from lccnet_jax.geometry import decalibration_from_params
@@ -98,14 +98,18 @@ def open_sources(config) -> tuple[Any, Any]:
 
         source = RigFrames(config.data.data_dir)
         return source, source
+    data_dir = pathlib.Path(config.data.data_dir).expanduser()
     kwargs = dict(
-        data_dir=pathlib.Path(config.data.data_dir).expanduser(), config=config.data.builder_config or None,
+        data_dir=data_dir, config=config.data.builder_config or None,
         manual_dir=pathlib.Path(config.data.manual_dir).expanduser() if config.data.manual_dir else None,
     )
-    return (
-        open_source(config.data.dataset, split=config.data.train_split, **kwargs),
-        open_source(config.data.dataset, split=config.data.val_split, **kwargs),
-    )
+    train = open_source(config.data.dataset, split=config.data.train_split, **kwargs)
+    if config.data.mix_share > 0:  # a second dataset's train split mixed into training; validation stays the first's
+        mixed = open_source(config.data.mix_dataset, split=config.data.train_split, data_dir=data_dir,
+                            config=config.data.mix_builder_config or None)
+        name = f"{config.data.dataset}+{config.data.mix_dataset}"
+        train = MixedSource(train, mixed, share=config.data.mix_share, name=name)
+    return train, open_source(config.data.dataset, split=config.data.val_split, **kwargs)
 
 
 # --------------------------------------------------------------------------
