@@ -64,6 +64,9 @@ def _flags() -> flags.FlagValues:
     flags.DEFINE_enum("image_source", "own", ["own", "shifted", "blank"], "the image each frame carries: its own, "
                       "another frame's (--image_shift) or a blank one; the cloud and decalibration stay the frame's "
                       "(the image-reliance check, docs/EVALUATION.md)", flag_values=fv)
+    flags.DEFINE_float("rig_rotation_deg", 0.0, "each frame seen by its camera turned by a fixed random rotation up "
+                       "to this many degrees per axis, the truth moved with it (the rig-change check; 0 = off)",
+                       flag_values=fv)
     flags.DEFINE_float("max_translation_m", 1.5, "range of a generated decalibration file", flag_values=fv)
     flags.DEFINE_float("max_rotation_deg", 20.0, "range of a generated decalibration file", flag_values=fv)
     return fv
@@ -92,7 +95,7 @@ def _main(argv) -> int:
         dataset=fv.dataset, split=fv.split, batch_size=fv.batch_size, num_points=inputs.num_points,
         canvas_hw=inputs.canvas_hw, seed=fv.seed, data_dir=fv.data_dir, builder_config=builder_config(fv.dataset, fv.builder_config),
         manual_dir=fv.manual_dir, kitti_root=fv.kitti_root, sequence=fv.sequence, kitti_layout=fv.kitti_layout, num_frames=fv.num_frames,
-        image_source=fv.image_source, image_shift=fv.image_shift)
+        image_source=fv.image_source, image_shift=fv.image_shift, rig_rotation_deg=fv.rig_rotation_deg)
     csv_path = pathlib.Path(fv.decalibration_csv) if fv.decalibration_csv else out_dir / decal_csv.decalibration_filename(
         max_rotation_deg=fv.max_rotation_deg, max_translation_m=fv.max_translation_m)
     params = decal_csv.load_or_create_decalibrations(

@@ -59,6 +59,8 @@ def _flags() -> flags.FlagValues:
     flags.DEFINE_string("kitti_root", None, "read a KITTI folder directly instead", flag_values=fv)
     flags.DEFINE_enum("kitti_layout", "odometry", ["odometry", "object"], "with --kitti_root", flag_values=fv)
     flags.DEFINE_string("sequence", "90", "with --kitti_root: sequence (object: split)", flag_values=fv)
+    flags.DEFINE_float("rig_rotation_deg", 0.0, "each frame's camera turned by a fixed random rotation up to this "
+                       "many degrees per axis, the truth moved with it (0 = off)", flag_values=fv)
     flags.DEFINE_string("out", None, "output folder", flag_values=fv)
     flags.mark_flag_as_required("checkpoints", flag_values=fv)
     flags.mark_flag_as_required("out", flag_values=fv)
@@ -81,7 +83,8 @@ def _one(checkpoint: str, index: int, mode: str, fv) -> dict:
             dataset=fv.dataset, split=fv.split, batch_size=fv.batch_size, num_points=chain.inputs.num_points,
             canvas_hw=chain.inputs.canvas_hw, seed=seed, data_dir=fv.data_dir, builder_config=fv.builder_config,
             kitti_root=fv.kitti_root, sequence=fv.sequence, kitti_layout=fv.kitti_layout,
-            num_frames=fv.num_frames, image_source=mode, image_shift=fv.image_shift)
+            num_frames=fv.num_frames, image_source=mode, image_shift=fv.image_shift,
+            rig_rotation_deg=fv.rig_rotation_deg)
         params = decal_csv.generate_decalibrations(n, max_translation_m=max_t, max_rotation_deg=max_r,
                                                    seed=1000 * index + seed)
         run = ev.evaluate(chain.model, chain.variables, batches, params, ev.EvalOptions(
@@ -149,6 +152,8 @@ def _main(argv) -> int:
             })
     source = (f"{fv.kitti_root} ({fv.kitti_layout} {fv.sequence})" if fv.kitti_root
               else f"{fv.dataset}/{fv.builder_config} {fv.split}")
+    if fv.rig_rotation_deg > 0:
+        source += f", cameras turned up to {fv.rig_rotation_deg:g} deg per axis"
     (out / "reliance.json").write_text(json.dumps(
         {"source": source, "seeds": [int(s) for s in fv.seeds], "image_shift": fv.image_shift, "rows": rows,
          "dependence": dependence}, indent=1))

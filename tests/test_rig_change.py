@@ -176,3 +176,30 @@ def test_pipeline_changes_each_training_rig_consistently_and_never_evaluation():
     np.testing.assert_array_equal(evaluated["image"][0, : HW[0], : HW[1]], source.records[0]["image"])
     with pytest.raises(ConfigError, match="rig crop"):
         pipeline.make_dataset(source, train=True, **{**opts, "rig_crop": 0.7})
+
+
+def test_rotated_rigs_give_each_record_a_fixed_rotation_within_range():
+    """Records (dicts and Frames) keep K and their LiDAR points, and their camera frame moves by the record's own
+    rotation: the same on every read, different between records, within the range (scipy's Euler angles)."""
+    from lccnet_jax.data.record import Frame
+    from lccnet_jax.data.rig_change import RotatedRigs
+
+    source = _Frames()
+    rigs = RotatedRigs(source, max_rotation_deg=5.0, seed=3)
+    rotations = [rigs.rotation(i) for i in range(2)]
+    assert not np.allclose(rotations[0], rotations[1])
+    for i in range(2):
+        R = Rotation.from_matrix(rotations[i]).as_euler("xyz", degrees=True)
+        assert np.all(np.abs(R) <= 5.0 + 1e-4)
+        rec, got = source.records[i], rigs[i]
+        np.testing.assert_allclose(got["T_cam_lidar"][:3, :3], rotations[i], atol=1e-12)
+        np.testing.assert_allclose(got["points_cam"], rec["points_cam"] @ rotations[i].T, rtol=0, atol=1e-4)
+        np.testing.assert_array_equal(got["K"], rec["K"])
+        np.testing.assert_array_equal(rigs[i]["image"], got["image"])
+    r = source.records[0]
+    frame = Frame(image=r["image"], points_lidar=r["points_cam"], reflectance=np.zeros(len(r["points_cam"]), np.float32),
+                  points_cam=r["points_cam"], K=r["K"], T_cam_lidar=r["T_cam_lidar"], sequence="s", frame_id="0")
+    moved = RotatedRigs([frame], max_rotation_deg=5.0, seed=3)[0]
+    np.testing.assert_array_equal(moved.points_lidar, frame.points_lidar)
+    np.testing.assert_allclose(moved.points_cam, rigs[0]["points_cam"], atol=1e-6)
+    np.testing.assert_array_equal(moved.image, rigs[0]["image"])

@@ -25,14 +25,19 @@ A translation of the camera has no such exact form from one image (it needs
 the scene's depth everywhere, with occlusions): the LiDAR mount's translation
 varies only in the synthetic per-scene-rig scenes.
 
-:func:`change_rig` draws both for one training example from its generator.
+:func:`change_rig` draws both for one training example from its generator;
+:class:`RotatedRigs` gives each record of an evaluation source a fixed camera
+rotation of its own (the check that a network follows the camera, not the day).
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 
+from lccnet_jax.data.record import Frame
 from lccnet_jax.errors import ConfigError
 from lccnet_jax.geometry import euler_xyz_to_matrix
 
@@ -136,3 +141,49 @@ def change_rig(
         x0, y0 = int(rng.integers(0, w - width + 1)), int(rng.integers(0, h - height + 1))
         image, K = crop_image(image, K, x0=x0, y0=y0, width=width, height=height)
     return image, points_cam, K, T_cam_lidar
+
+
+class RotatedRigs:
+    """A random-access source whose record ``i`` is seen by its camera turned by a fixed random rotation.
+
+    The evaluation's rig-change check: each record's rotation has angles
+    uniform in ``[-max_rotation_deg, max_rotation_deg]`` per axis, drawn from
+    ``default_rng([seed, i])``, so a record always gets the same one. The
+    image, the cloud and the extrinsic (the truth) move with it
+    (:func:`rotate_camera`); nothing else changes.
+
+    Args:
+      source: ``len(source)`` and ``source[i]`` -> a record dict (``image``,
+        ``points_cam``, ``K``, ``T_cam_lidar``) or a :class:`~lccnet_jax.data.record.Frame`.
+      max_rotation_deg: per axis, degrees (> 0).
+      seed: the draws' seed.
+    """
+
+    def __init__(self, source, *, max_rotation_deg: float, seed: int = 0):
+        check_rig_change(max_rotation_deg=max_rotation_deg, max_crop=0.0)
+        self.source, self.max_rotation_deg, self.seed = source, float(max_rotation_deg), int(seed)
+        self.dataset_info = getattr(source, "dataset_info", None)
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def rotation(self, index: int) -> np.ndarray:
+        """``(3, 3)`` the rotation of record ``index``'s camera."""
+        rng = np.random.default_rng([self.seed, int(index)])
+        return rotation_from_euler_deg(rng.uniform(-self.max_rotation_deg, self.max_rotation_deg, size=3))
+
+    def __getitem__(self, index: int):
+        record = self.source[index]
+        R = self.rotation(index)
+        frame = isinstance(record, Frame)
+        get = (lambda k: getattr(record, k)) if frame else record.__getitem__
+        image, points_cam, T = rotate_camera(get("image"), get("points_cam"), get("K"), get("T_cam_lidar"), R)
+        changed = {"image": image, "points_cam": points_cam, "T_cam_lidar": T}
+        return dataclasses.replace(record, **changed) if frame else {**record, **changed}
+
+    def __iter__(self):
+        for index in range(len(self)):
+            yield self[index]
+
+    def __repr__(self) -> str:
+        return f"RotatedRigs({self.source!r}, max_rotation_deg={self.max_rotation_deg}, seed={self.seed})"

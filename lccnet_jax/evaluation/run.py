@@ -73,6 +73,7 @@ def open_batches(
     num_frames: int = 0,
     image_source: str = "own",
     image_shift: int = 7,
+    rig_rotation_deg: float = 0.0,
 ) -> tuple[int, Iterator[dict]]:
     """``(number of records, batch iterator)`` of an evaluation source, in record order.
 
@@ -85,8 +86,16 @@ def open_batches(
     ``image_source`` / ``image_shift``: each record's own image, the image of
     the record ``image_shift`` further on, or a blank one
     (:class:`lccnet_jax.data.image_source.ImageSource`, the image-reliance check).
+    ``rig_rotation_deg`` > 0: each record seen by its camera turned by a fixed
+    random rotation up to this many degrees per axis, the truth moved with it
+    (:class:`lccnet_jax.data.rig_change.RotatedRigs`, seeded by ``seed``: the
+    rig-change check).
     """
     from lccnet_jax.data.image_source import ImageSource
+    from lccnet_jax.data.rig_change import RotatedRigs
+
+    def rigs(source):
+        return RotatedRigs(source, max_rotation_deg=rig_rotation_deg, seed=seed) if rig_rotation_deg > 0 else source
 
     if kitti_root:
         from lccnet_jax.data import KittiObject, KittiOdometry
@@ -95,7 +104,7 @@ def open_batches(
         if kitti_layout not in readers:
             raise ConfigError(f"kitti_layout must be one of {', '.join(readers)}, got {kitti_layout!r}")
         frames = readers[kitti_layout](pathlib.Path(kitti_root).expanduser(), sequence)
-        frames = ImageSource(frames, image_source, shift=image_shift)
+        frames = ImageSource(rigs(frames), image_source, shift=image_shift)
         return len(frames), frame_batches(frames, batch_size=batch_size, num_points=num_points,
                                           canvas_hw=canvas_hw, seed=seed)
     from lccnet_jax.data.pipeline import make_dataset, open_source
@@ -108,7 +117,7 @@ def open_batches(
     else:
         source = open_source(dataset, data_dir=pathlib.Path(data_dir).expanduser(), config=builder_config,
                              split=split, manual_dir=pathlib.Path(manual_dir).expanduser() if manual_dir else None)
-    source = ImageSource(source, image_source, shift=image_shift)
+    source = ImageSource(rigs(source), image_source, shift=image_shift)
     batches = make_dataset(source, split=split, batch_size=batch_size, num_points=num_points, seed=seed,
                            train=False, canvas_hw=canvas_hw)
     return len(source), batches
