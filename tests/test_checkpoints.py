@@ -184,7 +184,8 @@ def test_training_keeps_the_step_that_loading_calls_best(tmp_path):
 
 def test_one_definition_of_a_complete_step(tmp_path):
     """A folder named by its step with orbax's commit_success.txt is complete, for loading and for the clean-up that
-    opening a workdir for training does; a save cut short (no marker, or a temporary folder) is neither."""
+    opening a workdir for training does; a save cut short (a temporary folder) is removed, and a step folder without
+    the marker (orbax writes it before the rename that names the step) is set aside in .damaged/, not deleted."""
     from lccnet_jax.train.checkpoint import remove_unfinished
 
     root = tmp_path / "checkpoints"
@@ -194,8 +195,10 @@ def test_one_definition_of_a_complete_step(tmp_path):
             (root / name / "commit_success.txt").write_text("")
     assert list(wd.complete_steps(root)) == [3]
     assert wd.resolve_step(tmp_path, "latest") == root / "3"
-    assert sorted(p.name for p in remove_unfinished(root)) == ["4", "5.orbax-checkpoint-tmp"]
-    assert sorted(p.name for p in root.iterdir()) == ["3", "notes"]
+    lines = []
+    assert [p.name for p in remove_unfinished(root, log=lines.append)] == ["5.orbax-checkpoint-tmp"]
+    assert sorted(p.name for p in root.iterdir()) == [".damaged", "3", "notes"]  # 4 lost its marker: kept aside
+    assert (root / ".damaged" / "4").is_dir() and len(lines) == 2 and "4 is damaged: its commit_success.txt" in lines[0]
     with pytest.raises(FileNotFoundError, match="3 has no saved config"):  # the step is read, and holds nothing
         checkpoints.load(tmp_path)
 

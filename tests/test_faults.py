@@ -34,7 +34,7 @@ import numpy as np
 import pytest
 
 from lccnet_jax import checkpoints
-from lccnet_jax.errors import DamagedCheckpointError
+from lccnet_jax.errors import CheckpointError, DamagedCheckpointError
 from lccnet_jax.models import LCCNetTiny
 from lccnet_jax.train.checkpoint import Checkpointer
 from model_fixtures import random_variables, write_training_workdir  # noqa: E402
@@ -107,6 +107,35 @@ def test_resume_skips_a_damaged_newest_step(two_saved_steps, tmp_path, which, ho
     assert len(warnings) == 1 and str(workdir / "checkpoints" / "2") in warnings[0], lines
     assert (workdir / "checkpoints" / ".damaged" / "2").is_dir()  # kept, not deleted
     assert not (workdir / "checkpoints" / "2").exists()
+
+
+@pytest.mark.parametrize("error,named", [
+    (MemoryError(), "MemoryError"), (PermissionError(13, "Permission denied", "/x/state/d/abc"), "Permission denied"),
+    (OSError(5, "Input/output error"), "Input/output error"), (ValueError("sharding does not fit"), "does not fit")])
+def test_an_error_that_is_not_damage_moves_nothing(two_saved_steps, tmp_path, monkeypatch, error, named):
+    """Out of memory, a permission or transient I/O error, a mismatch orbax finds: the restore stops with one
+    error naming it, and every step stays where it was (no .damaged/)."""
+    import orbax.checkpoint as ocp
+
+    root, model, _ = two_saved_steps
+    workdir = tmp_path / "w"
+    shutil.copytree(root, workdir)
+
+    def fail(self, *args, **kwargs):
+        raise error
+
+    monkeypatch.setattr(ocp.CheckpointManager, "restore", fail)
+    lines = []
+    ckpt = Checkpointer(workdir, keep=3, config={}, log=lines.append)
+    try:
+        with pytest.raises(CheckpointError, match="does not read as damaged, so it was left in place") as info:
+            ckpt.restore(jax.eval_shape(lambda: _state(model, 0)))
+    finally:
+        ckpt.close()
+    assert not isinstance(info.value, DamagedCheckpointError)
+    assert named in str(info.value) and "checkpoints/2" in str(info.value)
+    assert sorted(p.name for p in (workdir / "checkpoints").iterdir()) == ["1", "2"]
+    assert not [line for line in lines if "damaged" in line]
 
 
 def test_a_value_changed_after_the_save_is_caught_by_the_digest(two_saved_steps, tmp_path):

@@ -123,9 +123,11 @@ def read_meta(step_dir: PathLike) -> dict:
     path = pathlib.Path(step_dir) / "meta" / "metadata"
     try:
         meta = json.loads(path.read_text())
-    except (OSError, ValueError) as err:
+    except (FileNotFoundError, ValueError) as err:
         raise DamagedCheckpointError(f"checkpoint {step_dir} is damaged: {path} cannot be read "
                                      f"({err.strerror if isinstance(err, OSError) else 'not valid JSON'})") from None
+    except OSError as err:  # a permission or I/O error: says nothing about the file
+        raise CheckpointError(f"checkpoint {step_dir}: {path} cannot be read ({err.strerror or err})") from err
     if not isinstance(meta, dict):
         raise DamagedCheckpointError(f"checkpoint {step_dir} is damaged: {path} holds no record")
     return meta
@@ -148,13 +150,54 @@ def check_digests(step_dir: PathLike, parts: Mapping[str, Any]) -> None:
 _OCDBT_READ = re.compile(r'Error reading "([^"]+)" in OCDBT database at local file "([^"]+)"')
 
 
-def damage_reason(err: BaseException) -> str:
-    """One line saying which file or array of a step could not be read, from an orbax / tensorstore error."""
+# tensorstore status codes that a read of a committed step's files reports when those files are damaged
+# (cut short, overwritten, gone); any other code (PERMISSION_DENIED, RESOURCE_EXHAUSTED, UNAVAILABLE, ...) is not
+# damage of the step.
+DAMAGE_CODES = ("DATA_LOSS", "OUT_OF_RANGE", "NOT_FOUND", "FAILED_PRECONDITION", "INVALID_ARGUMENT")
+# The files orbax reads to restore a step's state, and a training step as a whole (relative to the step folder);
+# one missing is damage.
+STATE_FILES = ("state/_METADATA", "state/manifest.ocdbt")
+REQUIRED_FILES = ("_CHECKPOINT_METADATA", *STATE_FILES, "data/metadata")
+
+
+def _error_chain(err: BaseException) -> list[BaseException]:
     chain, e = [], err
     while e is not None and len(chain) < 8:  # the tensorstore message may sit in a chained cause
         chain.append(e)
         e = e.__cause__ or e.__context__
-    for e in chain:
+    return chain
+
+
+def missing_files(step_dir: PathLike, names: tuple[str, ...] = REQUIRED_FILES) -> list[str]:
+    """The files of ``names`` (default :data:`REQUIRED_FILES`) that a committed step folder lacks."""
+    step_dir = pathlib.Path(step_dir)
+    return [name for name in names if not (step_dir / name).is_file()]
+
+
+def is_damage(err: BaseException, step_dir: PathLike) -> bool:
+    """Whether an error restoring a committed step says that the step's own files are damaged.
+
+    Damage: a tensorstore read of the step's database failing with one of
+    :data:`DAMAGE_CODES`, a JSON file of the step that does not parse, or a
+    file inside the step folder not found. Anything else (out of memory, a
+    permission or transient I/O error, a model or sharding mismatch) is not:
+    it says nothing about the files.
+    """
+    step_dir = pathlib.Path(step_dir).resolve()
+    for e in _error_chain(err):
+        if isinstance(e, json.JSONDecodeError):
+            return True
+        if isinstance(e, FileNotFoundError) and e.filename and pathlib.Path(e.filename).resolve().is_relative_to(step_dir):
+            return True
+        found = _OCDBT_READ.search(str(e))
+        if found and str(e).split(":", 1)[0].strip() in DAMAGE_CODES:
+            return True
+    return False
+
+
+def damage_reason(err: BaseException) -> str:
+    """One line saying which file or array of a step could not be read, from an orbax / tensorstore error."""
+    for e in _error_chain(err):
         text = str(e)
         found = _OCDBT_READ.search(text)
         if found:
@@ -247,9 +290,11 @@ def read_config(step_dir: PathLike) -> dict:
         raise FileNotFoundError(f"{step_dir} has no saved config ({path} missing)")
     try:
         config = json.loads(path.read_text())
-    except (OSError, ValueError) as err:
+    except (FileNotFoundError, ValueError) as err:
         why = err.strerror if isinstance(err, OSError) else "not valid JSON"
         raise DamagedCheckpointError(f"checkpoint {step_dir} is damaged: {path} cannot be read ({why})") from None
+    except OSError as err:  # a permission or I/O error: says nothing about the file
+        raise CheckpointError(f"checkpoint {step_dir}: {path} cannot be read ({err.strerror or err})") from err
     if not isinstance(config, dict):
         raise DamagedCheckpointError(f"checkpoint {step_dir} is damaged: {path} holds no config")
     return config
@@ -306,8 +351,11 @@ def read_variables(step_dir: PathLike) -> dict:
         if (step_dir / "state").is_dir() and (step_dir / COMMIT_FILE).exists():
             raise DamagedCheckpointError(f"checkpoint {step_dir} is damaged: {err}") from None
         raise
-    except (OSError, ValueError, KeyError, TypeError, RuntimeError) as err:
-        raise DamagedCheckpointError(f"checkpoint {step_dir} is damaged: {damage_reason(err)}") from None
+    except Exception as err:  # orbax / tensorstore report a damaged file with any of several types
+        if is_damage(err, step_dir) or missing_files(step_dir, STATE_FILES):
+            raise DamagedCheckpointError(f"checkpoint {step_dir} is damaged: {damage_reason(err)}") from None
+        raise CheckpointError(f"checkpoint {step_dir} could not be read ({damage_reason(err)}); it does not read "
+                              "as damaged") from err
     variables = {"params": restored["params"], "batch_stats": restored["batch_stats"]}
     check_digests(step_dir, variables)
     return variables

@@ -11,9 +11,10 @@ and renames it to ``<step>`` when complete, so a run killed mid-save leaves
 the previous checkpoint intact; old checkpoints are first renamed into
 ``checkpoints/.deleted/`` and then removed, so a kill during a removal never
 leaves a half-deleted step that looks complete. What a killed run left behind
-(temporary folders at the top level and inside step folders, step folders
-without orbax's ``commit_success.txt``, ``.deleted/``) is removed when the
-next run opens the folder, before anything is saved; ``workdir/train.lock``
+(temporary folders at the top level and inside step folders, ``.deleted/``)
+is removed when the next run opens the folder, before anything is saved (a
+step folder that lost orbax's ``commit_success.txt`` after its commit is set
+aside in ``checkpoints/.damaged/`` instead); ``workdir/train.lock``
 (a kernel lock, gone with its process) makes that run first wait for the
 killed one to have exited. A save that cannot be written (disk full, no
 permission) raises :class:`CheckpointWriteError` naming the folder; the
@@ -49,6 +50,7 @@ from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 from lccnet_jax.checkpoints.shapes import shape_mismatches
 from lccnet_jax.checkpoints.workdir import (
     CHECKPOINTS,
+    COMMIT_FILE,
     CONFIG_JSON,
     DIGEST,
     best_step,
@@ -56,6 +58,8 @@ from lccnet_jax.checkpoints.workdir import (
     complete_steps,
     damage_reason,
     is_complete_step,
+    is_damage,
+    missing_files,
     quiet_failed_reads,
     read_meta,
     state_digests,
@@ -198,14 +202,30 @@ def _write_failure(err: BaseException) -> str:
     return first.split(" [tensorstore_spec")[0][:300]
 
 
+def set_aside(checkpoints_dir: PathLike, name: str, reason: str, *, log=None) -> pathlib.Path:
+    """Renames ``checkpoints_dir/name`` into ``.damaged/`` (a new name if one is there), says so; returns the target."""
+    root = pathlib.Path(checkpoints_dir)
+    target = root / DAMAGED / name
+    target.parent.mkdir(exist_ok=True)
+    n = 1
+    while target.exists():
+        target, n = root / DAMAGED / f"{name}.{n}", n + 1
+    (root / name).rename(target)
+    if log is not None:
+        log(f"warning: {reason}; moved to {target}")
+    return target
+
+
 def remove_unfinished(checkpoints_dir: PathLike, *, log=None) -> list[pathlib.Path]:
     """Removes what interrupted saves and removals left in ``checkpoints_dir``; returns the removed paths.
 
     Removed: ``*.orbax-checkpoint-tmp*`` folders (an unfinished save) at the
-    top level and inside step folders, step folders without orbax's
-    ``commit_success.txt`` (orbax writes it just before the rename that makes
-    a step), and everything in ``.deleted/`` (old steps being removed).
-    Call it on one process only, with no save running on this folder.
+    top level and inside step folders, and everything in ``.deleted/`` (old
+    steps being removed). A step folder without orbax's
+    ``commit_success.txt`` is not an unfinished save (orbax writes the marker
+    before the rename that gives a step its name): the marker was lost after
+    the commit, so the step is set aside in ``.damaged/``, not deleted. Call it
+    on one process only, with no save running on this folder.
     """
     root = pathlib.Path(checkpoints_dir)
     if not root.is_dir():
@@ -218,7 +238,7 @@ def remove_unfinished(checkpoints_dir: PathLike, *, log=None) -> list[pathlib.Pa
             doomed.extend(sorted(entry.iterdir()) if entry.is_dir() else [entry])
         elif entry.name.isdigit() and entry.is_dir():
             if not is_complete_step(entry):
-                doomed.append(entry)
+                set_aside(root, entry.name, f"checkpoint {entry} is damaged: its {COMMIT_FILE} is missing", log=log)
             else:
                 doomed.extend(sorted(e for e in entry.iterdir() if TMP_SUFFIX in e.name))
     for path in doomed:
@@ -290,14 +310,7 @@ class Checkpointer:
 
     def _move_damaged(self, step: int, reason: str) -> None:
         """Process 0: renames step ``step`` into ``.damaged/`` (a new name if one is there) and says so."""
-        target = self.directory / DAMAGED / str(step)
-        target.parent.mkdir(exist_ok=True)
-        n = 1
-        while target.exists():
-            target, n = self.directory / DAMAGED / f"{step}.{n}", n + 1
-        (self.directory / str(step)).rename(target)
-        if self._log is not None:
-            self._log(f"warning: {reason}; moved to {target}")
+        set_aside(self.directory, str(step), reason, log=self._log)
 
     def saved_count(self, step: int, name: str) -> int:
         """A count saved with checkpoint ``step`` (0 for a fresh run, or a step saved without it)."""
@@ -382,17 +395,21 @@ class Checkpointer:
     def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, bytes | None, int]:
         """Restores checkpoint ``step`` (default: the newest that reads back) onto ``abstract_state``.
 
-        With no ``step``, a damaged newest step (a file that cannot be read, or
-        values that differ from the digests saved with them) is reported in one
-        line through ``log``, moved to ``checkpoints/.damaged/`` and the step
-        before it is tried, down to the oldest.
+        With no ``step``, a damaged newest step (a file missing, cut short or
+        overwritten, as the reads report it, or values that differ from the
+        digests saved with them; :func:`~lccnet_jax.checkpoints.workdir.is_damage`)
+        is reported in one line through ``log``, moved to
+        ``checkpoints/.damaged/`` and the step before it is tried, down to the
+        oldest. Any other error (out of memory, a permission or transient I/O
+        error, a mismatch) is raised as it is and moves nothing.
 
         Returns:
           ``(state, data_state, step)``.
 
         Raises:
           FileNotFoundError: no checkpoint.
-          CheckpointError: the checkpoint does not fit the model / optimiser of this config.
+          CheckpointError: the checkpoint does not fit the model / optimiser of this config, or
+            could not be read for a reason other than damage (nothing is moved).
           DamagedCheckpointError: the requested step, or every step, is damaged.
         """
         if step is not None:
@@ -413,6 +430,9 @@ class Checkpointer:
         where = self.directory / str(step)
         if step not in self.manager.all_steps():
             raise FileNotFoundError(f"no checkpoint for step {step} in {self.directory}")
+        missing = missing_files(where)
+        if missing:
+            raise DamagedCheckpointError(f"checkpoint {where} is damaged: {', '.join(missing)} missing")
         try:
             with quiet_failed_reads():
                 check_compatible(self.manager, step, abstract_state, where=where)
@@ -422,7 +442,10 @@ class Checkpointer:
         except CheckpointError:
             raise  # damage found by the digests, or a real mismatch with this config's model / optimiser
         except Exception as err:  # orbax / tensorstore report a damaged file with any of several types
-            raise DamagedCheckpointError(f"checkpoint {where} is damaged: {damage_reason(err)}") from None
+            if is_damage(err, where):
+                raise DamagedCheckpointError(f"checkpoint {where} is damaged: {damage_reason(err)}") from None
+            raise CheckpointError(f"checkpoint {where} could not be restored ({damage_reason(err)}); it does not "
+                                  "read as damaged, so it was left in place") from err
         check_digests(where, _parts(restored["state"]))
         data = restored["data"]
         if not isinstance(data, dict) or "iterator" not in data:
