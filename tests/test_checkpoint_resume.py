@@ -252,7 +252,9 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, cache_dir):
     errors = [line for line in proc.stderr.splitlines() if line.startswith("train.py: error:")]
     assert len(errors) == 1 and "3 non-finite steps in a row up to step" in errors[0], proc.stderr[-3000:]
     failed = int(errors[0].split("up to step ")[1].split()[0])
-    assert 7 <= failed <= 10
+    skipped_steps = [int(line.split(":")[0].split()[1]) for line in skipped]
+    assert skipped_steps == [failed - 2, failed - 1, failed] and failed <= 10  # three in a row, the last one stops it
+    assert failed - 2 >= 5  # the first update with the blown-up rate is update 4 (step 5); no step before it skipped
     last = resolve_step(workdir, "latest")
     assert int(last.name) == 4 and str(last) in errors[0]
     _, variables = checkpoints.load(workdir, step="latest")
@@ -261,6 +263,26 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, cache_dir):
     leaves = jax.tree_util.tree_leaves(variables["params"])
     assert all(np.isfinite(v).all() for v in leaves)
     assert max(float(np.abs(v).max()) for v in leaves) < 1e3  # saved before the blow-up
+
+
+NAN_RUN = ("--config.train.checkpoint_every=1", "--config.optim.schedule=multistep", "--config.optim.boundaries=(4,)",
+           "--config.optim.decay_factor=1e34", "--config.train.max_nonfinite_steps=3")
+
+
+def test_a_resume_inside_a_nonfinite_streak_stops_where_the_uninterrupted_run_does(tmp_path, cache_dir):
+    """The count of non-finite steps in a row is saved with each checkpoint: a run stopped two skipped steps into
+    the streak and resumed stops at the same step as the run that was never stopped (not two steps later)."""
+    def failed_step(proc):
+        errors = [line for line in proc.stderr.splitlines() if line.startswith("train.py: error:")]
+        assert proc.returncode == 1 and len(errors) == 1, proc.stdout[-2000:] + proc.stderr[-2000:]
+        return int(errors[0].split("up to step ")[1].split()[0])
+
+    whole = failed_step(run(tmp_path / "whole", cache_dir, "--config.train.steps=12", *NAN_RUN))
+    stopped = run(tmp_path / "cut", cache_dir, f"--config.train.steps={whole - 1}", *NAN_RUN)
+    assert stopped.returncode == 0 and stopped.stdout.count("update skipped") == 2, stopped.stdout[-2000:]
+    resumed = run(tmp_path / "cut", cache_dir, "--config.train.steps=12", *NAN_RUN)
+    assert failed_step(resumed) == whole
+    assert resumed.stdout.count("update skipped") == 1
 
 
 def test_unknown_field_is_an_error(tmp_path, cache_dir):

@@ -403,7 +403,8 @@ def _train_loop(config, state: TrainState, train_iter, train_step, *, schedule, 
     deadline = time.perf_counter() + 60.0 * config.train.time_limit_min if config.train.time_limit_min else math.inf
     log, window, summary = progress.write, _Window(config.train.batch_size), {}
     nonfinite = _NonFiniteSteps(limit=int(config.train.max_nonfinite_steps),
-                                total=checkpointer.saved_count(start, "nonfinite_steps"))
+                                total=checkpointer.saved_count(start, "nonfinite_steps"),
+                                in_a_row=checkpointer.saved_count(start, "nonfinite_in_a_row"))
 
     def to_device(local: dict) -> dict:
         device = {k: local[k] for k in TRAIN_KEYS}
@@ -450,7 +451,7 @@ def _train_loop(config, state: TrainState, train_iter, train_step, *, schedule, 
             log(_validation_line(step, summary))
         if save:
             checkpointer.save(step, state, data_state=data_state, metrics=summary if validate else None,
-                              counts={"nonfinite_steps": nonfinite.total})
+                              counts={"nonfinite_steps": nonfinite.total, "nonfinite_in_a_row": nonfinite.in_a_row})
             log(f"step {step}: checkpoint saved")
             window.restart()  # validation and saving are not training throughput
         if last:
@@ -461,10 +462,14 @@ def _train_loop(config, state: TrainState, train_iter, train_step, *, schedule, 
 
 
 class _NonFiniteSteps:
-    """Counts the steps that applied no update (non-finite cloud, loss or gradients) and stops after ``limit`` in a row."""
+    """Counts the steps that applied no update (non-finite cloud, loss or gradients) and stops after ``limit`` in a row.
 
-    def __init__(self, *, limit: int, total: int):
-        self.limit, self.total, self.in_a_row = max(int(limit), 1), int(total), 0
+    Both counts are saved with each checkpoint and restored on resume, so a run
+    resumed inside a streak stops at the same step as an uninterrupted one.
+    """
+
+    def __init__(self, *, limit: int, total: int, in_a_row: int = 0):
+        self.limit, self.total, self.in_a_row = max(int(limit), 1), int(total), int(in_a_row)
 
     def check(self, metrics: dict, step: int, *, log, checkpointer: Checkpointer) -> bool:
         """True for a finite step; otherwise logs it, counts it and raises after ``limit`` in a row."""
