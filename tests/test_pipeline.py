@@ -433,6 +433,15 @@ def test_corrupt_and_missing_record_files(kitti_data, tmp_path):
             failures.append(str(err))
     assert failures and all("cannot be read or decoded" in f and "kitti_odometry/train: record" in f for f in failures)
     assert all(f"({record_file}, record " in f and "\n" not in f for f in failures)  # the shard file, on one line
+    # The evaluation's wrappers (image replaced, camera turned) keep the dataset's name and its shard layout.
+    from lccnet_jax.data.image_source import ImageSource
+    from lccnet_jax.data.rig_change import RotatedRigs
+
+    wrapped = ImageSource(RotatedRigs(builder.as_data_source("train"), max_rotation_deg=1.0), "blank")
+    with pytest.raises(ValueError, match=r"kitti_odometry/train: record \d+ \(.*array_record.*, record \d+ of it\)"):
+        for _ in pipeline.make_dataset(wrapped, split="train", batch_size=1, num_points=8, seed=0, train=False,
+                                       read_threads=1):
+            pass
 
     record_file.unlink()
     with pytest.raises(FileNotFoundError, match="record files missing"):

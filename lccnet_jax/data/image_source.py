@@ -61,6 +61,9 @@ class ImageSource:
             raise ConfigError(f"image shift {shift} gives each of the {n} records its own image; "
                               "use a shift that is not a multiple of the record count (and >= 2 records)")
         self.source, self.mode, self.shift = source, mode, int(shift)
+        # What the pipeline names a source by, and the TFDS shard layout that its errors name (record_file).
+        self.dataset_info = getattr(source, "dataset_info", None)
+        self.data_source = getattr(source, "data_source", None)
 
     def __len__(self) -> int:
         return len(self.source)

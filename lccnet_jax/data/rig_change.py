@@ -162,7 +162,8 @@ class RotatedRigs:
     def __init__(self, source, *, max_rotation_deg: float, seed: int = 0):
         check_rig_change(max_rotation_deg=max_rotation_deg, max_crop=0.0)
         self.source, self.max_rotation_deg, self.seed = source, float(max_rotation_deg), int(seed)
-        self.dataset_info = getattr(source, "dataset_info", None)
+        self.dataset_info = getattr(source, "dataset_info", None)  # the source's name and shard layout, for errors
+        self.data_source = getattr(source, "data_source", None)
 
     def __len__(self) -> int:
         return len(self.source)
