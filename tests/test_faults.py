@@ -179,6 +179,21 @@ def test_load_picks_the_next_step_and_names_an_asked_for_damaged_one(tmp_path, c
                                   np.asarray(want["params"]["fc1"]["kernel"]))
 
 
+def test_loading_a_damaged_step_prints_nothing_but_its_error(tmp_path):
+    """In a fresh process (as a user's script): the one DamagedCheckpointError, and nothing on stderr (tensorstore's
+    read threads would print 'Event loop is closed' tracebacks after orbax's failed read)."""
+    model = LCCNetTiny()
+    workdir = tmp_path / "run"
+    write_training_workdir(workdir, model, random_variables(model, 1), num_points=300, canvas_hw=(64, 208), step=1)
+    damage(_largest_array_file(workdir / "checkpoints" / "1"), "truncate")
+    script = ("import sys\nfrom lccnet_jax import checkpoints\nfrom lccnet_jax.errors import DamagedCheckpointError\n"
+              f"try:\n    checkpoints.load({str(workdir)!r}, step=1)\n"
+              "except DamagedCheckpointError as err:\n    print('raised:', err)\n")
+    proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.stdout.startswith("raised: checkpoint ") and "is damaged" in proc.stdout, proc.stdout + proc.stderr
+    assert proc.stderr == "", proc.stderr[-3000:]
+
+
 # ----------------------------------------------------------------------------- train.py end to end
 
 

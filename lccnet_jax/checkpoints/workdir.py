@@ -35,6 +35,9 @@ import logging
 import os
 import pathlib
 import re
+import sys
+import tempfile
+import time
 from typing import Any, Mapping
 
 import jax
@@ -361,16 +364,111 @@ def read_variables(step_dir: PathLike) -> dict:
     return variables
 
 
+class CapturedStderr:
+    """Redirects file descriptor 2 into a temporary file between :meth:`start` and :meth:`stop`.
+
+    A failed orbax save prints one traceback per abandoned array write (from
+    tensorstore's threads, at the C level, during the save and while the
+    manager closes). :meth:`stop` replays what was captured when nothing went
+    wrong; after a failure :meth:`divert` keeps it, and what follows until
+    :meth:`stop`, in a log file, so that the run ends with one error line and
+    the details stay readable.
+    """
+
+    def __init__(self):
+        self._saved_fd, self._file = None, None
+
+    def start(self) -> None:
+        sys.stderr.flush()
+        self._file = tempfile.TemporaryFile()
+        self._saved_fd = os.dup(2)
+        os.dup2(self._file.fileno(), 2)
+
+    def divert(self, name: str) -> str | None:
+        """Moves what was captured to ``<tempdir>/name`` and keeps capturing there; returns its path (None: failed)."""
+        if self._saved_fd is None:
+            return None
+        sys.stderr.flush()
+        path = pathlib.Path(tempfile.gettempdir()) / name
+        try:
+            log = open(path, "wb")
+        except OSError:
+            return None
+        self._file.seek(0)
+        log.write(self._file.read())
+        log.flush()
+        os.dup2(log.fileno(), 2)
+        self._file.close()
+        self._file = log
+        return str(path)
+
+    def settle(self, *, quiet_s: float = 1.0, limit_s: float = 10.0) -> None:
+        """Waits until nothing was written for ``quiet_s`` (at most ``limit_s``): tensorstore's threads end."""
+        if self._saved_fd is None:
+            return
+        t0, last, since = time.monotonic(), -1, time.monotonic()
+        while time.monotonic() - t0 < limit_s:
+            size = os.fstat(self._file.fileno()).st_size
+            if size != last:
+                last, since = size, time.monotonic()
+            elif time.monotonic() - since >= quiet_s:
+                return
+            time.sleep(0.1)
+
+    def stop(self, *, replay: bool, keep=None) -> None:
+        """Restores fd 2; with ``replay``, writes what was captured to it (``keep(bytes) -> bytes`` first, if given)."""
+        if self._saved_fd is None:
+            return
+        sys.stderr.flush()
+        os.dup2(self._saved_fd, 2)
+        os.close(self._saved_fd)
+        self._saved_fd = None
+        if replay and not self._file.closed:
+            self._file.seek(0)
+            data = self._file.read()
+            if keep is not None:
+                data = keep(data)
+            view = memoryview(data)
+            while view:
+                view = view[os.write(2, view):]
+        self._file.close()
+
+
+# The pieces of what tensorstore's read threads print when they finish after orbax's event loop has closed on a
+# failed read: a "RuntimeError: Event loop is closed" traceback per thread, their lines interleaved.
+_CLOSED_LOOP_PIECES = re.compile(
+    rb"Traceback \(most recent call last\):|File \"[^\"]*asyncio[^\"]*\", line \d+, in \w+|self\._check_closed\(\)"
+    rb"|raise RuntimeError\('Event loop is closed'\)|RuntimeError:|Event loop is closed")
+
+
+def _without_closed_loop_tracebacks(data: bytes) -> bytes:
+    """``data`` less its lines made only of :data:`_CLOSED_LOOP_PIECES` (and blanks)."""
+    return b"".join(line for line in data.splitlines(keepends=True) if _CLOSED_LOOP_PIECES.sub(b"", line).strip())
+
+
 class quiet_failed_reads:
-    """Silences asyncio's report of orbax's abandoned read tasks while a damaged step fails to read."""
+    """Keeps a damaged step's failed read to its one error.
+
+    Silences asyncio's report of orbax's abandoned read tasks and captures fd 2
+    while the read runs; when it fails, waits until tensorstore's remaining
+    reads have finished (they print ``RuntimeError: Event loop is closed``
+    tracebacks once orbax's loop is gone) and drops those tracebacks. Anything
+    else written meanwhile is passed on.
+    """
 
     def __enter__(self):
         self._log = logging.getLogger("asyncio")
         self._filter = logging.Filter("\0")  # passes no logger's records
         self._log.addFilter(self._filter)
+        self._capture = CapturedStderr()
+        self._capture.start()
         return self
 
-    def __exit__(self, *exc):
-        self._log.removeFilter(self._filter)
+    def __exit__(self, exc_type, *exc):
+        try:
+            if exc_type is not None:
+                self._capture.settle(quiet_s=0.5, limit_s=5.0)
+            self._capture.stop(replay=True, keep=_without_closed_loop_tracebacks if exc_type is not None else None)
+        finally:
+            self._log.removeFilter(self._filter)
         return False
-

@@ -39,7 +39,6 @@ import os
 import pathlib
 import re
 import sys
-import tempfile
 import time
 from typing import Any
 
@@ -60,6 +59,7 @@ from lccnet_jax.checkpoints.workdir import (
     is_complete_step,
     is_damage,
     missing_files,
+    CapturedStderr,
     quiet_failed_reads,
     read_meta,
     state_digests,
@@ -99,72 +99,6 @@ class _KeepBest(pp.PreservationPolicy):
     def should_preserve(self, checkpoints, *, context) -> list[bool]:
         best = best_step({c.step: val_score(c.metrics) for c in checkpoints if val_score(c.metrics) is not None})
         return [c.step == best for c in checkpoints]
-
-
-class _CapturedStderr:
-    """Redirects file descriptor 2 into a temporary file between :meth:`start` and :meth:`stop`.
-
-    A failed orbax save prints one traceback per abandoned array write (from
-    tensorstore's threads, at the C level, during the save and while the
-    manager closes). :meth:`stop` replays what was captured when nothing went
-    wrong; after a failure :meth:`divert` keeps it, and what follows until
-    :meth:`stop`, in a log file, so that the run ends with one error line and
-    the details stay readable.
-    """
-
-    def __init__(self):
-        self._saved_fd, self._file = None, None
-
-    def start(self) -> None:
-        sys.stderr.flush()
-        self._file = tempfile.TemporaryFile()
-        self._saved_fd = os.dup(2)
-        os.dup2(self._file.fileno(), 2)
-
-    def divert(self, name: str) -> str | None:
-        """Moves what was captured to ``<tempdir>/name`` and keeps capturing there; returns its path (None: failed)."""
-        if self._saved_fd is None:
-            return None
-        sys.stderr.flush()
-        path = pathlib.Path(tempfile.gettempdir()) / name
-        try:
-            log = open(path, "wb")
-        except OSError:
-            return None
-        self._file.seek(0)
-        log.write(self._file.read())
-        log.flush()
-        os.dup2(log.fileno(), 2)
-        self._file.close()
-        self._file = log
-        return str(path)
-
-    def settle(self, *, quiet_s: float = 1.0, limit_s: float = 10.0) -> None:
-        """Waits until nothing was written for ``quiet_s`` (at most ``limit_s``): tensorstore's threads end."""
-        if self._saved_fd is None:
-            return
-        t0, last, since = time.monotonic(), -1, time.monotonic()
-        while time.monotonic() - t0 < limit_s:
-            size = os.fstat(self._file.fileno()).st_size
-            if size != last:
-                last, since = size, time.monotonic()
-            elif time.monotonic() - since >= quiet_s:
-                return
-            time.sleep(0.1)
-
-    def stop(self, *, replay: bool) -> None:
-        if self._saved_fd is None:
-            return
-        sys.stderr.flush()
-        os.dup2(self._saved_fd, 2)
-        os.close(self._saved_fd)
-        self._saved_fd = None
-        if replay and not self._file.closed:
-            self._file.seek(0)
-            view = memoryview(self._file.read())
-            while view:
-                view = view[os.write(2, view):]
-        self._file.close()
 
 
 def _manager(directory: PathLike, *, keep: int = 3, read_only: bool = False) -> ocp.CheckpointManager:
@@ -343,7 +277,7 @@ class Checkpointer:
         # exception was never retrieved"); the one CheckpointWriteError below reports them instead.
         asyncio_log = logging.getLogger("asyncio")
         asyncio_log.addFilter(_DROP_ALL)
-        captured = _CapturedStderr()
+        captured = CapturedStderr()
         try:
             captured.start()  # orbax and tensorstore print each failed array write; kept, and replayed on success
             self.manager.save(
@@ -382,7 +316,7 @@ class Checkpointer:
             done = complete_steps(self.directory)
             last = f"{done[max(done)]}" if done else "none"
             log = captured.divert(f"lccnet_failed_save_step{int(step)}_{os.getpid()}.log")
-            self._capture, captured = captured, _CapturedStderr()  # close() ends the capture
+            self._capture, captured = captured, CapturedStderr()  # close() ends the capture
             raise CheckpointWriteError(
                 f"could not write checkpoint step {int(step)} in {self.directory}: {_write_failure(err)}. "
                 f"Training stopped; the last complete checkpoint is {last}"
