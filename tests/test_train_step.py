@@ -307,6 +307,12 @@ def test_feature_match_term_is_added_and_does_not_change_the_prediction(tiny):
     _, metrics = matched(state, distributed.global_batch({k: batch[k] for k in step_lib.TRAIN_KEYS}, mesh), LR)
     np.testing.assert_allclose(float(metrics["loss_match"]), match, rtol=1e-4)
     np.testing.assert_allclose(float(metrics["loss"]), pose + 0.7 * match, rtol=1e-4)
+    # In train mode the main path's prediction and its BatchNorm update are those of the model without matching.
+    (t_plain, q_plain), upd_plain = model.apply(variables, rgb, depth, train=True, mutable=["batch_stats"])
+    np.testing.assert_allclose(np.asarray(t), np.asarray(t_plain), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(q), np.asarray(q_plain), rtol=1e-5, atol=1e-6)
+    for a, b in zip(jax.tree_util.tree_leaves(upd["batch_stats"]), jax.tree_util.tree_leaves(upd_plain["batch_stats"])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
     eval_plain = model.apply(variables, rgb, depth, train=False)
     eval_matched, _ = model.apply(variables, rgb, depth, train=False, depth_match=depth_true, mutable=["features"])
     for a, b in zip(eval_plain, eval_matched):

@@ -132,8 +132,9 @@ class LCCNet(nn.Module):
             train: BatchNorm batch statistics; pass ``mutable=["batch_stats"]``.
             depth_match: optional ``(B, H, W, 1)`` second depth image (the
                 calibrated one, for :func:`lccnet_jax.losses.feature_match_loss`):
-                it goes through the depth tower in the same batch as ``depth``,
-                and the tower outputs ``f_rgb`` and ``f_depth_match``
+                it goes through the depth tower with the tower's running
+                BatchNorm statistics (never its batch statistics, which stay
+                ``depth``'s own), and the tower outputs ``f_rgb`` and ``f_depth_match``
                 ``(B, h, w, C)`` are sown into the ``"features"`` collection
                 (pass ``mutable=[..., "features"]``). The prediction uses ``depth`` only.
 
@@ -151,13 +152,14 @@ class LCCNet(nn.Module):
             bn_axis_name=self.bn_axis_name, dtype=self.dtype,
         )
         f_rgb = tower(stem="rgb", name="rgb_encoder")(rgb, train=train)
-        if depth_match is None:
-            f_depth = tower(stem="depth", name="depth_encoder")(depth, train=train)
-        else:
+        depth_tower = tower(stem="depth", name="depth_encoder")
+        f_depth = depth_tower(depth, train=train)
+        if depth_match is not None:
             if depth_match.shape != depth.shape:
                 raise ValueError(f"depth_match must have depth's shape {depth.shape}, got {depth_match.shape}")
-            both = tower(stem="depth", name="depth_encoder")(jnp.concatenate([depth, depth_match]), train=train)
-            f_depth, f_match = jnp.split(both, 2)
+            # The same tower with its running statistics: the main path's batch statistics (and their update)
+            # stay those of ``depth`` alone, so the prediction does not change with the matching loss on.
+            f_match = depth_tower(depth_match, train=False)
             self.sow("features", "f_rgb", f_rgb)
             self.sow("features", "f_depth_match", f_match)
 
