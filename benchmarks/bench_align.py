@@ -40,7 +40,7 @@ from lccnet_jax.align.search import refine_from_guess
 from lccnet_jax.evaluation import metrics as M
 from lccnet_jax.geometry import init_from_params
 
-SUCCESS_CM, SUCCESS_DEG = 2.0, 0.2
+ALIGNED_CM, ALIGNED_DEG = 2.0, 0.2  # a trial that reached the alignment's optimum (not the end-to-end M.SUCCESS_*)
 
 
 def _synthetic(frames: int):
@@ -59,12 +59,6 @@ def _kitti(root: str, frame_ids: str = ""):
     return [f.image for f in fr], [f.points_lidar for f in fr], fr[0].K, fr[0].T_cam_lidar
 
 
-def _error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
-    """Et (cm) and ER (deg) of ``T_true @ inv(T_est)``: the project's error rule (``evaluation.metrics``)."""
-    errors = M.error_metrics(M.residual_from_extrinsics(T_true, T_est))
-    return float(errors[M.METRICS.index("Et_cm")]), float(errors[M.METRICS.index("ER_deg")])
-
-
 def _trials(data, starts: np.ndarray, first: int = 0, **options) -> dict:
     images, clouds, K, T_true = data
     init, final, times = [], [], []
@@ -73,13 +67,13 @@ def _trials(data, starts: np.ndarray, first: int = 0, **options) -> dict:
         t0 = time.perf_counter()
         res, _ = refine_from_guess(images, clouds, K, T_init, **options)
         times.append(time.perf_counter() - t0)
-        init.append(_error(T_init, T_true))
-        final.append(_error(res.T_cam_lidar, T_true))
+        init.append(tuple(M.extrinsic_error(T_true, T_init)))
+        final.append(tuple(M.extrinsic_error(T_true, res.T_cam_lidar)))
         print(f"  trial {first + k:3d}: start {init[-1][0]:6.2f} cm {init[-1][1]:.3f} deg -> "
               f"{final[-1][0]:6.3f} cm {final[-1][1]:.4f} deg  ({times[-1]:.1f} s)  "
               f"correction {np.round(res.correction * np.r_[[100] * 3, [np.degrees(1)] * 3], 2).tolist()} (cm, deg)", flush=True)
     final = np.asarray(final)
-    ok = (final[:, 0] <= SUCCESS_CM) & (final[:, 1] <= SUCCESS_DEG)
+    ok = (final[:, 0] <= ALIGNED_CM) & (final[:, 1] <= ALIGNED_DEG)
     return {
         "trials": len(starts),
         "median_cm": float(np.median(final[:, 0])), "median_deg": float(np.median(final[:, 1])),
@@ -185,7 +179,7 @@ def main() -> None:
         fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
         ax.plot([50 * s for s in levels], [100 * r for r in out["success_rate"]], "o-")
         ax.set_xlabel("start error per axis: +-X cm and +-X/10 deg (uniform)")
-        ax.set_ylabel(f"trials within {SUCCESS_CM:g} cm / {SUCCESS_DEG:g} deg (%)")
+        ax.set_ylabel(f"trials within {ALIGNED_CM:g} cm / {ALIGNED_DEG:g} deg (%)")
         ax.set_ylim(-5, 105)
         ax.set_title(f"refine_extrinsic basin, {a.frames or 10} synthetic frames, {a.trials_per_level} trials/point")
         ax.grid(alpha=0.3)

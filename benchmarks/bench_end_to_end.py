@@ -31,18 +31,11 @@ from lccnet_jax.evaluation import metrics as M
 from lccnet_jax.evaluation.calibration import calibrate, refine_geometrically
 from lccnet_jax.geometry import init_from_params
 
-SUCCESS_CM, SUCCESS_DEG = 5.0, 0.3
 
 
 def _in_basin(T_est: np.ndarray, T_true: np.ndarray) -> bool:
     """Every axis of ``T_true @ inv(T_est)`` inside the alignment's basin (``evaluation.metrics.in_basin``)."""
     return bool(M.in_basin(M.error_metrics(M.residual_from_extrinsics(T_true, T_est))))
-
-
-def _error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
-    """Et (cm) and ER (deg) of ``T_true @ inv(T_est)``: the project's error rule (``evaluation.metrics``)."""
-    errors = M.error_metrics(M.residual_from_extrinsics(T_true, T_est))
-    return float(errors[M.METRICS.index("Et_cm")]), float(errors[M.METRICS.index("ER_deg")])
 
 
 def main() -> None:
@@ -80,10 +73,12 @@ def main() -> None:
         t1 = time.perf_counter()
         T_both = np.asarray(refine_geometrically(images, scans, K, T_net, search_deg=a.search_deg)["refined"]["T_cam_lidar"])
         t2 = time.perf_counter()
-        row = {"start": _error(T_init, T_true), "network": _error(T_net, T_true), "network+align": _error(T_both, T_true),
+        row = {"start": tuple(M.extrinsic_error(T_true, T_init)), "network": tuple(M.extrinsic_error(T_true, T_net)),
+               "network+align": tuple(M.extrinsic_error(T_true, T_both)),
                "network_in_basin": _in_basin(T_net, T_true), "network_s": t1 - t0, "align_s": t2 - t1}
         if not a.no_align_alone:
-            row["align alone"] = _error(refine_geometrically(images, scans, K, T_init, search_deg=a.search_deg)["refined"]["T_cam_lidar"], T_true)
+            T_alone = refine_geometrically(images, scans, K, T_init, search_deg=a.search_deg)["refined"]["T_cam_lidar"]
+            row["align alone"] = tuple(M.extrinsic_error(T_true, T_alone))
         rows.append(row)
         print(f"start {k:2d}: " + "  ".join(f"{name} {row[name][0]:6.1f} cm {row[name][1]:6.2f} deg"
                                           for name in ("start", "network", "network+align", "align alone") if name in row)
@@ -94,11 +89,11 @@ def main() -> None:
     for name in ("network", "network+align", "align alone"):
         if name in rows[0]:
             e = np.array([r[name] for r in rows])
-            ok = (e[:, 0] <= SUCCESS_CM) & (e[:, 1] <= SUCCESS_DEG)
+            ok = (e[:, 0] <= M.SUCCESS_CM) & (e[:, 1] <= M.SUCCESS_DEG)
             out[name] = {"median_cm": float(np.median(e[:, 0])), "median_deg": float(np.median(e[:, 1])),
                          "success_rate": float(ok.mean())}
             print(f"{name}: median {out[name]['median_cm']:.1f} cm / {out[name]['median_deg']:.2f} deg, "
-                  f"{100 * ok.mean():.0f} % within {SUCCESS_CM:g} cm / {SUCCESS_DEG:g} deg")
+                  f"{100 * ok.mean():.0f} % within {M.SUCCESS_CM:g} cm / {M.SUCCESS_DEG:g} deg")
     basin = float(np.mean([r["network_in_basin"] for r in rows]))
     out["network"]["in_basin_rate"] = basin
     print(f"network: {100 * basin:.0f} % of the starts inside {M.BASIN_CM:g} cm / {M.BASIN_DEG:g} deg on every axis")

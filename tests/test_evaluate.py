@@ -86,6 +86,21 @@ def test_residual_from_extrinsics_equals_chain_residual():
     np.testing.assert_allclose(M.residual_from_extrinsics(T_true, T_hat), np.linalg.inv(G) @ G_hat, atol=1e-12)
 
 
+def test_extrinsic_error_is_the_residuals_translation_and_angle():
+    """Et (cm) and ER (deg) of T_true @ inv(T_hat) against numpy / scipy, broadcast over leading axes."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    T_true, T_hat = _random_E(rng, 5), _random_E(rng, 5)
+    got = M.extrinsic_error(T_true, T_hat)
+    E = T_true @ np.linalg.inv(T_hat)
+    np.testing.assert_allclose(got[:, 0], 100 * np.linalg.norm(E[:, :3, 3], axis=-1), rtol=1e-9)
+    np.testing.assert_allclose(got[:, 1], np.rad2deg(Rotation.from_matrix(E[:, :3, :3]).magnitude()), atol=1e-6)
+    one = M.extrinsic_error(T_true[0], T_hat)  # one truth against five estimates
+    assert one.shape == (5, 2)
+    np.testing.assert_allclose(one[0], got[0], rtol=1e-12)
+
+
 def test_correction_slopes_against_scipy_linregress():
     from scipy import stats
 

@@ -31,7 +31,7 @@ from lccnet_jax.data.batch import make_example, pad_batch, stack_examples
 from lccnet_jax.data.kitti import EGO_HALF_EXTENT_M, outside_ego_box
 from lccnet_jax.errors import DataError
 from lccnet_jax.evaluation import report
-from lccnet_jax.evaluation.metrics import METRICS, MIN_VISIBLE_POINTS, error_metrics, residual_from_extrinsics
+from lccnet_jax.evaluation.metrics import MIN_VISIBLE_POINTS, extrinsic_error
 from lccnet_jax.geometry import (
     NEAR_PLANE_M,
     check_extrinsic,
@@ -53,12 +53,6 @@ def _rotation_summary(T: np.ndarray) -> dict:
     rpy = np.rad2deg(np.asarray(roll_pitch_yaw(jnp.asarray(T, jnp.float32)), np.float64))
     return {"T_cam_lidar": T.tolist(), "translation_m": T[:3, 3].tolist(), "quaternion_wxyz": q.tolist(),
             "roll_pitch_yaw_deg": rpy.tolist()}
-
-
-def _deviation(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
-    """``(..., 2)``: Et (cm) and ER (deg) of the residual ``T_a @ inv(T_b)`` (the project's error rule; axes broadcast)."""
-    errors = error_metrics(residual_from_extrinsics(T_a, T_b))
-    return np.stack([errors[..., METRICS.index("Et_cm")], errors[..., METRICS.index("ER_deg")]], axis=-1)
 
 
 def _check_frames(images, scans, K, T_init, names) -> tuple[list[str], np.ndarray, np.ndarray]:
@@ -143,7 +137,7 @@ def _run_chain(model, stacked_variables, examples, *, batch_size, resample) -> n
 
 def _frames_and_spread(T_last: np.ndarray, final: np.ndarray, kept) -> tuple[list[dict], dict]:
     """Per-frame rows (estimate, deviation from the median) and the spread of the last stage's ``(F, 4, 4)`` estimates."""
-    dev = _deviation(T_last, final)  # (F, 2)
+    dev = extrinsic_error(T_last, final)  # (F, 2)
     frames = [
         {"frame": name, "visible_points": vis, **_rotation_summary(T_last[i]),
          "deviation_from_median_cm": dev[i, 0], "deviation_from_median_deg": dev[i, 1]}
@@ -202,7 +196,7 @@ def calibrate(
     per_stage = np.asarray(multi_frame_median(jnp.asarray(T_hat, jnp.float32)), np.float64)
     final = per_stage[-1]  # the last stage's multi-frame median
     frames, spread = _frames_and_spread(T_hat[-1], final, kept)
-    change_cm, change_deg = map(float, _deviation(final, T_init))
+    change_cm, change_deg = map(float, extrinsic_error(final, T_init))
     return {
         "calibrated": _rotation_summary(final),
         "initial": _rotation_summary(T_init),
@@ -275,7 +269,7 @@ def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarra
     keep_start = bool(np.isfinite(conv.objective_start) and conv.objective_end > conv.objective_start)
     T_begin = T_start if found is None else np.asarray(found.T_cam_lidar, np.float64)  # where the alignment began
     T = T_begin if keep_start else T_result
-    change_cm, change_deg = map(float, _deviation(T, T_start))
+    change_cm, change_deg = map(float, extrinsic_error(T, T_start))
     out = {
         "refined": _rotation_summary(T),
         "change_from_start": {"translation_cm": change_cm, "rotation_deg": change_deg},

@@ -37,6 +37,7 @@ STATISTICS = ("mean", "median", "std")
 AXES = ("tx", "ty", "tz", "rx", "ry", "rz")
 MIN_VISIBLE_POINTS = 10  # frames with this many initially visible points or fewer are skipped
 BASIN_CM, BASIN_DEG = 30.0, 3.0  # the edge alignment's basin, per axis (:func:`in_basin`)
+SUCCESS_CM, SUCCESS_DEG = 5.0, 0.3  # an end-to-end calibration that succeeded (network + alignment), Et and ER
 
 
 @jax.jit
@@ -166,6 +167,12 @@ def residual_from_extrinsics(T_cam_lidar_true: np.ndarray, T_cam_lidar_hat: np.n
     T_true = np.asarray(T_cam_lidar_true, np.float64)
     T_hat = np.asarray(T_cam_lidar_hat, np.float64)
     return T_true @ np.linalg.inv(T_hat)
+
+
+def extrinsic_error(T_cam_lidar_true: np.ndarray, T_cam_lidar_hat: np.ndarray) -> np.ndarray:
+    """``(..., 2)``: Et (cm) and ER (deg) of the residual ``T_true @ inv(T_hat)`` (the project's error rule; axes broadcast)."""
+    errors = error_metrics(residual_from_extrinsics(T_cam_lidar_true, T_cam_lidar_hat))
+    return np.stack([errors[..., METRICS.index("Et_cm")], errors[..., METRICS.index("ER_deg")]], axis=-1)
 
 
 def metrics_dict(row: np.ndarray) -> dict[str, float]:
