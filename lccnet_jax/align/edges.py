@@ -255,3 +255,20 @@ def _canny_distance(blurred: np.ndarray, edge_percentile: float) -> np.ndarray:
         else:
             out.append(cv2.distanceTransform((~channel).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE))
     return np.stack(out, -1)
+
+
+def pad_point_sets(arrays, *, size: int | None = None, minimum: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Point sets of different lengths as one ``(F, n, 3)`` float32 array (zero rows after each set) and ``(F, n)`` validity.
+
+    ``n`` is ``size`` when given (longer sets keep their first ``size`` points), else the smallest power of two
+    that holds the longest set and is at least ``minimum`` (few compiled shapes).
+    """
+    if size is None:
+        size = max(minimum, 1 << int(np.ceil(np.log2(max(max((len(a) for a in arrays), default=1), 1)))))
+    out = np.zeros((len(arrays), size, 3), np.float32)
+    valid = np.zeros((len(arrays), size), bool)
+    for i, a in enumerate(arrays):
+        a = np.asarray(a)[:size, :3]
+        out[i, : len(a)] = a
+        valid[i, : len(a)] = True
+    return out, valid

@@ -38,7 +38,13 @@ import numpy as np
 import optax
 
 from lccnet_jax.align import objective as obj
-from lccnet_jax.align.edges import edge_distance_field, grey_image, lidar_edge_points, lidar_silhouette_segments
+from lccnet_jax.align.edges import (
+    edge_distance_field,
+    grey_image,
+    lidar_edge_points,
+    lidar_silhouette_segments,
+    pad_point_sets,
+)
 from lccnet_jax.errors import ConfigError, DataError
 from lccnet_jax.geometry import check_extrinsic, check_intrinsics, project_points, transform_points, visible_mask
 
@@ -167,17 +173,6 @@ def _check_inputs(images, clouds, K):
     return K, (int(hw[0]), int(hw[1]))
 
 
-def _pad(arrays: list[np.ndarray], minimum: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(F, n, 3)`` zero-padded points and ``(F, n)`` validity, ``n`` a power of two (few compilations)."""
-    n = max(minimum, 1 << int(np.ceil(np.log2(max(max(len(a) for a in arrays), 1)))))
-    out = np.zeros((len(arrays), n, 3), np.float32)
-    valid = np.zeros((len(arrays), n), bool)
-    for i, a in enumerate(arrays):
-        out[i, : len(a)] = a
-        valid[i, : len(a)] = True
-    return out, valid
-
-
 def _prepare_frame(i, cloud, K, T_init, hw, view_margin, samples):
     """Silhouettes (``(M, S, 3)`` samples, their kinds) and the scan, both cropped to the view of ``T_init`` widened
     by ``view_margin``."""
@@ -208,7 +203,7 @@ def _views_padded(points, T, K, *, image_hw, margin):
 
 def _views(points, T_init, K, hw, margin):
     """Masks (near the view of ``T_init`` widened by ``margin``, strictly in view); one compilation per power-of-two size."""
-    padded, _ = _pad([points], 1024)
+    padded, _ = pad_point_sets([points], minimum=1024)
     near, strict = _views_padded(jnp.asarray(padded[0]), jnp.asarray(T_init, jnp.float32), jnp.asarray(K, jnp.float32),
                                  image_hw=hw, margin=float(margin))
     n = len(points)
@@ -284,7 +279,7 @@ def _prepare_frames(clouds, K, T_init, hw, view_margin, samples) -> _Frames:
     onehot = np.zeros(edge_valid.shape + (2,), np.float32)
     for f, p in enumerate(prepared):
         onehot[f, np.arange(len(p[1])), p[1]] = 1.0
-    cloud, cloud_valid = _pad([p[2] for p in prepared], 4096)
+    cloud, cloud_valid = pad_point_sets([p[2] for p in prepared], minimum=4096)
     return _Frames(edge_pts, edge_samples, edge_valid, onehot, cloud, cloud_valid)
 
 

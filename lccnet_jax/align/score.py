@@ -1,4 +1,4 @@
-"""A calibration-quality score that needs no ground truth (host: numpy + OpenCV).
+"""A calibration-quality score that needs no ground truth (host: numpy + OpenCV; :func:`mean_gradient_at` is jnp).
 
 At a correct extrinsic, LiDAR silhouettes project onto image edges. The
 score is the mean image-gradient magnitude at the projected silhouette
@@ -25,11 +25,13 @@ Definitions (what the functions compute, exactly):
 from __future__ import annotations
 
 import cv2
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from lccnet_jax.align.edges import lidar_edge_points
 from lccnet_jax.errors import DataError
-from lccnet_jax.geometry import check_extrinsic, check_intrinsics, project_points, transform_points_np, visible_mask
+from lccnet_jax.geometry import check_extrinsic, check_intrinsics, project_points, transform_points, visible_mask
 
 
 def gradient_magnitude(image_rgb: np.ndarray) -> np.ndarray:
@@ -87,10 +89,34 @@ def edge_alignment_score(
         raise DataError(f"edge_points must be (M, 3), got shape {edge_points.shape}")
     grad = gradient_magnitude(image_rgb)
     H, W = grad.shape
-    uv, z = project_points(transform_points_np(T, edge_points), K)
-    inside = visible_mask(uv, z, image_hw=(H, W))
-    if not inside.any():
+    mean, count = mean_gradient_at(edge_points, np.ones(len(edge_points), bool), grad, T, K)
+    if int(count) == 0:
         raise DataError(f"edge_alignment_score: none of the {len(edge_points)} silhouette points projects into the "
                         f"{H}x{W} image")
-    u, v = np.floor(uv[inside]).astype(np.int64).T
-    return float(grad[v, u].mean() / max(float(grad.mean()), 1e-12))
+    return float(mean) / max(float(grad.mean()), 1e-12)
+
+
+@jax.jit
+def mean_gradient_at(points_lidar, valid, gradient, T_cam_lidar, K) -> tuple[jax.Array, jax.Array]:
+    """Mean of ``gradient`` at the pixels of the visible points of a cloud under ``T_cam_lidar``, and their count.
+
+    Pure ``jnp`` (the rotation search scores many poses with it).
+
+    Args:
+      points_lidar: ``(N, 3)`` LiDAR-frame points, metres; valid: ``(N,)`` bool.
+      gradient: ``(H, W)`` image (e.g. :func:`gradient_magnitude`).
+      T_cam_lidar: ``(4, 4)``; K: ``(3, 3)``.
+
+    Returns:
+      ``(mean, count)`` (mean 0 when no point is visible): each point reads the pixel it falls in (floor of its
+      projection), the visibility rule is :func:`lccnet_jax.geometry.visible_mask`.
+    """
+    gradient = jnp.asarray(gradient, jnp.float32)
+    uv, z = project_points(transform_points(jnp.asarray(T_cam_lidar, jnp.float32), jnp.asarray(points_lidar, jnp.float32)),
+                           jnp.asarray(K, jnp.float32))
+    h, w = gradient.shape
+    seen = visible_mask(uv, z, image_hw=(h, w)) & valid
+    col = jnp.clip(jnp.floor(uv[..., 0]).astype(jnp.int32), 0, w - 1)
+    row = jnp.clip(jnp.floor(uv[..., 1]).astype(jnp.int32), 0, h - 1)
+    count = jnp.sum(seen)
+    return jnp.sum(jnp.where(seen, gradient[row, col], 0.0)) / jnp.maximum(count, 1), count

@@ -40,9 +40,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lccnet_jax.align.edges import lidar_edge_points
-from lccnet_jax.align.score import gradient_magnitude
-from lccnet_jax.geometry import check_extrinsic, check_intrinsics, project_points, visible_mask
+from lccnet_jax.align.edges import lidar_edge_points, pad_point_sets
+from lccnet_jax.align.score import gradient_magnitude, mean_gradient_at
+from lccnet_jax.geometry import check_extrinsic, check_intrinsics, project_points, transform_points_np, visible_mask
 
 Array = jax.Array
 SURFACE_POINTS = 8192  # scan points per frame for the score's denominator (a fixed, deterministic subsample)
@@ -66,15 +66,6 @@ class ScoreInputs:
     surface_valid: np.ndarray
     gradient: np.ndarray
     min_edges: np.ndarray
-
-
-def _pad(arrays: Sequence[np.ndarray], n: int) -> tuple[np.ndarray, np.ndarray]:
-    out = np.zeros((len(arrays), n, 3), np.float32)
-    valid = np.zeros((len(arrays), n), bool)
-    for i, a in enumerate(arrays):
-        out[i, : len(a)] = a[:n]
-        valid[i, : len(a)] = True
-    return out, valid
 
 
 def _subsample(points: np.ndarray, n: int) -> np.ndarray:
@@ -109,27 +100,13 @@ def score_inputs(images: Sequence[np.ndarray], clouds: Sequence[np.ndarray], K: 
         surface.append(_subsample(pts, SURFACE_POINTS))
         g = gradient_magnitude(np.asarray(image))
         grads.append(g / max(float(g.mean()), 1e-6))
-        cam = e.astype(np.float64) @ T_ref[:3, :3].T + T_ref[:3, 3]
-        seen = int(visible_mask(*project_points(cam, K), image_hw=hw.copy().pop()).sum())
+        seen = int(visible_mask(*project_points(transform_points_np(T_ref, e), K), image_hw=hw.copy().pop()).sum())
         min_edges.append(max(1.0, min_view_share * seen))
     n_e = max(1, max(len(e) for e in edges))
     n_s = max(1, max(len(s) for s in surface))
-    E, Ev = _pad(edges, n_e)
-    S, Sv = _pad(surface, n_s)
+    E, Ev = pad_point_sets(edges, size=n_e)
+    S, Sv = pad_point_sets(surface, size=n_s)
     return ScoreInputs(E, Ev, S, Sv, np.stack(grads).astype(np.float32), np.asarray(min_edges, np.float32))
-
-
-def _mean_gradient(points: Array, valid: Array, gradient: Array, T: Array, K: Array) -> tuple[Array, Array]:
-    """Mean of ``gradient`` at the visible projected points, and their count."""
-    cam = points @ T[:3, :3].T + T[:3, 3]
-    uv, z = project_points(cam, K)
-    h, w = gradient.shape
-    seen = visible_mask(uv, z, image_hw=(h, w)) & valid
-    col = jnp.clip(jnp.floor(uv[..., 0]).astype(jnp.int32), 0, w - 1)
-    row = jnp.clip(jnp.floor(uv[..., 1]).astype(jnp.int32), 0, h - 1)
-    total = jnp.sum(jnp.where(seen, gradient[row, col], 0.0))
-    count = jnp.sum(seen)
-    return total / jnp.maximum(count, 1), count
 
 
 def contrast_score(T: Array, inputs: ScoreInputs, K: Array) -> Array:
@@ -148,8 +125,8 @@ def contrast_score(T: Array, inputs: ScoreInputs, K: Array) -> Array:
     K = jnp.asarray(K, jnp.float32)
 
     def frame(E, Ev, S, Sv, G, m):
-        edge_mean, edge_count = _mean_gradient(E, Ev, G, T, K)
-        surface_mean, _ = _mean_gradient(S, Sv, G, T, K)
+        edge_mean, edge_count = mean_gradient_at(E, Ev, G, T, K)
+        surface_mean, _ = mean_gradient_at(S, Sv, G, T, K)
         return jnp.where(edge_count >= m, edge_mean / jnp.maximum(surface_mean, 1e-3), 0.0)
 
     per_frame = jax.vmap(frame)(jnp.asarray(inputs.edges), jnp.asarray(inputs.edge_valid), jnp.asarray(inputs.surface),
