@@ -44,7 +44,6 @@ after (``OUT/overlay_<frame>.png``) and ``OUT/chain``.
 
 from __future__ import annotations
 
-import itertools
 import json
 import pathlib
 import sys
@@ -55,6 +54,7 @@ from absl import flags
 
 from lccnet_jax import cli
 from lccnet_jax.errors import ConfigError, DataError
+from lccnet_jax.interruption import write_text_atomic
 
 PROG = "python -m lccnet_jax.adapt"
 MIN_FRAMES = 3
@@ -190,9 +190,7 @@ def _load_json(path: pathlib.Path):
 
 
 def _write_json(path: pathlib.Path, data) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    tmp.replace(path)
+    write_text_atomic(path, json.dumps(data, indent=1))
 
 
 def _main(argv) -> int:

@@ -12,6 +12,8 @@ Two tools for writers that may be killed (SIGKILL, pre-emption) at any moment:
   network file system.
 - :func:`remove_tree`: removes an unfinished folder, tolerating entries that
   vanish or appear while it runs.
+- :func:`write_text_atomic`: a small file replaced in one step, so a kill
+  leaves either the old file or the new one, never half of one.
 """
 
 from __future__ import annotations
@@ -141,3 +143,20 @@ def remove_tree(path: PathLike, *, attempts: int = 5) -> None:
         time.sleep(0.05 * (attempt + 1))
     if os.path.lexists(path):
         raise OSError(errno.ENOTEMPTY, f"could not remove the unfinished folder {path}: entries keep appearing")
+
+
+def write_text_atomic(path: PathLike, text: str) -> pathlib.Path:
+    """Writes ``text`` (UTF-8) to ``path`` through a temporary file beside it renamed over it; returns ``path``.
+
+    The parent folder is created. A process killed while writing leaves the
+    previous file (and at most a ``<name>.tmp.<pid>`` beside it), never a partial one.
+    """
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp.{os.getpid()}")
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path

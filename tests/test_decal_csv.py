@@ -180,3 +180,27 @@ def test_four_decimal_files_at_the_range_edge_are_accepted(tmp_path):
     path.write_text("id,tx,ty,tz,rx,ry,rz\n0,1.5,-1.5,0,0.3491,-0.3491,0\n")
     params = decal_csv.load_or_create_decalibrations(path, 1, max_translation_m=1.5, max_rotation_deg=20.0)
     np.testing.assert_array_equal(params, [[1.5, -1.5, 0, 0.3491, -0.3491, 0]])
+
+
+def test_a_write_that_fails_leaves_the_previous_file(tmp_path, monkeypatch):
+    """The files the project rewrites (decalibration CSVs, rig.json, config.json, reports) are replaced in one
+    step: when the rename never happens (a kill before it), the old file is there, whole."""
+    import os
+
+    from lccnet_jax.interruption import write_text_atomic
+
+    path = tmp_path / "d.csv"
+    decal_csv.write_decalibrations(path, np.zeros((2, 6)))
+    before = path.read_text()
+
+    def killed(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "replace", killed)
+    with pytest.raises(KeyboardInterrupt):
+        decal_csv.write_decalibrations(path, np.ones((5, 6)))
+    with pytest.raises(KeyboardInterrupt):
+        write_text_atomic(path, "x")
+    assert path.read_text() == before
+    monkeypatch.undo()
+    assert write_text_atomic(tmp_path / "new" / "a.txt", "é\n").read_text(encoding="utf-8") == "é\n"

@@ -34,6 +34,7 @@ import pathlib
 import numpy as np
 
 from lccnet_jax.errors import DataError
+from lccnet_jax.interruption import write_text_atomic
 
 PathLike = str | os.PathLike
 
@@ -139,13 +140,9 @@ def write_decalibrations(path: PathLike, params: np.ndarray, *, ids: np.ndarray 
         raise DataError(f"ids must have shape ({params.shape[0]},), got {ids.shape}")
     if not np.issubdtype(ids.dtype, np.integer) or (ids < 0).any() or len(np.unique(ids)) != len(ids):
         raise DataError("ids must be unique non-negative integers")
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     lines = [",".join(HEADER)]
     lines += [f"{int(i)}," + ",".join(repr(float(v)) for v in row) for i, row in zip(ids, params)]
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    write_text_atomic(path, "\n".join(lines) + "\n")
 
 
 def _check_ranges(*, max_translation_m: float, max_rotation_deg: float) -> None:

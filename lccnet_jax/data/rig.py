@@ -23,6 +23,7 @@ import numpy as np
 from lccnet_jax.data.kitti import read_velodyne_bin
 from lccnet_jax.errors import DataError
 from lccnet_jax.geometry import check_extrinsic, check_intrinsics
+from lccnet_jax.interruption import write_text_atomic
 
 PathLike = str | os.PathLike
 
@@ -120,10 +121,7 @@ def write_rig_folder(folder: PathLike, *, K: np.ndarray, T_cam_lidar: np.ndarray
     data = {"K": check_intrinsics(K, "K").tolist(), "T_cam_lidar": check_extrinsic(T_cam_lidar, "T_cam_lidar").tolist(),
             "images": [str(pathlib.Path(p).expanduser().resolve()) for p in images],
             "scans": [str(pathlib.Path(p).expanduser().resolve()) for p in scans], "note": note}
-    tmp = folder / (RIG_JSON + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, folder / RIG_JSON)
-    return folder / RIG_JSON
+    return write_text_atomic(folder / RIG_JSON, json.dumps(data, indent=1))
 
 
 class RigFrames:

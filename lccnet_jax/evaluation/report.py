@@ -21,6 +21,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from lccnet_jax.evaluation.metrics import AXES, METRIC_LABELS, METRICS, STATISTICS
+from lccnet_jax.interruption import write_text_atomic
 
 PathLike = str | os.PathLike
 
@@ -102,11 +103,8 @@ def _jsonable(x):
 
 
 def write_json(path: PathLike, data: Any) -> pathlib.Path:
-    """Writes ``data`` as indented JSON (numpy arrays as lists, NaN as null)."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_jsonable(data), indent=1) + "\n", encoding="utf-8")
-    return path
+    """Writes ``data`` as indented JSON (numpy arrays as lists, NaN as null), replacing the file in one step."""
+    return write_text_atomic(path, json.dumps(_jsonable(data), indent=1) + "\n")
 
 
 def write_table_csv(path: PathLike, tables: Mapping[str, Sequence[Mapping]]) -> pathlib.Path:

@@ -61,6 +61,7 @@ from lccnet_jax.train.config import check_config
 from lccnet_jax.train.logging import MetricWriter, Progress, plot_learning_curve
 from lccnet_jax.train.state import TrainState, create_train_state, make_optimizer
 from lccnet_jax.train.step import TRAIN_KEYS, make_train_step
+from lccnet_jax.interruption import write_text_atomic
 
 
 NonFiniteLossError = NonFiniteTrainingError  # the name this error had before non-finite steps were skipped
@@ -344,10 +345,7 @@ def _write_config(config) -> tuple[pathlib.Path, dict]:
     workdir = pathlib.Path(config.workdir).expanduser().resolve()
     config_dict = json.loads(config.to_json())
     if jax.process_index() == 0:
-        workdir.mkdir(parents=True, exist_ok=True)
-        tmp = workdir / (CONFIG_JSON + ".tmp")  # replaced in one step: a kill never leaves half a file
-        tmp.write_text(json.dumps(config_dict, indent=2) + "\n")
-        tmp.replace(workdir / CONFIG_JSON)
+        write_text_atomic(workdir / CONFIG_JSON, json.dumps(config_dict, indent=2) + "\n")
     return workdir, config_dict
 
 
