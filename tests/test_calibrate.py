@@ -102,6 +102,11 @@ def test_read_scan_npy_and_bin(tmp_path):
     scan = rig.read_scan(tmp_path / "s.bin")
     assert scan.dtype == np.float32
     np.testing.assert_array_equal(scan, pts[:, :3])
+    np.testing.assert_array_equal(rig.read_scan(tmp_path / "s.bin", with_reflectance=True), pts)
+    np.testing.assert_array_equal(rig.read_scan(tmp_path / "s.npy", with_reflectance=True), pts)
+    np.save(tmp_path / "xyz.npy", pts[:, :3])
+    np.testing.assert_array_equal(rig.read_scan(tmp_path / "xyz.npy", with_reflectance=True),
+                                  np.c_[pts[:, :3], np.zeros(50, np.float32)])
 
 
 def test_calibrate_input_errors(kitti_pairs):

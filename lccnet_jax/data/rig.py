@@ -58,8 +58,13 @@ def read_calibration(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
     return check_intrinsics(K, f"calibration file {path}"), check_extrinsic(T, f"calibration file {path}")
 
 
-def read_scan(path: PathLike) -> np.ndarray:
-    """``(N, 3)`` float32 LiDAR points from a KITTI ``.bin`` or a ``.npy`` file (non-finite rows dropped)."""
+def read_scan(path: PathLike, *, with_reflectance: bool = False) -> np.ndarray:
+    """LiDAR points from a KITTI ``.bin`` or a ``.npy`` file (non-finite rows dropped).
+
+    Returns ``(N, 3)`` float32 points, or ``(N, 4)`` with the reflectance as
+    the fourth column when ``with_reflectance`` (zeros for an ``(N, 3)``
+    ``.npy``).
+    """
     path = pathlib.Path(path).expanduser()
     if path.suffix.lower() == ".npy":
         if not path.is_file():
@@ -67,9 +72,13 @@ def read_scan(path: PathLike) -> np.ndarray:
         pts = np.load(path, allow_pickle=False)
         if pts.ndim != 2 or pts.shape[1] < 3 or pts.shape[0] == 0:
             raise DataError(f"scan {path}: expected an (N, 3) or (N, 4) array, got shape {pts.shape}")
-        pts = pts[:, :3].astype(np.float32)
-        return pts[np.isfinite(pts).all(axis=1)]
-    return read_velodyne_bin(path)[:, :3]
+        pts = pts[:, :4].astype(np.float32)
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        if pts.shape[1] == 3:
+            pts = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], axis=1)
+    else:
+        pts = read_velodyne_bin(path)
+    return pts if with_reflectance else np.ascontiguousarray(pts[:, :3])
 
 
 def kitti_dir_pairs(folder: PathLike, frames: Sequence[str] = ()) -> tuple[list[pathlib.Path], list[pathlib.Path]]:
@@ -165,22 +174,14 @@ class RigFrames:
         if not 0 <= index < len(self):
             raise IndexError(f"{self!r}: record {index} out of range")
         if index not in self._cache:
-            from lccnet_jax.data.kitti import outside_ego_box, read_image_rgb
-            from lccnet_jax.geometry.checks import transform_points_np
+            from lccnet_jax.data.kitti import make_frame, read_image_rgb
 
             scan_path = self.scans[index]
-            if scan_path.suffix.lower() == ".bin":
-                scan = read_velodyne_bin(scan_path)
-            else:
-                scan = read_scan(scan_path)
-                scan = np.concatenate([scan, np.zeros((scan.shape[0], 1), np.float32)], axis=1)
-            keep = outside_ego_box(scan[:, :3])
-            if not keep.any():
-                raise DataError(f"scan {scan_path}: no point outside the ego box")
-            points_cam = transform_points_np(self.T_cam_lidar, scan[keep, :3].astype(np.float64)).astype(np.float32)
+            frame = make_frame(read_image_rgb(self.images[index]), read_scan(scan_path, with_reflectance=True),
+                               self.K, self.T_cam_lidar, sequence="rig", frame_id=self.images[index].stem,
+                               source=scan_path)
             self._cache[index] = {
-                "image": read_image_rgb(self.images[index]), "points_cam": points_cam,
-                "reflectance": np.ascontiguousarray(scan[keep, 3], np.float32), "K": self.K,
-                "T_cam_lidar": self.T_cam_lidar, "sequence": "rig", "frame_id": self.images[index].stem,
+                "image": frame.image, "points_cam": frame.points_cam, "reflectance": frame.reflectance, "K": self.K,
+                "T_cam_lidar": self.T_cam_lidar, "sequence": "rig", "frame_id": frame.frame_id,
             }
         return self._cache[index]

@@ -54,6 +54,7 @@ from lccnet_jax.data.synthetic import raycast, shading
 from lccnet_jax.data.synthetic import scene as scene_lib
 from lccnet_jax.data.synthetic.barrier import materialize_many
 from lccnet_jax.data.synthetic.config import SyntheticConfig
+from lccnet_jax.geometry import se3_inverse
 
 _GLASS_DROPOUT = 0.5
 _DROPOUT = 0.005
@@ -125,16 +126,10 @@ def _blur3(ch: jax.Array) -> jax.Array:
     return 0.25 * p[:, :-2] + 0.5 * p[:, 1:-1] + 0.25 * p[:, 2:]
 
 
-def _rigid_inverse(T):
-    """Inverse of a ``(4, 4)`` rigid transform; exactly the identity for the identity."""
-    R_t = T[:3, :3].T
-    return jnp.eye(4, dtype=T.dtype).at[:3, :3].set(R_t).at[:3, 3].set(-(R_t @ T[:3, 3]))
-
-
 def _render_camera(key, scene, config):
     H, W = config.image_hw
     T_lidar_cam = jnp.asarray(np.linalg.inv(config.T_cam_lidar), jnp.float32)
-    T_world_cam = scene.T_world_lidar @ T_lidar_cam @ _rigid_inverse(scene.rig_delta)
+    T_world_cam = scene.T_world_lidar @ T_lidar_cam @ se3_inverse(scene.rig_delta)
     d_cam = camera_rays(config)
     dirs = _rotate(T_world_cam[:3, :3], d_cam)
     origin = T_world_cam[:3, 3]
