@@ -27,29 +27,20 @@ PROG = "eval.py"
 def _flags() -> flags.FlagValues:
     fv = cli.new_flags()
     cli.define_chain_flags(fv)
+    cli.define_source_flags(fv)
     for name, default, help_ in (
         ("export_stacked", None, "also write the stacked stage variables to this folder"),
-        ("dataset", "lccnet_synthetic", "TFDS builder lccnet_synthetic or kitti_odometry; 'random': noise frames"),
-        ("builder_config", None, "TFDS builder config (default: 'cpu' for lccnet_synthetic, the builder's otherwise)"),
-        ("data_dir", "~/tensorflow_datasets", "TFDS data folder"),
-        ("manual_dir", None, "kitti_odometry: the folder holding sequences/ (to build)"),
-        ("split", "test", "split to evaluate"),
-        ("kitti_root", None, "read a KITTI odometry folder directly instead of a TFDS dataset"),
-        ("sequence", "00", "with --kitti_root: the sequence (--kitti_layout=object: the split, training or testing)"),
         ("decalibration_csv", None, "id,tx,ty,tz,rx,ry,rz file (created with --seed when absent)"),
         ("out_dir", "eval_out", "output folder"),
     ):
         flags.DEFINE_string(name, default, help_, flag_values=fv)
     for name, default, help_ in (
-        ("num_frames", 0, "evaluate the first N records only (0 = all)"),
-        ("seed", 0, "seed of a generated decalibration file and of point crops"),
-        ("batch_size", 8, "frames per compiled call"),
+        ("seed", 0, "seed of a generated decalibration file, of point crops and of --rig_rotation_deg"),
         ("multi_frame_trials", 10, "fixed miscalibrations for the multi-frame median (0 = off)"),
         ("multi_frame_frames", 100, "frames per multi-frame trial"),
         ("num_overlays", 3, "overlay images written"),
         ("timing_repeats", 5, "calls per latency median (0: compile time only)"),
         ("refine_frames", 10, "with --refine: frames of each multi-frame trial given to the edge alignment"),
-        ("image_shift", 7, "with --image_source=shifted: record i gets record i + this's image"),
     ):
         flags.DEFINE_integer(name, default, help_, flag_values=fv)
     flags.DEFINE_bool("refine", False, "add a 'refined' row: the targetless edge alignment (lccnet_jax.align) after "
@@ -58,23 +49,12 @@ def _flags() -> flags.FlagValues:
     flags.DEFINE_enum("refine_start", "chain", ["chain", "initial"], "with --refine: start the alignment from the "
                       "chain's estimate (row 'refined') or from the initial decalibrated extrinsic, the network unused "
                       "(row 'aligned': the alignment alone from the same starts)", flag_values=fv)
-    flags.DEFINE_enum("kitti_layout", "odometry", ["odometry", "object"], "with --kitti_root: an odometry folder "
-                      "(sequences/) or a 3D-object folder (training/, testing/; a calibration per frame)",
-                      flag_values=fv)
     flags.DEFINE_enum("image_source", "own", ["own", "shifted", "blank"], "the image each frame carries: its own, "
                       "another frame's (--image_shift) or a blank one; the cloud and decalibration stay the frame's "
                       "(the image-reliance check, docs/EVALUATION.md)", flag_values=fv)
-    flags.DEFINE_float("rig_rotation_deg", 0.0, "each frame seen by its camera turned by a fixed random rotation up "
-                       "to this many degrees per axis, the truth moved with it (the rig-change check; 0 = off)",
-                       flag_values=fv)
     flags.DEFINE_float("max_translation_m", 1.5, "range of a generated decalibration file", flag_values=fv)
     flags.DEFINE_float("max_rotation_deg", 20.0, "range of a generated decalibration file", flag_values=fv)
     return fv
-
-
-def builder_config(dataset: str, given: str | None) -> str | None:
-    """``--builder_config``, defaulting to 'cpu' for lccnet_synthetic (what train.py's default trains on)."""
-    return given or ("cpu" if dataset == "lccnet_synthetic" else None)
 
 
 def _main(argv) -> int:
@@ -91,11 +71,7 @@ def _main(argv) -> int:
     chain, inputs, overrides = cli.load_chain(fv)
     if fv.export_stacked:
         checkpoints.save_stacked(fv.export_stacked, chain, force=True)
-    n, batches = ev.open_batches(
-        dataset=fv.dataset, split=fv.split, batch_size=fv.batch_size, num_points=inputs.num_points,
-        canvas_hw=inputs.canvas_hw, seed=fv.seed, data_dir=fv.data_dir, builder_config=builder_config(fv.dataset, fv.builder_config),
-        manual_dir=fv.manual_dir, kitti_root=fv.kitti_root, sequence=fv.sequence, kitti_layout=fv.kitti_layout, num_frames=fv.num_frames,
-        image_source=fv.image_source, image_shift=fv.image_shift, rig_rotation_deg=fv.rig_rotation_deg)
+    n, batches = cli.open_batches(fv, inputs, seed=fv.seed, image_source=fv.image_source)
     csv_path = pathlib.Path(fv.decalibration_csv) if fv.decalibration_csv else out_dir / decal_csv.decalibration_filename(
         max_rotation_deg=fv.max_rotation_deg, max_translation_m=fv.max_translation_m)
     params = decal_csv.load_or_create_decalibrations(
@@ -106,7 +82,7 @@ def _main(argv) -> int:
         multi_frame_frames=fv.multi_frame_frames, num_overlays=fv.num_overlays, timing_repeats=fv.timing_repeats,
         resample=inputs.resample, refine={} if fv.refine else None, refine_frames=fv.refine_frames,
         refine_start=fv.refine_start))
-    config = dict(fv.flag_values_dict(), builder_config=builder_config(fv.dataset, fv.builder_config), stage_sources=chain.sources,
+    config = dict(fv.flag_values_dict(), builder_config=cli.builder_config(fv.dataset, fv.builder_config), stage_sources=chain.sources,
                   inputs=dict(inputs.to_json(), origin=inputs.origin), input_overrides=overrides,
                   decalibration_csv=str(csv_path), num_records=n)
     paths = ev.write_outputs(out_dir, run, config=config)

@@ -40,29 +40,14 @@ PROG = "image_reliance.py"
 
 def _flags() -> flags.FlagValues:
     fv = cli.new_flags()
-    flags.DEFINE_multi_string("checkpoints", None, "one range model per flag (workdir, step or export)",
-                              flag_values=fv)
-    flags.DEFINE_string("step", None, "training step of each workdir: an int, 'best' or 'latest' "
-                        "(default: best if validated, else latest)", flag_values=fv)
+    cli.define_chain_flags(fv)
+    cli.define_source_flags(fv)
     flags.DEFINE_list("ranges", None, "range index (1..5) of each checkpoint (default 1, 2, ... in order)",
                       flag_values=fv)
     flags.DEFINE_list("seeds", ["0", "1", "2"], "decalibration seeds (one fixed draw per frame and seed)",
                       flag_values=fv)
     flags.DEFINE_list("modes", ["own", "shifted", "blank"], "images: own, shifted, blank", flag_values=fv)
-    flags.DEFINE_integer("image_shift", 7, "frame i gets frame i + this's image (shifted)", flag_values=fv)
-    flags.DEFINE_integer("num_frames", 0, "first N records only (0 = all)", flag_values=fv)
-    flags.DEFINE_integer("batch_size", 8, "frames per compiled call", flag_values=fv)
-    flags.DEFINE_string("dataset", "lccnet_synthetic", "TFDS builder", flag_values=fv)
-    flags.DEFINE_string("builder_config", "cpu", "TFDS builder config", flag_values=fv)
-    flags.DEFINE_string("data_dir", "~/tensorflow_datasets", "TFDS data folder", flag_values=fv)
-    flags.DEFINE_string("split", "test", "split", flag_values=fv)
-    flags.DEFINE_string("kitti_root", None, "read a KITTI folder directly instead", flag_values=fv)
-    flags.DEFINE_enum("kitti_layout", "odometry", ["odometry", "object"], "with --kitti_root", flag_values=fv)
-    flags.DEFINE_string("sequence", "90", "with --kitti_root: sequence (object: split)", flag_values=fv)
-    flags.DEFINE_float("rig_rotation_deg", 0.0, "each frame's camera turned by a fixed random rotation up to this "
-                       "many degrees per axis, the truth moved with it (0 = off)", flag_values=fv)
     flags.DEFINE_string("out", None, "output folder", flag_values=fv)
-    flags.mark_flag_as_required("checkpoints", flag_values=fv)
     flags.mark_flag_as_required("out", flag_values=fv)
     return fv
 
@@ -79,12 +64,7 @@ def _one(checkpoint: str, index: int, mode: str, fv) -> dict:
     max_t, max_r = RANGES[index]
     residuals = []
     for seed in (int(s) for s in fv.seeds):
-        n, batches = ev.open_batches(
-            dataset=fv.dataset, split=fv.split, batch_size=fv.batch_size, num_points=chain.inputs.num_points,
-            canvas_hw=chain.inputs.canvas_hw, seed=seed, data_dir=fv.data_dir, builder_config=fv.builder_config,
-            kitti_root=fv.kitti_root, sequence=fv.sequence, kitti_layout=fv.kitti_layout,
-            num_frames=fv.num_frames, image_source=mode, image_shift=fv.image_shift,
-            rig_rotation_deg=fv.rig_rotation_deg)
+        n, batches = cli.open_batches(fv, chain.inputs, seed=seed, image_source=mode)
         params = decal_csv.generate_decalibrations(n, max_translation_m=max_t, max_rotation_deg=max_r,
                                                    seed=1000 * index + seed)
         run = ev.evaluate(chain.model, chain.variables, batches, params, ev.EvalOptions(

@@ -54,6 +54,48 @@ def define_chain_flags(fv: flags.FlagValues, *, required: bool = True) -> None:
         flags.mark_flag_as_required("checkpoints", flag_values=fv)
 
 
+def define_source_flags(fv: flags.FlagValues) -> None:
+    """Where evaluation frames come from: a TFDS split or a KITTI folder, and what may change in them."""
+    for name, default, help_ in (
+        ("dataset", "lccnet_synthetic", "TFDS builder lccnet_synthetic, kitti_odometry or kitti_raw; 'random': noise "
+         "frames"),
+        ("builder_config", None, "TFDS builder config (default: 'cpu' for lccnet_synthetic, the builder's otherwise)"),
+        ("data_dir", "~/tensorflow_datasets", "TFDS data folder"),
+        ("manual_dir", None, "the KITTI builders: the folder holding sequences/ or the raw date folders (to build)"),
+        ("split", "test", "split to evaluate"),
+        ("kitti_root", None, "read a KITTI odometry or object folder directly instead of a TFDS dataset"),
+        ("sequence", "00", "with --kitti_root: the sequence (--kitti_layout=object: the split, training or testing)"),
+    ):
+        flags.DEFINE_string(name, default, help_, flag_values=fv)
+    flags.DEFINE_enum("kitti_layout", "odometry", ["odometry", "object"], "with --kitti_root: an odometry folder "
+                      "(sequences/) or a 3D-object folder (training/, testing/; a calibration per frame)",
+                      flag_values=fv)
+    flags.DEFINE_integer("num_frames", 0, "evaluate the first N records only (0 = all)", flag_values=fv)
+    flags.DEFINE_integer("batch_size", 8, "frames per compiled call", flag_values=fv)
+    flags.DEFINE_integer("image_shift", 7, "with the shifted image source: record i gets record i + this's image",
+                         flag_values=fv)
+    flags.DEFINE_float("rig_rotation_deg", 0.0, "each frame seen by its camera turned by a fixed random rotation up "
+                       "to this many degrees per axis, the truth moved with it (the rig-change check; 0 = off)",
+                       flag_values=fv)
+
+
+def builder_config(dataset: str, given: str | None) -> str | None:
+    """``--builder_config``, defaulting to 'cpu' for lccnet_synthetic (what train.py's default trains on)."""
+    return given or ("cpu" if dataset == "lccnet_synthetic" else None)
+
+
+def open_batches(fv: flags.FlagValues, inputs, *, seed: int, image_source: str = "own"):
+    """``(number of records, batch iterator)`` of :func:`define_source_flags`' source, prepared as ``inputs``."""
+    from lccnet_jax.evaluation import run as ev
+
+    return ev.open_batches(
+        dataset=fv.dataset, split=fv.split, batch_size=fv.batch_size, num_points=inputs.num_points,
+        canvas_hw=inputs.canvas_hw, seed=seed, data_dir=fv.data_dir,
+        builder_config=builder_config(fv.dataset, fv.builder_config), manual_dir=fv.manual_dir,
+        kitti_root=fv.kitti_root, sequence=fv.sequence, kitti_layout=fv.kitti_layout, num_frames=fv.num_frames,
+        image_source=image_source, image_shift=fv.image_shift, rig_rotation_deg=fv.rig_rotation_deg)
+
+
 def define_rig_flags(fv: flags.FlagValues, *, calib_help: str) -> None:
     """A rig's frames and calibration: ``--images/--scans`` or ``--kitti_dir/--frames``, and ``--calib``."""
     flags.DEFINE_multi_string("images", [], "image file, once per scan (same order)", flag_values=fv)

@@ -536,7 +536,8 @@ def test_eval_cli_runs_on_real_sources(source, tmp_path, tiny_stages, synthetic_
 def test_eval_cli_default_synthetic_config_is_train_defaults():
     from configs import common
 
-    entry = _eval_entry()
-    assert entry.builder_config("lccnet_synthetic", None) == common.get_config().data.builder_config == "cpu"
-    assert entry.builder_config("kitti_odometry", None) is None
-    assert entry.builder_config("lccnet_synthetic", "tiny") == "tiny"
+    from lccnet_jax import cli
+
+    assert cli.builder_config("lccnet_synthetic", None) == common.get_config().data.builder_config == "cpu"
+    assert cli.builder_config("kitti_odometry", None) is None
+    assert cli.builder_config("lccnet_synthetic", "tiny") == "tiny"
