@@ -28,13 +28,19 @@ Method (self-training with the edge alignment as the teacher; docs/ADAPTATION.md
    the error against the teacher). Each stage is a train.py workdir under
    ``OUT/stages``: step-defined and resumable exactly; re-running the
    command resumes where it stopped.
-3. **Result.** The adapted chain runs from the initial extrinsic, the
-   teacher's route (search, alignment) polishes its median, and the better
-   of that and the teacher by the label-free score
-   (:func:`label_free_score`) is the extrinsic found. Only when its score
-   beats the initial extrinsic's is ``OUT/chain`` written (a stacked export
-   that ``--checkpoints=OUT/chain`` loads); otherwise the command says so,
-   exits with 3 and writes no chain.
+   A teacher whose alignment did not converge is not trained on (the
+   command stops with exit code 3); where it converged, its extrinsic is the
+   better of the alignment's start and end by the alignment objective, the
+   rule of ``calibrate --refine``.
+3. **The guard.** The adapted chain and the chain it started from both run
+   from the initial extrinsic; ``OUT/chain`` (a stacked export that
+   ``--checkpoints=OUT/chain`` loads) is written only when the adapted
+   chain's estimate has the higher label-free score
+   (:func:`label_free_scorer`). Otherwise the command says so in one line,
+   exits with 3 and leaves no chain (one an earlier run wrote is removed).
+4. **Result.** The teacher's route (search, alignment) polishes the adapted
+   chain's estimate, and the better of that and the teacher by the
+   label-free score is the extrinsic found.
 
 Writes ``OUT/adaptation.json`` (the extrinsic found, the scores before and
 after, the teacher's candidates), ``OUT/adaptation_curve.png`` (each
@@ -54,7 +60,7 @@ from absl import flags
 
 from lccnet_jax import cli
 from lccnet_jax.errors import ConfigError, DataError
-from lccnet_jax.interruption import write_text_atomic
+from lccnet_jax.interruption import remove_tree, write_text_atomic
 
 PROG = "python -m lccnet_jax.adapt"
 MIN_FRAMES = 3
@@ -79,51 +85,58 @@ def _flags() -> flags.FlagValues:
 # ----------------------------------------------------------------------------- label-free score
 
 
-def label_free_score(images, clouds, K, T_cam_lidar, *, T_ref=None) -> float:
-    """:func:`lccnet_jax.align.search.contrast_score` of ``T_cam_lidar`` over the frames (higher = better aligned).
+def label_free_scorer(images, clouds, K, T_ref):
+    """``T -> float``: :func:`lccnet_jax.align.search.contrast_score` of an extrinsic over the frames (higher = better).
+
+    The frames' silhouettes, subsamples and gradient images are prepared once;
+    every scored pose must keep a share of ``T_ref``'s visible silhouettes
+    (the command scores everything against the guess's).
 
     Args:
       images: ``(H, W, 3)`` uint8 per frame; clouds: ``(N_i, 3)`` LiDAR-frame scans in scan order.
-      K: ``(3, 3)``; T_cam_lidar: ``(4, 4)`` the extrinsic scored.
-      T_ref: the pose whose visible silhouettes a scored pose must keep (default: ``T_cam_lidar``).
+      K: ``(3, 3)``; T_ref: ``(4, 4)`` the reference pose.
     """
     from lccnet_jax.align.search import score_inputs, score_poses
 
-    inputs = score_inputs(images, clouds, K, T_cam_lidar if T_ref is None else T_ref)
-    return float(score_poses(np.asarray(T_cam_lidar)[None], inputs, K)[0])
+    inputs = score_inputs(images, clouds, K, T_ref)
+    return lambda T: float(score_poses(np.asarray(T)[None], inputs, K)[0])
+
+
+def label_free_score(images, clouds, K, T_cam_lidar, *, T_ref=None) -> float:
+    """The label-free score of one extrinsic (:func:`label_free_scorer` with ``T_ref``, default ``T_cam_lidar``)."""
+    return label_free_scorer(images, clouds, K, T_cam_lidar if T_ref is None else T_ref)(T_cam_lidar)
 
 
 def teacher(images, clouds, K, T_init, *, search_deg: float, score, log=print) -> dict:
     """The teacher's extrinsic: the rotation search around ``T_init``, then the edge alignment from its result.
 
-    With ``search_deg > 0``: :func:`lccnet_jax.align.search.rotation_search`
-    (``+-search_deg`` per axis), then :func:`lccnet_jax.align.refine_extrinsic`
-    at the fine blur levels ``(8, 4, 2)`` px only (the coarse ones reward
-    clutter on real images). With ``search_deg == 0``: the alignment from
-    ``T_init`` with its default levels.
+    :func:`lccnet_jax.evaluation.calibration.refine_geometrically`, the path
+    of ``calibrate --refine --search_deg``, with its one rule: the better of
+    where the alignment started and where it ended by the alignment objective.
+    With ``search_deg > 0`` the search covers ``+-search_deg`` per axis and the
+    alignment runs at the fine blur levels only; with 0 it aligns from ``T_init``.
 
-    ``score``: ``(4, 4) -> float``, the label-free score of a pose (the command's scores all share the
-    guess's visible silhouettes as their reference set).
+    ``score``: ``(4, 4) -> float``, the label-free score (:func:`label_free_scorer`).
 
     Returns:
-      ``{"T_cam_lidar", "score", "search": {...} | None, "converged", "reasons"}``.
+      ``{"T_cam_lidar", "score", "search": {...} | None, "converged", "reasons", "kept"}``; a teacher that
+      did not converge is not trained on (the command stops).
     """
-    from lccnet_jax.align.search import refine_from_guess
+    from lccnet_jax.evaluation.calibration import refine_geometrically
 
     t0 = time.time()
-    res, found = refine_from_guess(list(images), list(clouds), K, T_init, search_deg=search_deg)
-    search = None
-    if found is not None:
-        search = {"offset_deg": np.asarray(found.offset_deg).tolist(), "score": found.score,
-                  "score_init": found.score_init, "poses_scored": found.poses_scored}
-        log(f"teacher: rotation search over +-{search_deg:g} deg ({found.poses_scored} poses): contrast score "
-            f"{found.score_init:.4f} -> {found.score:.4f} at {np.round(found.offset_deg, 2).tolist()} deg")
-    T = np.asarray(res.T_cam_lidar, np.float64)
+    geo = refine_geometrically(list(images), list(clouds), K, T_init, search_deg=search_deg)
+    search = geo.get("rotation_search")
+    if search is not None:
+        log(f"teacher: rotation search over +-{search_deg:g} deg: contrast score {search['contrast_score_start']:.4f} "
+            f"-> {search['contrast_score']:.4f} at {np.round(search['offset_deg'], 2).tolist()} deg")
+    T = np.asarray(geo["refined"]["T_cam_lidar"], np.float64)
+    conv = geo["convergence"]
     value = score(T)
-    log(f"teacher: edge alignment {'converged' if res.convergence.converged else 'did not converge'}, label-free "
-        f"score {value:.4f} ({time.time() - t0:.0f} s)")
-    return {"T_cam_lidar": T.tolist(), "score": value, "search": search, "converged": bool(res.convergence.converged),
-            "reasons": list(res.convergence.reasons)}
+    log(f"teacher: edge alignment {'converged' if conv['converged'] else 'did not converge'} (kept its "
+        f"{conv['kept']}), label-free score {value:.4f} ({time.time() - t0:.0f} s)")
+    return {"T_cam_lidar": T.tolist(), "score": value, "search": search, "converged": bool(conv["converged"]),
+            "reasons": list(conv["reasons"]), "kept": conv["kept"]}
 
 
 # ----------------------------------------------------------------------------- stage configs
@@ -131,23 +144,25 @@ def teacher(images, clouds, K, T_init, *, search_deg: float, score, log=print) -
 
 def stage_config(chain, k: int, *, out_dir: pathlib.Path, steps: int, batch_size: int, learning_rate: float,
                  seed: int):
-    """The train.py config that fine-tunes stage ``k`` of ``chain`` on ``OUT/rig`` (range: the stage's own)."""
+    """The train.py config that fine-tunes stage ``k`` of ``chain`` on ``OUT/rig``, on the stage's own range.
+
+    The range is the one the stage was trained on (``chain.stage_range(k)``: a
+    workdir's config or a stacked export's record, custom ranges included);
+    for a checkpoint that does not record it (converted folders, the
+    original's ``.tar``), range ``k + 1`` of the paper's five.
+    """
     from configs import common
-    from lccnet_jax.checkpoints import workdir as wd
     from lccnet_jax.models.lccnet import lccnet_config
     from lccnet_jax.train.config import RANGES
 
     c = common.get_config()
-    index = k + 1 if k + 1 in RANGES else 5
-    source = pathlib.Path(chain.sources[k]) if k < len(chain.sources) else None
-    if source is not None and wd.is_workdir(source):
-        saved = wd.read_config(wd.resolve_step(source, None)).get("range", {})
-        index = int(saved.get("index", index)) or index
-        t, r = saved.get("max_translation_m"), saved.get("max_rotation_deg")
-    if index in RANGES:
-        common.set_range(c, index)
-    if source is not None and wd.is_workdir(source) and index == 0:
-        c.range.index, c.range.max_translation_m, c.range.max_rotation_deg = 0, float(t), float(r)
+    trained = chain.stage_range(k)
+    if trained is None:
+        common.set_range(c, min(k + 1, max(RANGES)))
+    else:
+        known = [i for i, r in RANGES.items() if np.allclose(r, trained)]
+        c.range.index = known[0] if known else 0
+        c.range.max_translation_m, c.range.max_rotation_deg = map(float, trained)
     model = lccnet_config(chain.model)
     c.model.input_hw = tuple(model["input_hw"])
     c.model.width = float(model["width"])
@@ -193,122 +208,181 @@ def _write_json(path: pathlib.Path, data) -> None:
     write_text_atomic(path, json.dumps(data, indent=1))
 
 
-def _main(argv) -> int:
-    fv = _flags()
-    if cli.parse(fv, argv, prog=PROG, doc=__doc__) is None:
-        return 0
+def _steps(fv) -> list[int]:
     try:
         steps = [int(v) for v in fv.steps]
     except ValueError:
         raise ConfigError(f"--steps must be integers (one per stage, or one for all), got {','.join(fv.steps)!r}") from None
     if not steps or min(steps) < 1 or fv.batch_size < 1:
         raise ConfigError(f"--steps and --batch_size must be >= 1, got {','.join(fv.steps)!r}, {fv.batch_size}")
-    from lccnet_jax import checkpoints
+    return steps
+
+
+def _read_rig(fv) -> dict:
+    """The rig's frames and guess: ``{image_paths, scan_paths, images, scans, names, K, T_init}`` (checked in view)."""
     from lccnet_jax.data.kitti import read_image_rgb
-    from lccnet_jax.data.rig import read_calibration, read_scan, write_rig_folder
-    from lccnet_jax.evaluation.calibration import calibrate, check_in_view
-    from lccnet_jax.models.lccnet import lccnet_config
-    from lccnet_jax.refine import num_stages as stage_count
-    from lccnet_jax.refine import stage_variables
+    from lccnet_jax.data.rig import read_calibration, read_scan
+    from lccnet_jax.evaluation.calibration import check_in_view
 
     image_paths, scan_paths, calib = _pairs(fv)
     K, T_init = read_calibration(calib)
-    images, scans = [read_image_rgb(p) for p in image_paths], [read_scan(p) for p in scan_paths]
-    names = [pathlib.Path(p).stem for p in image_paths]
-    check_in_view(names, images, scans, K, T_init)
+    rig = {"image_paths": image_paths, "scan_paths": scan_paths, "images": [read_image_rgb(p) for p in image_paths],
+           "scans": [read_scan(p) for p in scan_paths], "names": [pathlib.Path(p).stem for p in image_paths],
+           "K": K, "T_init": T_init}
+    check_in_view(rig["names"], rig["images"], rig["scans"], K, T_init)
+    return rig
+
+
+def _teacher_once(out: pathlib.Path, rig: dict, *, search_deg: float, score, log) -> dict:
+    """The teacher, kept in ``OUT/teacher.json``: a resumed run reuses it when every input it depends on matches."""
+    path = out / "teacher.json"
+    key = {"T_initial": np.asarray(rig["T_init"]).tolist(), "K": np.asarray(rig["K"]).tolist(),
+           "frames": rig["names"], "search_deg": float(search_deg)}
+    found = _load_json(path)
+    if found is not None:
+        same = (np.allclose(found.get("T_initial", np.nan), key["T_initial"], atol=1e-9)
+                and np.allclose(found.get("K", np.nan), key["K"], atol=1e-9) and found.get("frames") == key["frames"]
+                and found.get("search_deg") == key["search_deg"])
+        if not same:
+            raise ConfigError(f"{out} holds an adaptation from another guess, intrinsics, frames or --search_deg "
+                              f"({path}); pass another --out_dir")
+        return found
+    found = dict(teacher(rig["images"], rig["scans"], rig["K"], rig["T_init"], search_deg=search_deg, score=score,
+                         log=log), **key)
+    _write_json(path, found)
+    return found
+
+
+def _fine_tune(out: pathlib.Path, chain, rig: dict, T_teacher: np.ndarray, steps: list[int], fv, log) -> list[str]:
+    """Every stage fine-tuned on the rig's frames labelled with the teacher (train.py workdirs, resumable)."""
+    from lccnet_jax import checkpoints
+    from lccnet_jax.data.rig import write_rig_folder
+    from lccnet_jax.models.lccnet import lccnet_config
+    from lccnet_jax.refine import stage_variables
+    from lccnet_jax.train.loop import train_and_evaluate
+
+    write_rig_folder(out / "rig", K=rig["K"], T_cam_lidar=T_teacher, images=rig["image_paths"],
+                     scans=rig["scan_paths"],
+                     note="the edge alignment's extrinsic (lccnet_jax.adapt teacher), not a ground truth")
+    stage_dirs = []
+    for k in range(len(steps)):
+        base = out / "base" / f"stage_{k + 1}"
+        if not base.exists():
+            checkpoints.save_converted(base, stage_variables(chain.variables, k), kind="lccnet",
+                                       config=lccnet_config(chain.model),
+                                       source=chain.sources[k] if k < len(chain.sources) else "")
+        c = stage_config(chain, k, out_dir=out, steps=steps[k], batch_size=fv.batch_size,
+                         learning_rate=fv.learning_rate, seed=fv.seed)
+        log(f"stage {k + 1}/{len(steps)}: fine-tuning for {steps[k]} steps at +-{c.range.max_translation_m} m / "
+            f"+-{c.range.max_rotation_deg} deg around the teacher ({c.workdir})")
+        train_and_evaluate(c)
+        stage_dirs.append(c.workdir)
+    return stage_dirs
+
+
+def _network_estimate(chain, rig: dict, inputs) -> np.ndarray:
+    """``(4, 4)``: a chain's multi-frame estimate from the guess (:func:`lccnet_jax.evaluation.calibration.calibrate`)."""
+    from lccnet_jax.evaluation.calibration import calibrate
+
+    net = calibrate(chain.model, chain.variables, rig["images"], rig["scans"], rig["K"], rig["T_init"],
+                    names=rig["names"], num_points=inputs.num_points, canvas_hw=inputs.canvas_hw,
+                    resample=inputs.resample)
+    return np.asarray(net["calibrated"]["T_cam_lidar"])
+
+
+def _polish(rig: dict, T_net: np.ndarray, T_teacher: np.ndarray, *, search_deg: float, score, log) -> dict:
+    """The teacher's route from the adapted chain's estimate; the teacher's extrinsic when that route fails."""
+    try:
+        return teacher(rig["images"], rig["scans"], rig["K"], T_net, search_deg=search_deg, score=score, log=log)
+    except DataError as err:  # e.g. the adapted chain's estimate leaves too few edge points in view
+        log(f"the edge alignment from the adapted chain's estimate failed: {err}; keeping the teacher")
+        return {"T_cam_lidar": T_teacher.tolist(), "score": -np.inf, "error": str(err)}
+
+
+def _main(argv) -> int:
+    fv = _flags()
+    if cli.parse(fv, argv, prog=PROG, doc=__doc__) is None:
+        return 0
+    from lccnet_jax import checkpoints
+    from lccnet_jax.refine import num_stages as stage_count
+
+    steps = _steps(fv)
+    rig = _read_rig(fv)
     out = pathlib.Path(fv.out_dir).expanduser()
     out.mkdir(parents=True, exist_ok=True)
     log = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731
     t_start = time.time()
-    chain, inputs, _ = cli.load_chain(fv)
-    prep = dict(num_points=inputs.num_points, canvas_hw=inputs.canvas_hw, resample=inputs.resample)
-    num_stages = stage_count(chain.variables)
+    base_chain, inputs, _ = cli.load_chain(fv)
+    num_stages = stage_count(base_chain.variables)
     if len(steps) not in (1, num_stages):
         raise ConfigError(f"--steps has {len(steps)} values for a chain of {num_stages} stages; give one or {num_stages}")
     steps = steps * num_stages if len(steps) == 1 else steps
+    chain_dir = out / "chain"
 
-    # 1. The teacher (kept in OUT/teacher.json: a resumed run does not redo it).
-    teacher_json = out / "teacher.json"
-    found = _load_json(teacher_json)
-    from lccnet_jax.align.search import score_inputs, score_poses
-
-    reference = score_inputs(images, scans, K, T_init)  # once: every score below keeps the guess's silhouettes
-    score = lambda T: float(score_poses(np.asarray(T)[None], reference, K)[0])  # noqa: E731
-    score_init = score(T_init)
+    # 1. The teacher; every score keeps the guess's visible silhouettes as its reference set.
+    score = label_free_scorer(rig["images"], rig["scans"], rig["K"], rig["T_init"])
+    score_init = score(rig["T_init"])
     log(f"label-free score of the initial extrinsic: {score_init:.4f}")
-    if found is not None and not (np.allclose(found.get("T_initial", np.nan), T_init, atol=1e-9)
-                                  and found.get("frames") == names):
-        raise ConfigError(f"{out} holds an adaptation from another guess or other frames ({teacher_json}); "
-                          "pass another --out_dir")
-    if found is None:
-        found = dict(teacher(images, scans, K, T_init, search_deg=fv.search_deg, score=score, log=log), T_initial=T_init.tolist(),
-                     frames=names)
-        _write_json(teacher_json, found)
-    T_teacher = np.asarray(found["T_cam_lidar"])
+    taught = _teacher_once(out, rig, search_deg=fv.search_deg, score=score, log=log)
+    T_teacher = np.asarray(taught["T_cam_lidar"])
+    result = {"T_initial": np.asarray(rig["T_init"]).tolist(), "K": np.asarray(rig["K"]).tolist(),
+              "frames": rig["names"], "T_teacher": T_teacher.tolist(),
+              "teacher": {k: v for k, v in taught.items() if k not in ("T_cam_lidar", "T_initial", "K", "frames")}}
+    if not taught["converged"]:  # calibrate's rule: an alignment that did not converge is not a label
+        if chain_dir.exists():
+            remove_tree(chain_dir)
+        _write_json(out / "adaptation.json", dict(result, chain_written=False, wall_s=time.time() - t_start,
+                                                   why="the teacher's edge alignment did not converge"))
+        print(f"the teacher's edge alignment did not converge ({'; '.join(taught['reasons'])}): nothing to train on; "
+              f"no chain written. See {out / 'adaptation.json'}")
+        return 3
 
     # 2. The stages, fine-tuned on the rig's frames labelled with the teacher.
-    write_rig_folder(out / "rig", K=K, T_cam_lidar=T_teacher, images=image_paths, scans=scan_paths,
-                     note="the edge alignment's extrinsic (lccnet_jax.adapt teacher), not a ground truth")
-    from lccnet_jax.train.loop import train_and_evaluate
+    stage_dirs = _fine_tune(out, base_chain, rig, T_teacher, steps, fv, log)
 
-    stage_dirs = []
-    for k in range(num_stages):
-        base = out / "base" / f"stage_{k + 1}"
-        if not base.exists():
-            checkpoints.save_converted(base, stage_variables(chain.variables, k), kind="lccnet",
-                                       config=lccnet_config(chain.model), source=chain.sources[k] if k < len(chain.sources) else "")
-        c = stage_config(chain, k, out_dir=out, steps=steps[k], batch_size=fv.batch_size,
-                         learning_rate=fv.learning_rate, seed=fv.seed)
-        log(f"stage {k + 1}/{num_stages}: fine-tuning for {steps[k]} steps at +-{c.range.max_translation_m} m / "
-            f"+-{c.range.max_rotation_deg} deg around the teacher ({c.workdir})")
-        train_and_evaluate(c)
-        stage_dirs.append(c.workdir)
-
-    # 3. The adapted chain from the initial extrinsic, then the teacher's route from its estimate; scored without labels.
+    # 3. The guard: the adapted chain's own estimate against the base chain's, from the same guess, by the score.
     adapted = checkpoints.load_chain(stage_dirs, step="latest")
-    net = calibrate(adapted.model, adapted.variables, images, scans, K, T_init, names=names, **prep)
-    T_net = np.asarray(net["calibrated"]["T_cam_lidar"])
-    score_net = score(T_net)
-    try:
-        polished = teacher(images, scans, K, T_net, search_deg=fv.search_deg, score=score, log=log)
-        score_polished = polished["score"]
-    except DataError as err:  # e.g. the adapted chain's estimate leaves too few edge points in view
-        log(f"the edge alignment from the adapted chain's estimate failed: {err}; keeping the teacher")
-        polished, score_polished = {"T_cam_lidar": T_teacher.tolist(), "error": str(err)}, -np.inf
-    use_teacher = found["score"] > score_polished
+    T_base, T_net = _network_estimate(base_chain, rig, inputs), _network_estimate(adapted, rig, inputs)
+    score_base, score_net = score(T_base), score(T_net)
+    better_chain = bool(score_net > score_base)
+
+    # 4. The extrinsic found: the better of the teacher and the teacher's route from the adapted chain's estimate.
+    polished = _polish(rig, T_net, T_teacher, search_deg=fv.search_deg, score=score, log=log)
+    use_teacher = taught["score"] > polished["score"]
     T_found = T_teacher if use_teacher else np.asarray(polished["T_cam_lidar"])
-    score_found = max(found["score"], score_polished)
-    improved = bool(score_found > score_init)
-    result = {
-        "T_cam_lidar": T_found.tolist(), "T_cam_lidar_network": T_net.tolist(), "T_initial": T_init.tolist(),
-        "T_teacher": T_teacher.tolist(), "K": np.asarray(K).tolist(), "frames": names,
+    score_found = max(taught["score"], polished["score"])
+    result.update({
+        "T_cam_lidar": T_found.tolist(), "T_cam_lidar_network": T_net.tolist(), "T_cam_lidar_base_network": T_base.tolist(),
         "found_by": "teacher" if use_teacher else "adapted chain, then rotation search and edge alignment",
-        "label_free_score": {"initial": score_init, "teacher": found["score"], "adapted_network": score_net,
-                             "adapted_network_aligned": score_polished if np.isfinite(score_polished) else None,
+        "label_free_score": {"initial": score_init, "teacher": taught["score"], "base_network": score_base,
+                             "adapted_network": score_net,
+                             "adapted_network_aligned": polished["score"] if np.isfinite(polished["score"]) else None,
                              "found": score_found,
                              "definition": "align.search.contrast_score: mean over frames of the image gradient at "
                                            "LiDAR silhouettes over that at the scan's points (1 = no contrast)"},
-        "improved": improved,
-        "teacher": {k: v for k, v in found.items() if k not in ("T_cam_lidar", "T_initial", "frames")},
+        "improved": bool(score_found > score_init), "chain_written": better_chain,
         "polish": {k: v for k, v in polished.items() if k != "T_cam_lidar"}, "stages": stage_dirs,
         "steps_per_stage": steps, "wall_s": time.time() - t_start,
-    }
+    })
     curve = _plot_curve(stage_dirs, out / "adaptation_curve.png")
-    _write_overlays(out, names, images, scans, K, T_init, T_found, found_by=result["found_by"])
-    if improved:
-        chain_dir = out / "chain"
+    _write_overlays(out, rig["names"], rig["images"], rig["scans"], rig["K"], rig["T_init"], T_found,
+                    found_by=result["found_by"])
+    if better_chain:
         checkpoints.save_stacked(chain_dir, checkpoints.Chain(adapted.model, adapted.variables, stage_dirs,
-                                                              adapted.inputs), force=True)
+                                                              adapted.inputs, adapted.ranges), force=True)
         result["chain"] = str(chain_dir)
+    elif chain_dir.exists():  # a chain an earlier run wrote is not this run's result
+        remove_tree(chain_dir)
     _write_json(out / "adaptation.json", result)
-    print(f"label-free score: initial {score_init:.4f} -> {score_found:.4f} (teacher {found['score']:.4f}, adapted "
-          f"chain {score_net:.4f}, adapted chain + search + alignment {score_polished:.4f})")
+    print(f"label-free score: initial {score_init:.4f} -> {score_found:.4f} (teacher {taught['score']:.4f}, adapted "
+          f"chain {score_net:.4f} against the base chain's {score_base:.4f}, adapted chain + search + alignment "
+          f"{polished['score']:.4f})")
     print("T_cam_lidar found:\n" + str(np.round(T_found, 6)))
-    if improved:
-        print(f"wrote {out / 'chain'} (load it with --checkpoints={out / 'chain'}), {out / 'adaptation.json'}, {curve}")
+    if better_chain:
+        print(f"wrote {chain_dir} (load it with --checkpoints={chain_dir}), {out / 'adaptation.json'}, {curve}")
         return 0
-    print(f"the adaptation did not improve the label-free score ({score_init:.4f} -> {score_found:.4f}); no chain "
-          f"written. See {out / 'adaptation.json'}")
+    print(f"the adapted chain's estimate does not score above the base chain's ({score_net:.4f} <= {score_base:.4f}): "
+          f"no chain written. See {out / 'adaptation.json'}")
     return 3
 
 

@@ -38,12 +38,14 @@ def random_variables(model, seed, *, head_scale=0.01):
     return jax.tree_util.tree_map_with_path(leaf, dict(shapes))
 
 
-def write_training_workdir(workdir, model, variables, *, num_points, canvas_hw, step=1, val_score=None):
+def write_training_workdir(workdir, model, variables, *, num_points, canvas_hw, step=1, val_score=None,
+                           train_range=None):
     """A training workdir as train.py leaves it (the smoke config, ``model`` and ``variables``), without training.
 
     The checkpoint is written by the training Checkpointer itself, so loading it
     exercises the real on-disk layout; ``data.num_points`` / ``data.canvas_hw``
-    are the preparation the checkpoint claims it was trained with.
+    are the preparation the checkpoint claims it was trained with; ``train_range``
+    ``(index, max_translation_m, max_rotation_deg)`` the range it claims (default: the smoke config's).
     """
     import json
 
@@ -58,6 +60,8 @@ def write_training_workdir(workdir, model, variables, *, num_points, canvas_hw, 
     config.data.canvas_hw = tuple(canvas_hw)
     for k, v in lccnet_config(model).items():
         config.model[k] = tuple(v) if isinstance(v, list) else v
+    if train_range is not None:
+        config.range.index, config.range.max_translation_m, config.range.max_rotation_deg = train_range
     tx, _ = make_optimizer(config.optim, total_steps=10)
     state = create_train_state(jax.random.key(0), model, tx, variables=variables)
     ckpt = Checkpointer(workdir, keep=2, config=json.loads(config.to_json()))

@@ -19,19 +19,22 @@ from lccnet_jax import adapt, checkpoints
 from lccnet_jax.data import rig
 from lccnet_jax.data.synthetic import SyntheticConfig, synthetic_frame
 from lccnet_jax.errors import DataError
-from lccnet_jax.models import LCCNetTiny
+from lccnet_jax.models import LCCNetTiny, lccnet_config
 from model_fixtures import random_variables, write_training_workdir  # noqa: E402  (tests/ is on sys.path)
 
-TINY = SyntheticConfig(image_hw=(64, 208), num_beams=16, azimuth_step_deg=0.64)
+# Half-KITTI frames with all 64 beams: the smallest rig on which the teacher (rotation search, edge alignment) is
+# reliable; at 64x208 with 16 beams its optimum lies 60 cm from the truth and the label-free score cannot tell.
+RIG = SyntheticConfig(image_hw=(188, 621), num_beams=64, azimuth_step_deg=0.16)
+CANVAS = (192, 624)
 
 
 @pytest.fixture(scope="module")
 def rig_files(tmp_path_factory):
-    """Four tiny synthetic frames as image + scan files, and a guess 4 cm / 1.5 deg off their extrinsic."""
+    """Four half-size synthetic frames as image + scan files, and a guess 5.4 cm / 1.9 deg off their extrinsic."""
     root = tmp_path_factory.mktemp("rig")
     images, scans = [], []
     for seed in range(4):
-        f = synthetic_frame(seed, config=TINY)
+        f = synthetic_frame(seed, config=RIG)
         images.append(root / f"{seed:06d}.png")
         scans.append(root / f"{seed:06d}.bin")
         cv2.imwrite(str(images[-1]), cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR))
@@ -46,11 +49,11 @@ def rig_files(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def tiny_chain(tmp_path_factory):
-    """Two tiny stage workdirs (train.py's layout) trained on the tiny canvas."""
+    """Two tiny stage workdirs (train.py's layout, random weights) on a canvas that holds the rig's frames."""
     root = tmp_path_factory.mktemp("chain")
     model = LCCNetTiny()
     return [str(write_training_workdir(root / f"stage_{k}", model, random_variables(model, k), num_points=4096,
-                                       canvas_hw=(64, 208))) for k in (1, 2)]
+                                       canvas_hw=CANVAS)) for k in (1, 2)]
 
 
 def test_rig_frames_records_match_numpy(rig_files, tmp_path):
@@ -76,6 +79,12 @@ def test_rig_frames_records_match_numpy(rig_files, tmp_path):
         rig.RigFrames(tmp_path / "bad")
 
 
+def found_error(T) -> tuple[float, float]:
+    """Et (cm) and ER (deg) of an extrinsic against the tiny rig's true one (numpy / scipy)."""
+    E = np.asarray(T) @ np.linalg.inv(synthetic_frame(0, config=RIG).T_cam_lidar)
+    return float(100 * np.linalg.norm(E[:3, 3])), float(np.rad2deg(Rotation.from_matrix(E[:3, :3]).magnitude()))
+
+
 def test_adapt_command_writes_a_loadable_chain_and_resumes(rig_files, tiny_chain, tmp_path, capsys):
     images, scans, guess, K, T_guess = rig_files
     out = tmp_path / "out"
@@ -86,6 +95,10 @@ def test_adapt_command_writes_a_loadable_chain_and_resumes(rig_files, tiny_chain
     captured = capsys.readouterr()
     assert rc in (0, 3), captured.err
     result = json.loads((out / "adaptation.json").read_text())
+    # The extrinsic found is the teacher's optimum on these frames, about 5 cm / 0.6 deg from the truth (measured):
+    # within 8 cm / 1 deg, and its rotation closer than the guess's 1.9 deg.
+    t_cm, r_deg = found_error(result["T_cam_lidar"])
+    assert t_cm < 8.0 and r_deg < 1.0, (t_cm, r_deg)
     teacher = json.loads((out / "teacher.json").read_text())
     # The stages were trained on the teacher's extrinsic (the search, then the alignment), not on a ground truth.
     np.testing.assert_allclose(rig.RigFrames(out / "rig").T_cam_lidar, teacher["T_cam_lidar"], atol=1e-12)
@@ -100,24 +113,26 @@ def test_adapt_command_writes_a_loadable_chain_and_resumes(rig_files, tiny_chain
         [np.fromfile(p, "<f4").reshape(-1, 4)[:, :3] for p in scans], K, np.asarray(result["T_cam_lidar"]),
         T_ref=T_guess), scores["found"], rtol=1e-5)
     assert result["improved"] == (scores["found"] > scores["initial"])
+    # The guard judges the chain: written exactly when the adapted chain's estimate outscores the base chain's.
+    assert result["chain_written"] == (scores["adapted_network"] > scores["base_network"]) == (rc == 0)
     assert (out / "adaptation_curve.png").is_file() and (out / "overlay_000000.png").is_file()
     for k in (1, 2):
         assert (out / "stages" / f"stage_{k}" / "checkpoints" / "2").is_dir()
-    if result["improved"]:
+    if result["chain_written"]:
         assert rc == 0 and "wrote" in captured.out
         chain = checkpoints.load_chain([out / "chain"])
         assert jax.tree_util.tree_leaves(chain.variables)[0].shape[0] == 2
-        assert chain.inputs.to_json() == {"num_points": 4096, "canvas_hw": [64, 208], "resample": "original"}
+        assert chain.inputs.to_json() == {"num_points": 4096, "canvas_hw": list(CANVAS), "resample": "original"}
         for k in (0, 1):  # stage k of the export is the fine-tuned stage's last step, bit for bit
             _, stage = checkpoints.load(out / "stages" / f"stage_{k + 1}", step="latest")
             got = jax.tree_util.tree_map(lambda x: np.asarray(x[k]), chain.variables)
             jax.tree_util.tree_map(np.testing.assert_array_equal, got, jax.tree_util.tree_map(np.asarray, stage))
     else:
-        assert rc == 3 and "did not improve" in captured.out and not (out / "chain").exists()
+        assert rc == 3 and "does not score above" in captured.out and not (out / "chain").exists()
     # Re-running resumes: nothing is trained again, the same extrinsic comes out.
     lines = (out / "stages" / "stage_1" / "metrics.jsonl").read_text().count("\n")
     assert adapt.main(argv) == rc
-    assert (out / "stages" / "stage_1" / "metrics.jsonl").read_text().count("\n") <= lines + 1
+    assert (out / "stages" / "stage_1" / "metrics.jsonl").read_text().count("\n") == lines  # a finished stage adds no row
     again = json.loads((out / "adaptation.json").read_text())
     np.testing.assert_allclose(again["T_cam_lidar"], result["T_cam_lidar"], atol=1e-6)
     # The same folder from another guess is refused, naming it; nothing in it is touched.
@@ -126,8 +141,51 @@ def test_adapt_command_writes_a_loadable_chain_and_resumes(rig_files, tiny_chain
     shifted[0, 3] += 0.05
     other.write_text(json.dumps({"K": K.tolist(), "T_cam_lidar": shifted.tolist()}))
     assert adapt.main([a if not a.startswith("--calib=") else f"--calib={other}" for a in argv]) == 1
-    assert "from another guess or other frames" in capsys.readouterr().err
+    assert "from another guess, intrinsics, frames or --search_deg" in capsys.readouterr().err
+    assert adapt.main([*argv, "--search_deg=3"]) == 1  # a teacher found with another search is not reused
+    assert "from another guess, intrinsics, frames or --search_deg" in capsys.readouterr().err
     assert json.loads((out / "adaptation.json").read_text()) == again
+
+
+def test_a_fine_tuning_that_diverges_writes_no_chain_and_removes_a_stale_one(rig_files, tiny_chain, tmp_path, capsys):
+    """A learning rate of 1e4 wrecks the stages: the adapted chain's estimate scores below the base chain's, so the
+    command says so in one line, exits with 3, and the chain an earlier run left in the folder is gone."""
+    images, scans, guess, K, T_guess = rig_files
+    out = tmp_path / "out"
+    (out / "chain").mkdir(parents=True)
+    (out / "chain" / "stale").write_text("an earlier run's chain")
+    argv = [*(f"--images={p}" for p in images), *(f"--scans={p}" for p in scans), f"--calib={guess}",
+            *(f"--checkpoints={p}" for p in tiny_chain), "--steps=3", "--batch_size=2", "--search_deg=2",
+            "--learning_rate=1e4", f"--out_dir={out}"]
+    assert adapt.main(argv) == 3
+    printed = capsys.readouterr().out
+    result = json.loads((out / "adaptation.json").read_text())
+    scores = result["label_free_score"]
+    assert not result["chain_written"] and not (out / "chain").exists()
+    assert not scores["adapted_network"] > scores["base_network"]  # NaN (a wrecked network) is not better either
+    assert "does not score above the base chain's" in printed
+
+
+def test_each_stage_is_fine_tuned_on_its_own_range_whatever_the_chains_form(tmp_path):
+    """A custom range (index 0) and a paper range, read from the workdirs and again from their stacked export;
+    a converted folder, which records no range, falls back to the paper's range of its position."""
+    model = LCCNetTiny()
+    ranges = [(0, 0.7, 7.0), (2, 1.0, 10.0)]
+    dirs = [write_training_workdir(tmp_path / f"s{k}", model, random_variables(model, k), num_points=64,
+                                   canvas_hw=(64, 208), train_range=r) for k, r in enumerate(ranges)]
+    chain = checkpoints.load_chain(dirs)
+    checkpoints.save_stacked(tmp_path / "stacked", chain)
+    converted = tmp_path / "conv"
+    checkpoints.save_converted(converted, random_variables(model, 5), kind="lccnet",
+                               config=lccnet_config(model))
+    for loaded in (chain, checkpoints.load_chain([tmp_path / "stacked"])):
+        for k, (index, t, r) in enumerate(ranges):
+            c = adapt.stage_config(loaded, k, out_dir=tmp_path / "o", steps=1, batch_size=1, learning_rate=1e-4, seed=0)
+            assert (c.range.index, c.range.max_translation_m, c.range.max_rotation_deg) == (index, t, r)
+    two = checkpoints.load_chain([converted, converted])
+    for k, want in enumerate([(1, 1.5, 20.0), (2, 1.0, 10.0)]):
+        c = adapt.stage_config(two, k, out_dir=tmp_path / "o", steps=1, batch_size=1, learning_rate=1e-4, seed=0)
+        assert (c.range.index, c.range.max_translation_m, c.range.max_rotation_deg) == want
 
 
 def test_adapt_errors_are_one_line(rig_files, tiny_chain, tmp_path, capsys):

@@ -265,12 +265,20 @@ class Chain:
       variables: stacked stage variables (leading axis = stage), default device.
       sources: one path per stage.
       inputs: how the stages' inputs were prepared in training.
+      ranges: per stage, the decalibration range it was trained on,
+        ``(max_translation_m, max_rotation_deg)``, or None where the checkpoint
+        does not record it (converted folders, the original's ``.tar``).
     """
 
     model: LCCNet
     variables: dict
     sources: list[str]
     inputs: Inputs
+    ranges: list[tuple[float, float] | None] = dataclasses.field(default_factory=list)
+
+    def stage_range(self, k: int) -> tuple[float, float] | None:
+        """Stage ``k``'s training range, or None when unknown."""
+        return self.ranges[k] if k < len(self.ranges) else None
 
 
 def load_chain(paths: Sequence[PathLike], *, repeat: int | None = None,
@@ -298,16 +306,21 @@ def load_chain(paths: Sequence[PathLike], *, repeat: int | None = None,
             raise CheckpointError(f"{stacked[0]} is a stacked export of several stages: pass it alone, "
                                   "without repeat / --single_range")
         model, variables, meta = folders.read_stacked(paths[0])
-        return Chain(model, jax.device_put(variables), list(meta.get("sources", [])), read_inputs(paths[0]))
-    loaded, inputs = [], []
+        ranges = [tuple(r) if r is not None else None for r in meta.get("ranges", [])]
+        return Chain(model, jax.device_put(variables), list(meta.get("sources", [])), read_inputs(paths[0]), ranges)
+    loaded, inputs, ranges = [], [], []
     for p in paths:
         if _form(_checked_path(p)) == "workdir":  # --step: workdirs only; the inputs of the step read
             step_dir, model, variables = _read_workdir(_checked_path(p), step)
             loaded.append((model, jax.device_put(variables)))
             inputs.append(read_inputs(step_dir))
+            saved = workdir.read_config(step_dir).get("range", {})
+            known = "max_translation_m" in saved and "max_rotation_deg" in saved
+            ranges.append((float(saved["max_translation_m"]), float(saved["max_rotation_deg"])) if known else None)
         else:
             loaded.append(load(p))
             inputs.append(read_inputs(p))
+            ranges.append(None)
     model = loaded[0][0]
     for p, (m, _), inp in zip(paths, loaded, inputs):
         if not isinstance(m, LCCNet):
@@ -323,13 +336,14 @@ def load_chain(paths: Sequence[PathLike], *, repeat: int | None = None,
     else:
         variables = repeat_variables(loaded[0][1], int(repeat))
     sources = [str(p) for p in paths] * int(repeat or 1)
-    return Chain(model, variables, sources, inputs[0])
+    return Chain(model, variables, sources, inputs[0], ranges * int(repeat or 1))
 
 
 def save_stacked(out_dir: PathLike, chain: Chain, *, force: bool = False) -> pathlib.Path:
-    """Writes a chain as one stacked export (variables, model config, sources, inputs); read it with :func:`load_chain`."""
+    """Writes a chain as one stacked export (variables, model config, sources, inputs, stage ranges); read it with
+    :func:`load_chain`."""
     return folders.save_stacked(out_dir, chain.model, chain.variables, inputs=chain.inputs.to_json(),
-                                sources=chain.sources, force=force)
+                                sources=chain.sources, ranges=chain.ranges, force=force)
 
 
 __all__ = ["Chain", "Inputs", "load", "load_chain", "override", "read_inputs", "save_converted", "save_stacked",

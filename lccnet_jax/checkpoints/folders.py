@@ -126,13 +126,16 @@ def read_converted(path: PathLike) -> tuple[Any, dict[str, Any]]:
 
 
 def save_stacked(out_dir: PathLike, model: LCCNet, stacked_variables: Mapping[str, Any], *,
-                 inputs: Mapping[str, Any], sources: Sequence[str] = (), force: bool = False) -> pathlib.Path:
-    """Writes the stacked stage variables (leading axis = stage), the model config and the input preparation."""
+                 inputs: Mapping[str, Any], sources: Sequence[str] = (), ranges: Sequence[Any] = (),
+                 force: bool = False) -> pathlib.Path:
+    """Writes the stacked stage variables (leading axis = stage), the model config, the input preparation and
+    each stage's training range (``(max_translation_m, max_rotation_deg)`` or None)."""
     k = {int(np.shape(x)[0]) for x in jax.tree_util.tree_leaves(stacked_variables)}
     if len(k) != 1:
         raise CheckpointError(f"stacked variables need one leading stage axis, got sizes {sorted(k)}")
     meta = {"format": STACKED_FORMAT, "version": STACKED_VERSION, "num_stages": k.pop(),
-            "model": lccnet_config(model), "sources": [str(s) for s in sources], "inputs": dict(inputs)}
+            "model": lccnet_config(model), "sources": [str(s) for s in sources], "inputs": dict(inputs),
+            "ranges": [list(map(float, r)) if r is not None else None for r in ranges]}
     return save_with_meta(out_dir, stacked_variables, meta, force=force)
 
 

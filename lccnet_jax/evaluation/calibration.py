@@ -289,7 +289,8 @@ def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarra
         out["alignment_result"] = _rotation_summary(T_result)
     if found is not None:
         out["rotation_search"] = {"half_deg": float(search_deg), "offset_deg": np.asarray(found.offset_deg).tolist(),
-                                  "contrast_score": found.score, "contrast_score_start": found.score_init}
+                                  "contrast_score": found.score, "contrast_score_start": found.score_init,
+                                  "poses_scored": int(found.poses_scored)}
     return out
 
 
