@@ -164,11 +164,7 @@ def exact_silhouettes(points: np.ndarray, range_clean: np.ndarray, scene, *, ite
 
 def midpoint_silhouettes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The library's points with the across-beam ones on the bisector of their two rays too."""
-    near, far, kind = edges.lidar_edge_pairs(points)
-    p = np.asarray(points, np.float64)
-    r = np.linalg.norm(p, axis=1)
-    bis = p[near] / r[near, None] + p[far] / r[far, None]
-    return (bis / np.linalg.norm(bis, axis=1, keepdims=True) * r[near, None]).astype(np.float32), kind
+    return edges.lidar_edge_points(points, across_beam="bisector")
 
 
 def occluding_pairs(points: np.ndarray, *, min_slope: float = 1.0) -> np.ndarray:

@@ -131,6 +131,15 @@ def test_lidar_edge_points_of_a_hand_built_box():
     np.testing.assert_allclose(az[4:], np.arange(-2.0, 2.01, 0.5), atol=1e-4)
     np.testing.assert_allclose(el[4:], 0.0, atol=1e-4)
     np.testing.assert_allclose(got[4:], scan[41:82][16:25], atol=1e-5)  # the middle beam's own returns
+    # across_beam="bisector": the across-beam ones at 5 m on the bisector of the middle beam's ray and the upper
+    # beam's (elevation 0.5 deg, same azimuth: the upper beam's returns share the azimuth grid); along-beam ones as before.
+    bis, kind_b = align.lidar_edge_points(scan, across_beam="bisector")
+    np.testing.assert_array_equal(kind_b, kind)
+    np.testing.assert_allclose(bis[:4], got[:4], atol=1e-6)
+    el_b, az_b, r_b = _el_az_r(bis[4:])
+    np.testing.assert_allclose(r_b, 5.0, atol=1e-5)
+    np.testing.assert_allclose(el_b, 0.5, atol=1e-4)
+    np.testing.assert_allclose(az_b, np.arange(-2.0, 2.01, 0.5), atol=1e-4)
 
 
 @pytest.mark.parametrize(

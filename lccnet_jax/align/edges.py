@@ -132,7 +132,8 @@ def lidar_edge_pairs(
     return np.concatenate(near), np.concatenate(far), np.concatenate(kind)
 
 
-def lidar_edge_points(points_lidar: np.ndarray, **thresholds) -> tuple[np.ndarray, np.ndarray]:
+def lidar_edge_points(points_lidar: np.ndarray, *, across_beam: str = "near", **thresholds
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """Silhouette points of one scan from its depth jumps (host, numpy): one per :func:`lidar_edge_pairs` pair.
 
     An along-beam silhouette lies between the two rays, so such a pair gives
@@ -145,6 +146,9 @@ def lidar_edge_points(points_lidar: np.ndarray, **thresholds) -> tuple[np.ndarra
 
     Args:
       points_lidar: ``(N, 3)`` LiDAR-frame points, metres, in scan order.
+      across_beam: ``"near"`` (the near return, the default) or ``"bisector"``
+        (across-beam pairs placed on the bisector too; docs/ALIGN.md, "Where the
+        bias comes from").
       **thresholds: :func:`lidar_edge_pairs`'s jump and gap thresholds.
 
     Returns:
@@ -152,12 +156,14 @@ def lidar_edge_points(points_lidar: np.ndarray, **thresholds) -> tuple[np.ndarra
       order of :func:`lidar_edge_pairs`.
       ``kind``: ``(M,)`` int32, ``ALONG_BEAM`` or ``ACROSS_BEAM``.
     """
+    if across_beam not in ("near", "bisector"):
+        raise ValueError(f"across_beam must be 'near' or 'bisector', got {across_beam!r}")
     near, far, kind = lidar_edge_pairs(points_lidar, **thresholds)
     p = np.asarray(points_lidar, dtype=np.float64)
     r = np.linalg.norm(p, axis=1)
     bis = p[near] / r[near, None] + p[far] / r[far, None]
     bis = bis / np.linalg.norm(bis, axis=1, keepdims=True) * r[near, None]
-    out = np.where((kind == ALONG_BEAM)[:, None], bis, p[near])
+    out = bis if across_beam == "bisector" else np.where((kind == ALONG_BEAM)[:, None], bis, p[near])
     return out.astype(np.float32).reshape(-1, 3), kind
 
 
