@@ -272,6 +272,32 @@ def test_a_nan_record_is_skipped_named_and_counted(tmp_path, monkeypatch):
     _, variables = checkpoints.load(tmp_path / "nan_record", step="latest")
     assert all(np.isfinite(np.asarray(v)).all() for v in jax.tree_util.tree_leaves(variables))
 
+    # The reference: the same run on clean records, the step that held record 5 skipped by hand (the state kept,
+    # its step counter advanced) around the compiled step. The parameters must be the same, bit for bit.
+    skip_at = int(skipped[0].split(":")[0].split()[1])
+    monkeypatch.setattr(loop, "open_sources", real_open)
+    real_jit = loop.distributed.jit_train_step
+
+    def jit_skipping_by_hand(fn, mesh, state):
+        compiled, calls = real_jit(fn, mesh, state), []
+
+        def step(state, batch, lr):
+            calls.append(1)
+            if len(calls) == skip_at:
+                kept = jax.tree_util.tree_map(jnp.copy, state)  # the compiled step donates its input
+                _, metrics = compiled(state, batch, lr)
+                return kept.replace(step=kept.step + 1), metrics
+            return compiled(state, batch, lr)
+
+        return step
+
+    monkeypatch.setattr(loop.distributed, "jit_train_step", jit_skipping_by_hand)
+    c.workdir = str(tmp_path / "by_hand")
+    loop.train_and_evaluate(c)
+    _, by_hand = checkpoints.load(tmp_path / "by_hand", step="latest")
+    for got, want in zip(jax.tree_util.tree_leaves(variables), jax.tree_util.tree_leaves(by_hand)):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
 
 def test_the_step_of_a_nan_batch_applies_no_update():
     """The jitted step on a batch with one NaN point: state unchanged but for the step counter."""
@@ -308,12 +334,15 @@ def test_the_step_of_a_nan_batch_applies_no_update():
 
 @pytest.fixture()
 def small_disk(tmp_path):
-    """A 256 MiB tmpfs mounted for the test (root only; skipped where mounting is not allowed)."""
+    """A 256 MiB tmpfs mounted for the test (root; skipped only for a user who may not mount, never in CI)."""
     mount = tmp_path / "disk"
     mount.mkdir()
     done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256m", "tmpfs", str(mount)], capture_output=True)
     if done.returncode != 0:
-        pytest.skip(f"cannot mount a size-limited tmpfs here: {done.stderr.decode().strip()[:200]}")
+        why = f"cannot mount a size-limited tmpfs: {done.stderr.decode().strip()[:200]}"
+        if os.geteuid() == 0 or os.environ.get("CI"):  # CI runs as root: there the test must run, not skip
+            pytest.fail(why)
+        pytest.skip(why + " (not root)")
     try:
         yield mount
     finally:
