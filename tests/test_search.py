@@ -24,8 +24,16 @@ def frames():
     return [synthetic_frame(s, config=SMALL) for s in range(3)]
 
 
-def _numpy_score(frames, K, T, T_ref, share=0.3):
-    """The contrast score written out point by point."""
+def _every_kth(points, n):
+    """At most ``n`` points: every k-th in scan order, k the smallest step that leaves no more than ``n``."""
+    k = 1
+    while len(points[::k]) > n:
+        k += 1
+    return points[::k][:n]
+
+
+def _numpy_score(frames, edge_sets, surface_sets, K, T, T_ref, share=0.3):
+    """The contrast score written out point by point, over given silhouette and surface points per frame."""
     h, w = frames[0].image.shape[:2]
 
     def mean_at(points, G, T):
@@ -41,11 +49,9 @@ def _numpy_score(frames, K, T, T_ref, share=0.3):
         return (np.mean(values) if values else 0.0), len(values)
 
     scores = []
-    for f in frames:
+    for f, edges, surface in zip(frames, edge_sets, surface_sets):
         G = gradient_magnitude(f.image)
         G = G / G.mean()
-        edges = search._subsample(lidar_edge_points(f.points_lidar)[0][:, :3].astype(np.float32), search.MAX_EDGE_POINTS)
-        surface = search._subsample(f.points_lidar.astype(np.float32), search.SURFACE_POINTS)
         _, seen_ref = mean_at(edges, G, T_ref)
         e, n = mean_at(edges, G, T)
         s, _ = mean_at(surface, G, T)
@@ -54,11 +60,19 @@ def _numpy_score(frames, K, T, T_ref, share=0.3):
 
 
 def test_contrast_score_matches_a_numpy_loop(frames):
+    """The score against the loop above; its inputs: the silhouettes (align.lidar_edge_points, checked against
+    hand-built scans in tests/test_align.py) and the scan thinned to every k-th point, k found here by counting."""
     K, T_true = frames[0].K, frames[0].T_cam_lidar
     inputs = search.score_inputs([f.image for f in frames], [f.points_lidar for f in frames], K, T_true)
+    edge_sets = [_every_kth(lidar_edge_points(f.points_lidar)[0].astype(np.float32), search.MAX_EDGE_POINTS)
+                 for f in frames]
+    surface_sets = [_every_kth(f.points_lidar.astype(np.float32), search.SURFACE_POINTS) for f in frames]
+    for i, (e, s_) in enumerate(zip(edge_sets, surface_sets)):  # the prepared inputs are those points, padded
+        np.testing.assert_array_equal(inputs.edges[i][inputs.edge_valid[i]], e)
+        np.testing.assert_array_equal(inputs.surface[i][inputs.surface_valid[i]], s_)
     poses = search.rotated(T_true, np.array([[0.0, 0.0, 0.0], [2.0, -1.0, 0.5], [0.0, 25.0, 0.0]]))
     got = search.score_poses(poses, inputs, K)
-    want = [_numpy_score(frames, K, T, T_true) for T in poses]
+    want = [_numpy_score(frames, edge_sets, surface_sets, K, T, T_true) for T in poses]
     np.testing.assert_allclose(got, want, rtol=2e-4)  # float32 projection vs float64; a pixel flip is rare
     assert got[0] > got[1] > 0 and got[0] > 1.2  # silhouettes on edges at the truth
     assert got[2] == 0.0 or got[2] < got[0]      # looking 25 deg away keeps few silhouettes in view
