@@ -294,8 +294,24 @@ def _reader_examples(reader, split: str, skipped: list, *, log_name: str) -> Ite
         yield f"{sequence}_{frame_id}", frame_to_example(frame, image_png=png if is_rgb8_png(png) else None)
 
 
+class _NamedSplits:
+    """``splits`` and ``content`` of a builder config whose splits are lists of names (sequences or drives)."""
+
+    _SPLIT_FIELDS: tuple[str, str, str]  # the train, validation and test fields
+
+    @property
+    def splits(self) -> dict[str, tuple[str, ...]]:
+        """``{split: names}`` for the non-empty splits."""
+        named = {split: getattr(self, field) for split, field in zip(("train", "validation", "test"), self._SPLIT_FIELDS)}
+        return {split: names for split, names in named.items() if names}
+
+    def content(self) -> dict:
+        """The fields that determine the records (stored in the dataset's metadata)."""
+        return {"splits": {split: list(names) for split, names in self.splits.items()}}
+
+
 @dataclasses.dataclass(eq=False)
-class KittiOdometryConfig(tfds.core.BuilderConfig):
+class KittiOdometryConfig(_NamedSplits, tfds.core.BuilderConfig):
     """Which sequences go into which split.
 
     Attributes:
@@ -307,6 +323,7 @@ class KittiOdometryConfig(tfds.core.BuilderConfig):
     train_sequences: tuple[str, ...] = DEFAULT_TRAIN_SEQUENCES
     validation_sequences: tuple[str, ...] = DEFAULT_VALIDATION_SEQUENCES
     test_sequences: tuple[str, ...] = DEFAULT_TEST_SEQUENCES
+    _SPLIT_FIELDS = ("train_sequences", "validation_sequences", "test_sequences")
 
     def __post_init__(self):
         for field in ("train_sequences", "validation_sequences", "test_sequences"):
@@ -317,18 +334,49 @@ class KittiOdometryConfig(tfds.core.BuilderConfig):
         if not (self.train_sequences or self.validation_sequences or self.test_sequences):
             raise ConfigError(f"KittiOdometryConfig {self.name!r}: every split is empty")
 
-    @property
-    def splits(self) -> dict[str, tuple[str, ...]]:
-        """``{split: sequences}`` for the non-empty splits."""
-        splits = {"train": self.train_sequences, "validation": self.validation_sequences, "test": self.test_sequences}
-        return {name: seqs for name, seqs in splits.items() if seqs}
 
-    def content(self) -> dict:
-        """The fields that determine the records (stored in the dataset's metadata)."""
-        return {"splits": {name: list(seqs) for name, seqs in self.splits.items()}}
+class _KittiBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuilder, skip_registration=True):
+    """What the KITTI builders share: the record features, splits of named readers, skipped frames in the metadata.
+
+    A subclass names its readers (:meth:`_readers`, one per sequence or drive of
+    a split) and checks the manual folder before anything is written
+    (:meth:`_check_root`).
+    """
+
+    DESCRIPTION = HOMEPAGE = CITATION = ""
+
+    def _check_root(self, root: pathlib.Path, names: Sequence[str]) -> None:
+        raise NotImplementedError
+
+    def _readers(self, root: pathlib.Path, names: Sequence[str]):
+        raise NotImplementedError
+
+    def _info(self) -> tfds.core.DatasetInfo:
+        return self.dataset_info_from_configs(
+            description=self.DESCRIPTION, features=frame_features(), homepage=self.HOMEPAGE, citation=self.CITATION,
+            disable_shuffling=True, metadata=tfds.core.MetadataDict(),
+        )
+
+    def _split_generators(self, dl_manager: tfds.download.DownloadManager):
+        try:
+            root = pathlib.Path(os.fspath(dl_manager.manual_dir))
+        except AssertionError as err:  # tfds raises AssertionError when the folder is absent
+            raise FileNotFoundError(f"{self.name}: {err}") from None
+        config = self.builder_config
+        self._check_root(root, [name for names in config.splits.values() for name in names])
+        self.info.metadata["config"] = config.content()
+        self.info.metadata["skipped_frames"] = {split: [] for split in config.splits}
+        return {split: self._generate_examples(root, names, split) for split, names in config.splits.items()}
+
+    def _generate_examples(self, root: pathlib.Path, names: Sequence[str], split: str) -> Iterator[tuple[str, dict]]:
+        skipped = self.info.metadata["skipped_frames"][split]
+        for reader in self._readers(root, names):
+            yield from _reader_examples(reader, split, skipped, log_name=self.name)
+        if skipped:
+            _log.warning("%s %s: skipped %d frames (see info.metadata['skipped_frames'])", self.name, split, len(skipped))
 
 
-class KittiOdometryBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuilder):
+class KittiOdometryBuilder(_KittiBuilder):
     """KITTI odometry frames (cam2 image, LiDAR cloud in cam2, calibration)."""
 
     name = "kitti_odometry"
@@ -349,42 +397,18 @@ class KittiOdometryBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuilder
     (tfds.download.DownloadConfig(manual_dir=...), or lccnet_jax.data.pipeline.open_source(..., manual_dir=...)).
     """
 
-    def _info(self) -> tfds.core.DatasetInfo:
-        return self.dataset_info_from_configs(
-            description="KITTI odometry frames for LiDAR-camera calibration: cam2 image, cloud in cam2, K, T_cam2_velo",
-            features=frame_features(),
-            homepage="https://www.cvlibs.net/datasets/kitti/eval_odometry.php",
-            citation=(
-                "@inproceedings{Geiger2012CVPR, author={Andreas Geiger and Philip Lenz and Raquel Urtasun}, "
-                "title={Are we ready for Autonomous Driving? The KITTI Vision Benchmark Suite}, "
-                "booktitle={CVPR}, year={2012}}"
-            ),
-            disable_shuffling=True,
-            metadata=tfds.core.MetadataDict(),
-        )
+    DESCRIPTION = "KITTI odometry frames for LiDAR-camera calibration: cam2 image, cloud in cam2, K, T_cam2_velo"
+    HOMEPAGE = "https://www.cvlibs.net/datasets/kitti/eval_odometry.php"
+    CITATION = (
+        "@inproceedings{Geiger2012CVPR, author={Andreas Geiger and Philip Lenz and Raquel Urtasun}, "
+        "title={Are we ready for Autonomous Driving? The KITTI Vision Benchmark Suite}, booktitle={CVPR}, year={2012}}"
+    )
 
-    def _split_generators(self, dl_manager: tfds.download.DownloadManager):
-        try:
-            root = pathlib.Path(os.fspath(dl_manager.manual_dir))
-        except AssertionError as err:  # tfds raises AssertionError when the folder is absent
-            raise FileNotFoundError(f"kitti_odometry: {err}") from None
-        config: KittiOdometryConfig = self.builder_config
-        all_sequences = [s for seqs in config.splits.values() for s in seqs]
-        check_odometry_root(root, all_sequences)
-        self.info.metadata["config"] = config.content()
-        self.info.metadata["skipped_frames"] = {split: [] for split in config.splits}
-        return {split: self._generate_examples(root, seqs, split) for split, seqs in config.splits.items()}
+    def _check_root(self, root: pathlib.Path, names: Sequence[str]) -> None:
+        check_odometry_root(root, names)
 
-    def _generate_examples(
-        self, root: pathlib.Path, sequences: Sequence[str], split: str
-    ) -> Iterator[tuple[str, dict]]:
-        skipped = self.info.metadata["skipped_frames"][split]
-        for sequence in sequences:
-            yield from _reader_examples(kitti.KittiOdometry(root, sequence), split, skipped, log_name="kitti_odometry")
-        if skipped:
-            _log.warning(
-                "kitti_odometry %s: skipped %d frames (see info.metadata['skipped_frames'])", split, len(skipped)
-            )
+    def _readers(self, root: pathlib.Path, names: Sequence[str]):
+        return (kitti.KittiOdometry(root, sequence) for sequence in names)
 
 
 # --------------------------------------------------------------------------
@@ -441,7 +465,7 @@ def check_raw_root(root: PathLike, drives: Sequence[str]) -> None:
 
 
 @dataclasses.dataclass(eq=False)
-class KittiRawConfig(tfds.core.BuilderConfig):
+class KittiRawConfig(_NamedSplits, tfds.core.BuilderConfig):
     """Which raw drives go into which split (whole drives, never single frames).
 
     Attributes:
@@ -452,6 +476,7 @@ class KittiRawConfig(tfds.core.BuilderConfig):
     train_drives: tuple[str, ...] = ()
     validation_drives: tuple[str, ...] = ()
     test_drives: tuple[str, ...] = ()
+    _SPLIT_FIELDS = ("train_drives", "validation_drives", "test_drives")
 
     def __post_init__(self):
         seen: dict[str, str] = {}
@@ -469,18 +494,8 @@ class KittiRawConfig(tfds.core.BuilderConfig):
         if not seen:
             raise ConfigError(f"KittiRawConfig {self.name!r}: every split is empty")
 
-    @property
-    def splits(self) -> dict[str, tuple[str, ...]]:
-        """``{split: drives}`` for the non-empty splits."""
-        splits = {"train": self.train_drives, "validation": self.validation_drives, "test": self.test_drives}
-        return {name: drives for name, drives in splits.items() if drives}
 
-    def content(self) -> dict:
-        """The fields that determine the records (stored in the dataset's metadata)."""
-        return {"splits": {name: list(drives) for name, drives in self.splits.items()}}
-
-
-class KittiRawBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuilder):
+class KittiRawBuilder(_KittiBuilder):
     """KITTI raw drives (image_02, LiDAR cloud in cam2, the date's calibration), split by drive."""
 
     name = "kitti_raw"
@@ -509,32 +524,15 @@ class KittiRawBuilder(StreamingSplitsMixin, tfds.core.GeneratorBasedBuilder):
     <date>/<date>_drive_NNNN_sync/{image_02,velodyne_points}/data/; pass that folder as manual_dir.
     """
 
-    def _info(self) -> tfds.core.DatasetInfo:
-        return self.dataset_info_from_configs(
-            description="KITTI raw drives for LiDAR-camera calibration: cam2 image, cloud in cam2, K, T_cam2_velo",
-            features=frame_features(),
-            homepage="https://www.cvlibs.net/datasets/kitti/raw_data.php",
-            citation=(
-                "@article{Geiger2013IJRR, author={Andreas Geiger and Philip Lenz and Christoph Stiller and "
-                "Raquel Urtasun}, title={Vision meets Robotics: The KITTI Dataset}, journal={IJRR}, year={2013}}"
-            ),
-            disable_shuffling=True,
-            metadata=tfds.core.MetadataDict(),
-        )
+    DESCRIPTION = "KITTI raw drives for LiDAR-camera calibration: cam2 image, cloud in cam2, K, T_cam2_velo"
+    HOMEPAGE = "https://www.cvlibs.net/datasets/kitti/raw_data.php"
+    CITATION = (
+        "@article{Geiger2013IJRR, author={Andreas Geiger and Philip Lenz and Christoph Stiller and Raquel Urtasun}, "
+        "title={Vision meets Robotics: The KITTI Dataset}, journal={IJRR}, year={2013}}"
+    )
 
-    def _split_generators(self, dl_manager: tfds.download.DownloadManager):
-        try:
-            root = pathlib.Path(os.fspath(dl_manager.manual_dir))
-        except AssertionError as err:  # tfds raises AssertionError when the folder is absent
-            raise FileNotFoundError(f"kitti_raw: {err}") from None
-        config: KittiRawConfig = self.builder_config
-        check_raw_root(root, [d for drives in config.splits.values() for d in drives])
-        self.info.metadata["config"] = config.content()
-        self.info.metadata["skipped_frames"] = {split: [] for split in config.splits}
-        return {split: self._generate_examples(root, drives, split) for split, drives in config.splits.items()}
+    def _check_root(self, root: pathlib.Path, names: Sequence[str]) -> None:
+        check_raw_root(root, names)
 
-    def _generate_examples(self, root: pathlib.Path, drives: Sequence[str], split: str) -> Iterator[tuple[str, dict]]:
-        skipped = self.info.metadata["skipped_frames"][split]
-        for drive in drives:
-            reader = kitti.KittiRaw(root, drive_date(drive), drive)
-            yield from _reader_examples(reader, split, skipped, log_name="kitti_raw")
+    def _readers(self, root: pathlib.Path, names: Sequence[str]):
+        return (kitti.KittiRaw(root, drive_date(drive), drive) for drive in names)
