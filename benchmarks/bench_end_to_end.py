@@ -6,8 +6,8 @@ Usage:
 
 For each start ``T_init = H @ T_true`` (``H = T(t) @ R_xyz(r)`` drawn per axis
 uniformly within ``+-max-cm`` / ``+-max-deg``, as benchmarks/bench_align.py)
-on the 11 frames of KITTI odometry sequence 90 (or
-``--frames``): the chain's multi-frame
+on the 11 frames of KITTI odometry sequence 90 (or ``--frames``; or
+10 frames of a raw drive, ``--raw-root ~/kitti_raw --drive NAME``): the chain's multi-frame
 estimate (``evaluation.calibration.calibrate``), then the edge alignment
 over all frames from it (``refine_geometrically``), and the alignment alone
 from ``T_init``. Prints each start's error (``E = T_true @ inv(T_est)``:
@@ -46,18 +46,28 @@ def main() -> None:
     ap.add_argument("--max-cm", type=float, default=150.0)
     ap.add_argument("--max-deg", type=float, default=20.0)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--frames", default="", help="comma-separated frame indices of the sequence (default: all 11)")
+    ap.add_argument("--frames", default="", help="comma-separated frame indices of the sequence (default: all 11; "
+                    "of a raw drive: 10 evenly spaced)")
+    ap.add_argument("--raw-root", default=None, help="a KITTI raw folder (date folders) to read --drive from instead")
+    ap.add_argument("--drive", default=None, help="with --raw-root: the drive folder name, e.g. 2011_09_26_drive_0000_sync")
     ap.add_argument("--search-deg", type=float, default=0.0,
                     help="rotation search half-width before each alignment (align.search; 0 = none)")
     ap.add_argument("--no-align-alone", action="store_true", help="skip the alignment-alone row")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
 
-    from lccnet_jax.data import KittiOdometry
+    from lccnet_jax.data import KittiOdometry, KittiRaw
+    from lccnet_jax.data.tfds_kitti import drive_date
 
-    frames = list(KittiOdometry(os.path.join(a.kitti_dir, "odometry"), 90))
-    if a.frames:
-        frames = [frames[int(i)] for i in a.frames.split(",")]
+    if a.raw_root:
+        reader = KittiRaw(os.path.expanduser(a.raw_root), drive_date(a.drive), a.drive)
+        picks = ([int(i) for i in a.frames.split(",")] if a.frames
+                 else np.linspace(0, len(reader) - 1, 10).round().astype(int).tolist())
+        frames = [reader[i] for i in picks]
+    else:
+        frames = list(KittiOdometry(os.path.join(a.kitti_dir, "odometry"), 90))
+        if a.frames:
+            frames = [frames[int(i)] for i in a.frames.split(",")]
     images, scans = [f.image for f in frames], [f.points_lidar[:, :3] for f in frames]
     K, T_true = frames[0].K, frames[0].T_cam_lidar
     chain = checkpoints.load_chain(a.checkpoints)
