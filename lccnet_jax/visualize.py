@@ -1,6 +1,6 @@
 """Drawing LiDAR points and depth images for inspection (numpy + OpenCV).
 
-Contract: images are ``(H, W, 3)`` uint8 in RGB order; depths are metres;
+Contract: images are ``(H, W, 3)`` uint8 in RGB order (the overlays also take ``(H, W)`` grey); depths are metres;
 points are in the camera frame (x right, y down, z forward) and land on pixel
 ``(floor(u), floor(v))`` with ``(u, v, 1) ~ K p``, the same rule as
 :func:`lccnet_jax.geometry.depth_image` (:func:`lccnet_jax.geometry.visible_mask`).
@@ -136,7 +136,7 @@ def overlay_points(
     disks overlap the nearest point wins.
 
     Args:
-      image_rgb: ``(H, W, 3)`` uint8 RGB.
+      image_rgb: ``(H, W, 3)`` uint8 RGB, or ``(H, W)`` uint8 grey (drawn on as RGB).
       points_cam: ``(N, 3)`` points in the camera frame, metres.
       K: ``(3, 3)`` intrinsics, pixels.
       max_depth_m: depth that gets the farthest colour (farther points are
@@ -147,8 +147,10 @@ def overlay_points(
       ``(H, W, 3)`` uint8 RGB, a new array (the input is not modified).
     """
     image_rgb = np.asarray(image_rgb)
+    if image_rgb.dtype == np.uint8 and image_rgb.ndim == 2:  # a grey camera: drawn on in colour
+        image_rgb = cv2.cvtColor(image_rgb, cv2.COLOR_GRAY2RGB)
     if image_rgb.dtype != np.uint8 or image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
-        raise ValueError(f"image_rgb must be (H, W, 3) uint8, got {image_rgb.shape} {image_rgb.dtype}")
+        raise ValueError(f"image_rgb must be (H, W, 3) or (H, W) uint8, got {image_rgb.shape} {image_rgb.dtype}")
     depth = splat_depth(points_cam, K, image_hw=image_rgb.shape[:2], radius=radius)
     out = image_rgb.copy()
     filled = depth > 0
@@ -212,7 +214,7 @@ def overlay_panel(
     decalibrated and corrected (training's validation images).
 
     Args:
-      image_rgb: ``(H, W, 3)`` uint8 RGB at native size.
+      image_rgb: ``(H, W, 3)`` uint8 RGB or ``(H, W)`` uint8 grey at native size.
       K: ``(3, 3)`` intrinsics.
       clouds: camera-frame clouds ``(N_i, 3)`` (e.g. under the initial,
         estimated and true extrinsics).

@@ -128,3 +128,31 @@ def test_refine_geometrically_with_a_search_records_it(frames):
     assert geo["rotation_search"]["contrast_score"] > geo["rotation_search"]["contrast_score_start"]
     R_err = np.asarray(geo["refined"]["T_cam_lidar"])[:3, :3] @ T_true[:3, :3].T
     assert np.degrees(Rotation.from_matrix(R_err).magnitude()) < 0.5
+
+
+def test_a_grey_camera_is_taken_everywhere_a_colour_one_is(frames):
+    """(H, W) uint8 frames (a grey camera, KITTI's cam0) through the score, the search, refine_geometrically
+    and the overlays give what the same grey image as three equal channels gives (the reference: the RGB path,
+    whose grey conversion 0.299 R + 0.587 G + 0.114 B of equal channels is the grey level)."""
+    import cv2
+
+    from lccnet_jax.align import edge_alignment_score
+    from lccnet_jax.evaluation.calibration import refine_geometrically
+    from lccnet_jax.visualize import overlay_points
+
+    K, T_true = frames[0].K, frames[0].T_cam_lidar
+    grey = [cv2.cvtColor(f.image, cv2.COLOR_RGB2GRAY) for f in frames]
+    three = [np.repeat(g[..., None], 3, axis=-1) for g in grey]
+    clouds = [f.points_lidar for f in frames]
+    np.testing.assert_allclose(gradient_magnitude(grey[0]), gradient_magnitude(three[0]), rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(edge_alignment_score(grey[0], clouds[0], K, T_true),
+                               edge_alignment_score(three[0], clouds[0], K, T_true), rtol=1e-5)
+    T_guess = search.rotated(T_true, np.array([[-2.0, 1.5, 1.0]]))[0]
+    geo_grey = refine_geometrically(grey, clouds, K, T_guess, search_deg=3.0)
+    geo_three = refine_geometrically(three, clouds, K, T_guess, search_deg=3.0)
+    np.testing.assert_allclose(geo_grey["rotation_search"]["offset_deg"], geo_three["rotation_search"]["offset_deg"])
+    np.testing.assert_allclose(geo_grey["refined"]["T_cam_lidar"], geo_three["refined"]["T_cam_lidar"], atol=1e-4)
+    points_cam = clouds[0] @ T_true[:3, :3].T + T_true[:3, 3]
+    np.testing.assert_array_equal(overlay_points(grey[0], points_cam, K), overlay_points(three[0], points_cam, K))
+    with pytest.raises(ValueError, match=r"\(H, W, 3\) RGB or \(H, W\) grey"):
+        gradient_magnitude(np.zeros((4, 5, 2), np.uint8))

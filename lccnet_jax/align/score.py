@@ -34,20 +34,23 @@ from lccnet_jax.errors import DataError
 from lccnet_jax.geometry import check_extrinsic, check_intrinsics, project_points, transform_points, visible_mask
 
 
-def gradient_magnitude(image_rgb: np.ndarray) -> np.ndarray:
+def gradient_magnitude(image: np.ndarray) -> np.ndarray:
     """Sobel gradient magnitude of the grey image, widened by a 3x3 maximum filter.
 
     Args:
-      image_rgb: ``(H, W, 3)`` uint8 RGB.
+      image: ``(H, W, 3)`` uint8 RGB, or ``(H, W)`` uint8 grey (a grey camera, KITTI's cam0 / cam1).
 
     Returns:
       ``(H, W)`` float32, grey levels per pixel.
     """
-    image_rgb = np.asarray(image_rgb)
-    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
-        raise DataError(f"image_rgb must be (H, W, 3), got shape {image_rgb.shape}")
-    rgb = image_rgb.astype(np.float32)
-    grey = 0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2]
+    image = np.asarray(image)
+    if image.ndim == 2:
+        grey = image.astype(np.float32)
+    elif image.ndim == 3 and image.shape[2] == 3:
+        rgb = image.astype(np.float32)
+        grey = 0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2]
+    else:
+        raise DataError(f"image must be (H, W, 3) RGB or (H, W) grey, got shape {image.shape}")
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REFLECT_101)
     gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REFLECT_101)
     magnitude = np.sqrt(gx * gx + gy * gy)
@@ -65,7 +68,7 @@ def edge_alignment_score(
     """Mean gradient at the projected LiDAR silhouette points over the image mean.
 
     Args:
-      image_rgb: ``(H, W, 3)`` uint8 RGB.
+      image_rgb: ``(H, W, 3)`` uint8 RGB, or ``(H, W)`` uint8 grey.
       points_lidar: ``(N, 3)`` LiDAR-frame points in scan order, metres.
       K: ``(3, 3)`` intrinsics, pixels.
       T_cam_lidar: ``(4, 4)`` extrinsic to score.

@@ -79,7 +79,7 @@ def score_inputs(images: Sequence[np.ndarray], clouds: Sequence[np.ndarray], K: 
     """Host preparation of :func:`contrast_score` (silhouettes, subsample, gradient images).
 
     Args:
-      images: ``(H, W, 3)`` uint8 RGB per frame, one size.
+      images: ``(H, W, 3)`` uint8 RGB or ``(H, W)`` uint8 grey per frame, one size.
       clouds: ``(N_i, 3+)`` LiDAR-frame scans in scan order, metres.
       K: ``(3, 3)``; T_ref: ``(4, 4)`` the pose whose visible silhouettes set ``min_edges``.
       min_view_share: share of ``T_ref``'s visible silhouette points a pose must keep in each frame.

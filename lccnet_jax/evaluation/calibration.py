@@ -65,10 +65,16 @@ def _check_frames(images, scans, K, T_init, names) -> tuple[list[str], np.ndarra
     return names, check_intrinsics(K, "intrinsics"), check_extrinsic(T_init, "initial extrinsic")
 
 
+def as_rgb(image: np.ndarray) -> np.ndarray:
+    """An ``(H, W)`` uint8 grey image as ``(H, W, 3)`` (three equal channels); anything else as it is."""
+    image = np.asarray(image)
+    return np.repeat(image[..., None], 3, axis=-1) if image.ndim == 2 and image.dtype == np.uint8 else image
+
+
 def _frame_points(name, image, scan, T_init, canvas_hw) -> tuple[np.ndarray, np.ndarray]:
     """Checks one frame; returns its LiDAR points outside the ego box and the same points under ``T_init``."""
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise DataError(f"frame {name}: image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
+        raise DataError(f"frame {name}: image must be (H, W, 3) or (H, W) uint8, got {image.shape} {image.dtype}")
     if image.shape[0] > canvas_hw[0] or image.shape[1] > canvas_hw[1]:
         raise DataError(f"frame {name}: image {image.shape[1]}x{image.shape[0]} is larger than the "
                          f"{canvas_hw[1]}x{canvas_hw[0]} canvas (resize it, or pass --canvas_hw)")
@@ -171,7 +177,8 @@ def calibrate(
 
     Args:
       model, stacked_variables: the stage chain.
-      images: ``(H, W, 3)`` uint8 RGB per frame.
+      images: ``(H, W, 3)`` uint8 RGB per frame, or ``(H, W)`` uint8 grey (given to the network as three equal
+        channels).
       scans: ``(N_i, 3)`` LiDAR points per frame, metres.
       K: ``(3, 3)`` intrinsics; T_init: ``(4, 4)`` initial ``T_cam_lidar``.
       num_points, canvas_hw, resample: the input preparation (the chain's
@@ -190,6 +197,7 @@ def calibrate(
         more than 10 visible points.
     """
     names, K, T_init = _check_frames(images, scans, K, T_init, names)
+    images = [as_rgb(image) for image in images]
     kept, skipped, examples = _frame_examples(names, images, scans, K, T_init, num_points=num_points,
                                               canvas_hw=canvas_hw, seed=seed)
     T_hat = _run_chain(model, stacked_variables, examples, batch_size=batch_size, resample=resample)  # (K, F, 4, 4)
