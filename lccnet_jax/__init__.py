@@ -26,7 +26,8 @@ which.
     ops                 jnp         the correlation (cost volume) layer
     data                host jnp    KITTI and rig readers, decalibration files, TFDS builders,
                                     the grain pipeline, data.batch (the one builder of padded
-                                    batches); the synthetic scene renderer is pure jnp
+                                    batches), exact rig changes (data.rig_change); the synthetic
+                                    scene renderer is pure jnp
     models              flax host   ResNet-18 towers and LCCNet, lccnet_from_config (the one
                                     dict -> model builder); the PyTorch weight import is host
     losses              jnp         the three loss terms
