@@ -20,6 +20,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from lccnet_jax.data.batch import as_rgb
 from lccnet_jax.geometry.checks import transform_points_np
 from lccnet_jax.geometry.projection import project_points, visible_mask
 
@@ -146,9 +147,7 @@ def overlay_points(
     Returns:
       ``(H, W, 3)`` uint8 RGB, a new array (the input is not modified).
     """
-    image_rgb = np.asarray(image_rgb)
-    if image_rgb.dtype == np.uint8 and image_rgb.ndim == 2:  # a grey camera: drawn on in colour
-        image_rgb = cv2.cvtColor(image_rgb, cv2.COLOR_GRAY2RGB)
+    image_rgb = as_rgb(image_rgb)  # a grey camera: drawn on in colour
     if image_rgb.dtype != np.uint8 or image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
         raise ValueError(f"image_rgb must be (H, W, 3) or (H, W) uint8, got {image_rgb.shape} {image_rgb.dtype}")
     depth = splat_depth(points_cam, K, image_hw=image_rgb.shape[:2], radius=radius)

@@ -64,6 +64,12 @@ def fit_points(
     return out, valid
 
 
+def as_rgb(image: np.ndarray) -> np.ndarray:
+    """An ``(H, W)`` uint8 grey image (a grey camera) as ``(H, W, 3)``, three equal channels; anything else as it is."""
+    image = np.asarray(image)
+    return np.repeat(image[..., None], 3, axis=-1) if image.ndim == 2 and image.dtype == np.uint8 else image
+
+
 def place_on_canvas(image: np.ndarray, *, canvas_hw: tuple[int, int]) -> np.ndarray:
     """``(H, W, 3)`` uint8 at the top-left of a zero ``(Hc, Wc, 3)`` canvas."""
     h, w = image.shape[:2]

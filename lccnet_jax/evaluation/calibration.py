@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lccnet_jax.data.batch import make_example, pad_batch, stack_examples
+from lccnet_jax.data.batch import as_rgb, make_example, pad_batch, stack_examples
 from lccnet_jax.data.kitti import EGO_HALF_EXTENT_M, outside_ego_box
 from lccnet_jax.errors import DataError
 from lccnet_jax.evaluation import report
@@ -63,12 +63,6 @@ def _check_frames(images, scans, K, T_init, names) -> tuple[list[str], np.ndarra
         raise DataError("no image + scan pair given")
     names = list(names) if names is not None else [str(i) for i in range(len(images))]
     return names, check_intrinsics(K, "intrinsics"), check_extrinsic(T_init, "initial extrinsic")
-
-
-def as_rgb(image: np.ndarray) -> np.ndarray:
-    """An ``(H, W)`` uint8 grey image as ``(H, W, 3)`` (three equal channels); anything else as it is."""
-    image = np.asarray(image)
-    return np.repeat(image[..., None], 3, axis=-1) if image.ndim == 2 and image.dtype == np.uint8 else image
 
 
 def _frame_points(name, image, scan, T_init, canvas_hw) -> tuple[np.ndarray, np.ndarray]:
