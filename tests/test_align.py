@@ -608,6 +608,27 @@ def test_weak_directions_against_numpy():
     assert align.weak_directions(H, 1000, 4, threshold=-20.0)[0].shape == (6, 0)
 
 
+def test_the_weak_direction_hold_stays_in_the_box_and_on_the_free_axes():
+    """The hold's projection onto the strong directions keeps the correction inside the trust-region box (a
+    start 6 cm / 1 deg off per axis against a +-1 cm / +-0.1 deg box: an oblique projection of the correction
+    took it to 1.3 times the box before it was clipped), and at a rotation-only finest level (``translation_below_px``
+    below it) neither the hold nor its rounds move the translation: exactly 0."""
+    image, cloud = _scene(2)
+    H = np.eye(4)
+    H[:3, :3], H[:3, 3] = Rotation.from_euler("xyz", [1.0, -1.0, 1.0], degrees=True).as_matrix(), [0.06, -0.06, 0.06]
+    start = H @ T_CAM_LIDAR
+    box = np.r_[[0.01] * 3, [np.deg2rad(0.1)] * 3]
+    r = align.refine_extrinsic([image], [cloud], K, start, blur_levels_px=(8.0, 4.0), max_correction_m=0.01,
+                               max_correction_deg=0.1, hold_weak_below=50.0)
+    assert r.observability.held_directions.shape[0] > 0
+    assert np.all(np.abs(r.correction) <= box * (1 + 1e-5)), (r.correction, box)
+    r = align.refine_extrinsic([image], [cloud], K, start, blur_levels_px=(8.0, 4.0), translation_below_px=3.0,
+                               hold_weak_below=50.0)
+    assert r.observability.held_directions.shape[0] > 0
+    np.testing.assert_array_equal(r.correction[:3], 0.0)
+    assert np.abs(r.observability.held_directions[:, :3]).max() == 0.0
+
+
 def test_weakly_observed_directions_are_held_at_the_start():
     """One six-box frame, refined from the true extrinsic: four of the six directions are pinned by fewer
     than 50 points' worth of loss (a single small frame), and without the hold the refinement drifts along

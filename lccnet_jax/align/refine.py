@@ -14,9 +14,11 @@ optimisation: Adam (cosine-decayed step) followed by L-BFGS with a zoom line
 search (optax), all inside ``lax.fori_loop``. The trust region is a box on
 the correction of ``T_init``: every iterate is clipped to
 ``+-max_correction_m`` per translation axis and ``+-max_correction_deg``
-per rotation axis. With ``hold_weak_below`` the correction is then put back
-to the start along the directions the frames pin down weakly (the
-Hessian's, :func:`weak_directions`) and refined along the others.
+per rotation axis (the correction the objective sees, after any
+projection onto the directions a level moves). With ``hold_weak_below``
+the correction is then put back to the start along the directions the
+frames pin down weakly (the Hessian's, :func:`weak_directions`, among the
+finest level's free axes) and refined along the others.
 
 Host work: input checks, LiDAR edge extraction (once per scan), cropping the
 scans to the view of ``T_init`` (with a margin), the image edge-distance
@@ -218,14 +220,17 @@ def _active(x, T_ref, edge_pts, edge_valid, cloud, cloud_valid, K, *, image_hw):
 
 @functools.partial(jax.jit, static_argnames=("adam_steps", "lbfgs_steps"))
 def _optimise(x, T_ref, points, weights, fields, K, scale, lr, bound, moves, *, adam_steps, lbfgs_steps):
-    """One round: Adam then L-BFGS on the fixed active set, iterates clipped to ``+-bound``.
+    """One round: Adam then L-BFGS on the fixed active set, every evaluated correction inside ``+-bound``.
 
-    ``moves`` is a ``(6, 6)`` projection (scaled units): the pose is
-    ``x + moves @ (p - x)``, so only the directions it spans move (a 0/1
-    diagonal frees single axes).
+    ``moves`` is a ``(6, 6)`` projection (scaled units): the correction is
+    ``clip(x + moves @ (p - x), -bound, bound)``, so only the directions it
+    spans move (a 0/1 diagonal frees single axes) and no correction the
+    objective sees, nor the one returned, leaves the trust-region box (a
+    projection onto oblique directions can leave it even from a clipped ``p``).
     """
     x_fixed = x
-    f = lambda p: obj.alignment_objective(x_fixed + moves @ (p - x_fixed), T_ref, points, weights, fields, K, scale)  # noqa: E731
+    pose = lambda p: jnp.clip(x_fixed + moves @ (p - x_fixed), -bound, bound)  # noqa: E731
+    f = lambda p: obj.alignment_objective(pose(p), T_ref, points, weights, fields, K, scale)  # noqa: E731
     adam = optax.adam(optax.cosine_decay_schedule(lr, max(adam_steps, 1), alpha=0.05))
 
     def adam_body(_, carry):
@@ -244,7 +249,7 @@ def _optimise(x, T_ref, points, weights, fields, K, scale, lr, bound, moves, *, 
         return jnp.clip(optax.apply_updates(p, upd), -bound, bound), st
 
     x, _ = jax.lax.fori_loop(0, lbfgs_steps, lbfgs_body, (x, lbfgs.init(x)))
-    x = x_fixed + moves @ (x - x_fixed)
+    x = pose(x)
     return x, obj.alignment_objective(x, T_ref, points, weights, fields, K, scale)
 
 
@@ -373,20 +378,28 @@ def weak_directions(hess: np.ndarray, num_points: float, num_frames: int, thresh
     return evecs[:, weak], evecs[:, ~weak]
 
 
-def _hold_weak_directions(x, frames: _Frames, fields, T_ref, K_j, hw, bound, weights, use, unused, *, level, threshold,
-                          rounds, min_points, adam_steps, lbfgs_steps, history, progress=None):
+def _hold_weak_directions(x, frames: _Frames, fields, T_ref, K_j, hw, bound, weights, use, unused, *, level, free,
+                          threshold, rounds, min_points, adam_steps, lbfgs_steps, history, progress=None):
     """Puts the correction back to the start along the weak directions of the finest level's Hessian at ``x``,
-    then re-optimises along the others (``rounds`` rounds). Returns ``(x, weights, use, unused, weak, strong)``:
-    the last round's state (the given one when nothing is weak) and the ``(6, k)`` held and ``(6, 6 - k)`` moved
-    directions (scaled units)."""
+    then re-optimises along the others (``rounds`` rounds).
+
+    Only the level's free axes (``free``, ``(6,)`` 1/0: a rotation-only level
+    frees no translation) are split into weak and strong directions; the
+    others keep their value. Returns ``(x, weights, use, unused, weak,
+    strong)``: the last round's state (the given one when nothing is weak) and
+    the ``(6, k)`` held and ``(6, m - k)`` moved directions (scaled units,
+    ``m`` free axes)."""
     scale = jnp.float32(level)
     hess = np.asarray(_hessian(x, T_ref, frames.edge_samples, weights, fields, K_j, scale), np.float64)
     num_frames = int(np.count_nonzero(np.asarray(jnp.sum(weights, axis=(1, 2))) > 0))
-    weak, strong = weak_directions(hess, float(jnp.sum(weights)), num_frames, threshold)
+    idx = np.flatnonzero(np.asarray(free) > 0)
+    weak_f, strong_f = weak_directions(hess[np.ix_(idx, idx)], float(jnp.sum(weights)), num_frames, threshold)
+    weak, strong = np.zeros((6, weak_f.shape[1])), np.zeros((6, strong_f.shape[1]))
+    weak[idx], strong[idx] = weak_f, strong_f
     if weak.shape[1] == 0:
         return x, weights, use, unused, weak, strong
     moves = jnp.asarray(strong @ strong.T, jnp.float32)
-    x = moves @ x
+    x = jnp.clip(x - jnp.asarray(weak @ weak.T, jnp.float32) @ x, -bound, bound)
     for r in range(rounds):
         weights, use, unused = _active_weights(x, T_ref, frames, K_j, hw, level, min_points)
         x, value = _optimise(x, T_ref, frames.edge_samples, weights, fields, K_j, scale, jnp.float32(0.003 * level), bound,
@@ -563,7 +576,8 @@ def refine_extrinsic(
     held, moved = np.zeros((6, 0)), np.eye(6)
     if hold_weak_below > 0:
         x, weights, use, unused, held, moved = _hold_weak_directions(
-            x, frames, fields, T_ref, K_j, hw, bound, weights, use, unused, level=finest, threshold=hold_weak_below,
+            x, frames, fields, T_ref, K_j, hw, bound, weights, use, unused, level=finest,
+            free=_free_axes(finest, translation_below_px), threshold=hold_weak_below,
             rounds=rounds, min_points=min_points, adam_steps=adam_steps, lbfgs_steps=lbfgs_steps, history=history,
             progress=progress)
     return _result(x, T_ref, T_init, frames, weights, fields, K_j, use, finest, history, unused, hw=hw, bound=bound,
