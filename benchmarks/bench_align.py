@@ -4,6 +4,7 @@ Usage:
   python benchmarks/bench_align.py synthetic [--frames 10] [--trials 50]
   python benchmarks/bench_align.py kitti [--kitti-dir ../shared/kitti] [--trials 20] [--frame-ids 0,1,2,3,4,5]
   python benchmarks/bench_align.py kitti --max-cm 10 --max-deg 10 --search-deg 12   # tape-measure starts
+  python benchmarks/bench_align.py tape [--trials 10] [--search-levels exhaustive]  # both tape-measure basins
   python benchmarks/bench_align.py basin [--frames 10] [--trials-per-level 8] [--png docs/images/align_basin.png]
   python benchmarks/bench_align.py single [--frames 50] [--opt hold_weak_below=0.0]
 
@@ -23,7 +24,12 @@ within twice the network chain's median stage-5 error on the synthetic test
 split (X 3.0, Y 2.0, Z 3.9 cm, roll 0.21, pitch 0.56, yaw 0.09 deg;
 docs/RESULTS.md), so that the median start error per axis is the
 network's; prints the per-axis median error of the starts and of the
-results (``evaluation.metrics``). ``--json PATH`` writes the figures.
+results (``evaluation.metrics``). ``tape``: the tape-measure path
+(``refine_from_guess``, rotation search over +-12 deg then the alignment)
+on sequence 90 from +-10 cm / +-10 deg (success: within 3 cm / 0.2 deg)
+and from +-50 cm / +-10 deg (within 5 cm / 0.3 deg), ``--trials`` starts
+each; prints each solve's wall time split into search and alignment, the
+first call (compilation) apart. ``--json PATH`` writes the figures.
 """
 
 from __future__ import annotations
@@ -59,22 +65,26 @@ def _kitti(root: str, frame_ids: str = ""):
     return [f.image for f in fr], [f.points_lidar for f in fr], fr[0].K, fr[0].T_cam_lidar
 
 
-def _trials(data, starts: np.ndarray, first: int = 0, **options) -> dict:
+def _trials(data, starts: np.ndarray, first: int = 0, success=(ALIGNED_CM, ALIGNED_DEG), **options) -> dict:
     images, clouds, K, T_true = data
-    init, final, times = [], [], []
+    init, final, times, search_times = [], [], [], []
     for k, p in enumerate(starts):
         T_init = np.asarray(init_from_params(p), np.float64) @ T_true
         t0 = time.perf_counter()
-        res, _ = refine_from_guess(images, clouds, K, T_init, **options)
+        res, found = refine_from_guess(images, clouds, K, T_init, **options)
         times.append(time.perf_counter() - t0)
+        search_times.append(found.wall_s if found is not None else 0.0)
         init.append(tuple(M.extrinsic_error(T_true, T_init)))
         final.append(tuple(M.extrinsic_error(T_true, res.T_cam_lidar)))
+        split = f", search {search_times[-1]:.1f} s" if found is not None else ""
         print(f"  trial {first + k:3d}: start {init[-1][0]:6.2f} cm {init[-1][1]:.3f} deg -> "
-              f"{final[-1][0]:6.3f} cm {final[-1][1]:.4f} deg  ({times[-1]:.1f} s)  "
+              f"{final[-1][0]:6.3f} cm {final[-1][1]:.4f} deg  ({times[-1]:.1f} s{split})  "
               f"correction {np.round(res.correction * np.r_[[100] * 3, [np.degrees(1)] * 3], 2).tolist()} (cm, deg)", flush=True)
     final = np.asarray(final)
-    ok = (final[:, 0] <= ALIGNED_CM) & (final[:, 1] <= ALIGNED_DEG)
+    ok = (final[:, 0] <= success[0]) & (final[:, 1] <= success[1])
     return {
+        "success_within_cm_deg": list(success),
+        "median_search_s": float(np.median(search_times[1:])) if len(times) > 1 else None,
         "trials": len(starts),
         "median_cm": float(np.median(final[:, 0])), "median_deg": float(np.median(final[:, 1])),
         "p90_cm": float(np.percentile(final[:, 0], 90)), "p90_deg": float(np.percentile(final[:, 1], 90)),
@@ -120,7 +130,7 @@ def _starts(rng, n: int, max_cm: float, max_deg: float) -> np.ndarray:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("mode", choices=["synthetic", "kitti", "basin", "single"])
+    ap.add_argument("mode", choices=["synthetic", "kitti", "basin", "single", "tape"])
     ap.add_argument("--frames", type=int, default=None, help="synthetic frames (default 10; single: 50)")
     ap.add_argument("--trials", type=int, default=None)
     ap.add_argument("--trials-per-level", type=int, default=8)
@@ -138,6 +148,8 @@ def main() -> None:
     ap.add_argument("--frame-ids", default="", help="kitti: comma-separated frame indices (default: all 11)")
     ap.add_argument("--first-trial", type=int, default=0,
                     help="skip the trials before this one (same draws: resumes a stopped run)")
+    ap.add_argument("--search-levels", choices=["coarse_to_fine", "exhaustive"], default="coarse_to_fine",
+                    help="the rotation search's grids (align.search.COARSE_TO_FINE or EXHAUSTIVE)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     opts = {"blur_levels_px": tuple(a.levels)} if a.levels else {}
@@ -152,12 +164,29 @@ def main() -> None:
             opts[name] = ast.literal_eval(value)
         except (ValueError, SyntaxError):
             ap.error(f"--opt {item!r}: {value!r} is not a Python literal")
+    from lccnet_jax.align import search
+
+    opts["search_levels"] = getattr(search, a.search_levels.upper())
     rng = np.random.default_rng(a.seed)
-    if a.mode == "kitti":
+    if a.mode == "tape":
+        data = _kitti(a.kitti_dir, a.frame_ids)
+        opts["search_deg"] = a.search_deg or 12.0
+        out = {"search_levels": a.search_levels}
+        for name, cm, deg, success in (("10cm_10deg", 10.0, 10.0, (3.0, 0.2)), ("50cm_10deg", 50.0, 10.0, (5.0, 0.3))):
+            print(f"starts within +-{cm:g} cm / +-{deg:g} deg, success within {success[0]:g} cm / {success[1]:g} deg",
+                  flush=True)
+            starts = _starts(np.random.default_rng(a.seed), a.trials or 10, cm, deg)  # kitti mode's draws
+            out[name] = _trials(data, starts, success=success, **opts)
+            r = out[name]
+            print(f"  {100 * r['success_rate']:.0f} % of {r['trials']} within {success[0]:g} cm / {success[1]:g} deg, "
+                  f"median {r['median_cm']:.2f} cm / {r['median_deg']:.3f} deg; a solve {r['median_call_s']:.1f} s "
+                  f"(search {r['median_search_s']:.1f} s) after the first's {r['first_call_s']:.1f} s", flush=True)
+    elif a.mode == "kitti":
         data = _kitti(a.kitti_dir, a.frame_ids)
         out = _trials(data, _starts(rng, a.trials or 20, a.max_cm, a.max_deg)[a.first_trial:], a.first_trial, **opts)
     elif a.mode == "single":
         opts.pop("search_deg")
+        opts.pop("search_levels")
         out = _single(a.frames or 50, rng, **opts)
     elif a.mode == "synthetic":
         data = _synthetic(a.frames or 10)

@@ -102,7 +102,7 @@ def test_adapt_command_writes_a_loadable_chain_and_resumes(rig_files, tiny_chain
     teacher = json.loads((out / "teacher.json").read_text())
     # The stages were trained on the teacher's extrinsic (the search, then the alignment), not on a ground truth.
     np.testing.assert_allclose(rig.RigFrames(out / "rig").T_cam_lidar, teacher["T_cam_lidar"], atol=1e-12)
-    assert teacher["search"]["poses_scored"] == 5 ** 3 + 9 ** 3
+    assert teacher["search"]["half_deg"] == 2.0 and teacher["search"]["poses_scored"] > 3 ** 3  # beyond its 2 deg grid
     np.testing.assert_allclose(result["T_initial"], T_guess, atol=1e-12)
     scores = result["label_free_score"]
     # The extrinsic found is the better of the teacher and the polished adapted chain by the label-free score,
@@ -156,10 +156,14 @@ def test_a_fine_tuning_that_diverges_writes_no_chain_and_removes_a_stale_one(rig
     (out / "chain" / "stale").write_text("an earlier run's chain")
     argv = [*(f"--images={p}" for p in images), *(f"--scans={p}" for p in scans), f"--calib={guess}",
             *(f"--checkpoints={p}" for p in tiny_chain), "--steps=3", "--batch_size=2", "--search_deg=2",
-            "--learning_rate=1e4", f"--out_dir={out}"]
+            "--learning_rate=1e4", "--teacher_frames=3", f"--out_dir={out}"]
     assert adapt.main(argv) == 3
     printed = capsys.readouterr().out
     result = json.loads((out / "adaptation.json").read_text())
+    # --teacher_frames=3 of 4: the teacher and the guard read frames 0, 2, 3 (evenly spaced, both ends), the
+    # fine-tuning every frame.
+    assert result["frames"] == ["000000", "000002", "000003"] and len(result["train_frames"]) == 4
+    assert len(rig.RigFrames(out / "rig")) == 4
     scores = result["label_free_score"]
     assert not result["chain_written"] and not (out / "chain").exists()
     assert not scores["adapted_network"] > scores["base_network"]  # NaN (a wrecked network) is not better either
@@ -212,6 +216,8 @@ def test_adapt_errors_are_one_line(rig_files, tiny_chain, tmp_path, capsys):
     assert "pass --calib" in capsys.readouterr().err
     assert adapt.main([*pairs, *base, "--steps=2,2,2"]) == 1
     assert "--steps has 3 values for a chain of 2 stages" in capsys.readouterr().err
+    assert adapt.main([*pairs, *base, "--teacher_frames=2"]) == 1
+    assert "--teacher_frames=2 leaves 2 frame(s); the teacher needs at least 3" in capsys.readouterr().err
     assert not (tmp_path / "o" / "adaptation.json").exists()
 
 

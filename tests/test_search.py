@@ -32,8 +32,11 @@ def _every_kth(points, n):
     return points[::k][:n]
 
 
-def _numpy_score(frames, edge_sets, surface_sets, K, T, T_ref, share=0.3):
-    """The contrast score written out point by point, over given silhouette and surface points per frame."""
+def _numpy_score(frames, edge_sets, surface_sets, K, T, T_ref, share=0.3, blur_px=0.0):
+    """The contrast score written out point by point, over given silhouette and surface points per frame
+    (``blur_px``: the gradient image through scipy's ``gaussian_filter`` first)."""
+    from scipy.ndimage import gaussian_filter
+
     h, w = frames[0].image.shape[:2]
 
     def mean_at(points, G, T):
@@ -50,7 +53,9 @@ def _numpy_score(frames, edge_sets, surface_sets, K, T, T_ref, share=0.3):
 
     scores = []
     for f, edges, surface in zip(frames, edge_sets, surface_sets):
-        G = gradient_magnitude(f.image)
+        G = gradient_magnitude(f.image).astype(np.float64)
+        if blur_px:
+            G = gaussian_filter(G, blur_px, mode="mirror", truncate=4.0)
         G = G / G.mean()
         _, seen_ref = mean_at(edges, G, T_ref)
         e, n = mean_at(edges, G, T)
@@ -94,17 +99,55 @@ def test_rotation_grid_and_rotated_match_scipy():
         search.rotation_grid(2.0, 0.0)
 
 
-def test_rotation_search_recovers_a_known_rotation(frames):
-    """A guess rotated by (4, -3, 2.5) deg about the camera: the search returns within 0.5 deg of the truth."""
+@pytest.mark.parametrize("levels", ["EXHAUSTIVE", "COARSE_TO_FINE"])
+def test_rotation_search_recovers_a_known_rotation(frames, levels):
+    """A guess rotated by (4, -3, 2.5) deg about the camera: the search returns within 0.5 deg of the truth,
+    by the exhaustive grids (13^3 poses at 1 deg over +-6, 9^3 at 0.25 deg) and by the coarse-to-fine ones."""
     K, T_true = frames[0].K, frames[0].T_cam_lidar
     T_guess = search.rotated(T_true, np.array([[4.0, -3.0, 2.5]]))[0]
     found = search.rotation_search([f.image for f in frames], [f.points_lidar for f in frames], K, T_guess,
-                                   half_deg=6.0, step_deg=1.0, fine_step_deg=0.25)
+                                   half_deg=6.0, levels=getattr(search, levels))
     R_err = found.T_cam_lidar[:3, :3] @ T_true[:3, :3].T
     assert np.degrees(Rotation.from_matrix(R_err).magnitude()) < 0.5
     assert found.score > found.score_init
     np.testing.assert_allclose(found.T_cam_lidar[:3, 3], R_err @ T_true[:3, 3], atol=1e-9)  # rotated about the camera
-    assert found.poses_scored == 13 ** 3 + 9 ** 3
+    if levels == "EXHAUSTIVE":
+        assert found.poses_scored == 13 ** 3 + 9 ** 3
+    else:  # 7^3 at 2 deg, at most 4 x 7^3 at 0.5 deg, 2 x 5^3 at 0.25 deg
+        assert 7 ** 3 < found.poses_scored <= 7 ** 3 + 4 * 7 ** 3 + 2 * 5 ** 3
+
+
+def test_a_coarse_level_scores_blurred_gradients_at_fewer_points(frames):
+    """``score_inputs(blur_px, edge_points, surface_points)``: the gradient image blurred as scipy's
+    ``gaussian_filter`` (mirror border, 4 sigma) before its normalisation to mean 1, within 1e-4; every k-th
+    silhouette and scan point, k found by counting; and the contrast score of those inputs against the numpy
+    loop's (1e-3: the two blurs differ by 1e-4)."""
+    from scipy.ndimage import gaussian_filter
+
+    K, T_true = frames[0].K, frames[0].T_cam_lidar
+    inputs = search.score_inputs([f.image for f in frames], [f.points_lidar for f in frames], K, T_true,
+                                 blur_px=3.0, edge_points=300, surface_points=200)
+    edge_sets, surface_sets = [], []
+    for i, f in enumerate(frames):
+        g = gaussian_filter(gradient_magnitude(f.image).astype(np.float64), 3.0, mode="mirror", truncate=4.0)
+        np.testing.assert_allclose(inputs.gradient[i], g / g.mean(), atol=1e-4)
+        edge_sets.append(_every_kth(lidar_edge_points(f.points_lidar)[0].astype(np.float32), 300))
+        surface_sets.append(_every_kth(f.points_lidar.astype(np.float32), 200))
+        np.testing.assert_array_equal(inputs.edges[i][inputs.edge_valid[i]], edge_sets[-1])
+        np.testing.assert_array_equal(inputs.surface[i][inputs.surface_valid[i]], surface_sets[-1])
+    poses = search.rotated(T_true, np.array([[0.0, 0.0, 0.0], [1.0, -2.0, 0.5]]))
+    got = search.score_poses(poses, inputs, K)
+    want = [_numpy_score(frames, edge_sets, surface_sets, K, T, T_true, blur_px=3.0) for T in poses]
+    np.testing.assert_allclose(got, want, rtol=1e-3)
+
+
+def test_rotation_search_levels_are_checked(frames):
+    K, T = frames[0].K, frames[0].T_cam_lidar
+    images, clouds = [frames[0].image], [frames[0].points_lidar]
+    with pytest.raises(ValueError, match="levels must start"):
+        search.rotation_search(images, clouds, K, T, levels=search.COARSE_TO_FINE[1:])
+    with pytest.raises(ValueError, match="positive"):
+        search.rotation_search(images, clouds, K, T, levels=(search.SearchLevel(0.0, None, 0.0, 10, 10),))
 
 
 def test_score_inputs_errors(frames):

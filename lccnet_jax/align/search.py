@@ -19,11 +19,16 @@ does not reward:
   visible silhouette points fall below ``min_view_share`` of those visible
   at the reference pose scores 0 (a pose looking away from the scene). The
   score is the mean over frames.
-- **Search** (:func:`rotation_search`): every rotation ``S`` of a grid of
-  ``step_deg`` over ``+-half_deg`` about the camera's x, y and z axes, applied
-  as ``T = [S | 0] @ T_init`` (the translation is left at the guess's), then a
-  finer grid around the best. The peak of the contrast score is narrow (about
-  a degree), so the grid has to be fine; the scoring is vmapped over poses.
+- **Search** (:func:`rotation_search`): rotations ``S`` about the camera's
+  x, y and z axes, applied as ``T = [S | 0] @ T_init`` (the translation is
+  left at the guess's), on grids coarse to fine (:data:`COARSE_TO_FINE`):
+  every rotation of a 2 deg grid over ``+-half_deg``, scored with the
+  gradient image blurred by half the grid step (the score's peak at full
+  resolution is about a degree wide: a coarse grid would step over it) and
+  a few thousand points per frame; then finer grids around the best few
+  distinct peaks, with less blur and more points, to a 0.25 deg grid at full
+  resolution. :data:`EXHAUSTIVE` is the one fine grid over the whole box
+  (16k poses, about 20 times the work). The scoring is vmapped over poses.
 
 Levinson & Thrun (RSS 2013) score a calibration by image edges at LiDAR
 depth discontinuities; the ratio to the scan's other points is this
@@ -34,8 +39,10 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import time
 from typing import Sequence
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -47,6 +54,39 @@ from lccnet_jax.geometry import check_extrinsic, check_intrinsics, project_point
 Array = jax.Array
 SURFACE_POINTS = 8192  # scan points per frame for the score's denominator (a fixed, deterministic subsample)
 MAX_EDGE_POINTS = 16384
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchLevel:
+    """One grid of :func:`rotation_search`.
+
+    Attributes:
+      step_deg: grid step per rotation axis.
+      half_deg: the grid spans ``+-half_deg`` per axis around each candidate of the level before;
+        None on the first level: the search's whole ``+-half_deg`` around the guess.
+      blur_deg: Gaussian blur of the gradient image, as an angle (``sigma = fx * tan(blur_deg)`` px; 0 = none).
+      edge_points, surface_points: most silhouette / scan points per frame (every k-th, in scan order).
+      keep: distinct best poses (more than one step apart on some axis: not grid neighbours) passed on
+        to the next level.
+    """
+
+    step_deg: float
+    half_deg: float | None
+    blur_deg: float
+    edge_points: int
+    surface_points: int
+    keep: int = 1
+
+
+COARSE_TO_FINE = (
+    SearchLevel(2.0, None, 1.0, 2048, 1024, keep=4),
+    SearchLevel(0.5, 1.5, 0.25, 4096, 2048, keep=2),
+    SearchLevel(0.25, 0.5, 0.0, MAX_EDGE_POINTS, SURFACE_POINTS),
+)
+EXHAUSTIVE = (  # one 1 deg grid over the whole box, then 0.25 deg around its best, all at full resolution
+    SearchLevel(1.0, None, 0.0, MAX_EDGE_POINTS, SURFACE_POINTS),
+    SearchLevel(0.25, 1.0, 0.0, MAX_EDGE_POINTS, SURFACE_POINTS),
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,7 +115,8 @@ def _subsample(points: np.ndarray, n: int) -> np.ndarray:
 
 
 def score_inputs(images: Sequence[np.ndarray], clouds: Sequence[np.ndarray], K: np.ndarray, T_ref: np.ndarray, *,
-                 min_view_share: float = 0.3) -> ScoreInputs:
+                 min_view_share: float = 0.3, blur_px: float = 0.0, edge_points: int = MAX_EDGE_POINTS,
+                 surface_points: int = SURFACE_POINTS) -> ScoreInputs:
     """Host preparation of :func:`contrast_score` (silhouettes, subsample, gradient images).
 
     Args:
@@ -83,25 +124,53 @@ def score_inputs(images: Sequence[np.ndarray], clouds: Sequence[np.ndarray], K: 
       clouds: ``(N_i, 3+)`` LiDAR-frame scans in scan order, metres.
       K: ``(3, 3)``; T_ref: ``(4, 4)`` the pose whose visible silhouettes set ``min_edges``.
       min_view_share: share of ``T_ref``'s visible silhouette points a pose must keep in each frame.
+      blur_px: Gaussian sigma (px) applied to the gradient image (0 = none; a coarse search level's).
+      edge_points, surface_points: most silhouette / scan points kept per frame (every k-th, in scan order).
     """
-    if len(images) != len(clouds) or not images:
-        raise ValueError(f"score_inputs: need one scan per image and at least one frame, got {len(images)} images "
-                         f"and {len(clouds)} scans")
-    K = check_intrinsics(K, "K")
-    T_ref = check_extrinsic(T_ref, "T_ref")
-    hw = {np.asarray(im).shape[:2] for im in images}
-    if len(hw) != 1:
-        raise ValueError(f"score_inputs: images of different sizes {sorted(hw)}")
-    edges, surface, grads, min_edges = [], [], [], []
-    for image, cloud in zip(images, clouds):
-        pts = np.asarray(cloud, np.float32)[:, :3]
-        e = _subsample(lidar_edge_points(pts)[0][:, :3].astype(np.float32), MAX_EDGE_POINTS)
-        edges.append(e)
-        surface.append(_subsample(pts, SURFACE_POINTS))
-        g = gradient_magnitude(np.asarray(image))
-        grads.append(g / max(float(g.mean()), 1e-6))
-        seen = int(visible_mask(*project_points(transform_points_np(T_ref, e), K), image_hw=hw.copy().pop()).sum())
-        min_edges.append(max(1.0, min_view_share * seen))
+    return _Prepared.of(images, clouds, K, T_ref).inputs(min_view_share=min_view_share, blur_px=blur_px,
+                                                         edge_points=edge_points, surface_points=surface_points)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Prepared:
+    """What every resolution of the score shares: per frame the silhouettes, the scan and the gradient image."""
+
+    edges: list
+    clouds: list
+    gradients: list
+    K: np.ndarray
+    T_ref: np.ndarray
+
+    @classmethod
+    def of(cls, images, clouds, K, T_ref) -> "_Prepared":
+        if len(images) != len(clouds) or not images:
+            raise ValueError(f"score_inputs: need one scan per image and at least one frame, got {len(images)} "
+                             f"images and {len(clouds)} scans")
+        K = check_intrinsics(K, "K")
+        T_ref = check_extrinsic(T_ref, "T_ref")
+        hw = {np.asarray(im).shape[:2] for im in images}
+        if len(hw) != 1:
+            raise ValueError(f"score_inputs: images of different sizes {sorted(hw)}")
+        pts = [np.asarray(c, np.float32)[:, :3] for c in clouds]
+        edges = [lidar_edge_points(p)[0][:, :3].astype(np.float32) for p in pts]
+        return cls(edges, pts, [gradient_magnitude(np.asarray(im)) for im in images], K, T_ref)
+
+    def inputs(self, *, min_view_share: float, blur_px: float, edge_points: int, surface_points: int) -> ScoreInputs:
+        hw = self.gradients[0].shape
+        edges, surface, grads, min_edges = [], [], [], []
+        for e_all, pts, g in zip(self.edges, self.clouds, self.gradients):
+            e = _subsample(e_all, edge_points)
+            edges.append(e)
+            surface.append(_subsample(pts, surface_points))
+            if blur_px > 0:
+                g = cv2.GaussianBlur(g, (0, 0), sigmaX=float(blur_px), borderType=cv2.BORDER_REFLECT_101)
+            grads.append(g / max(float(g.mean()), 1e-6))
+            seen = int(visible_mask(*project_points(transform_points_np(self.T_ref, e), self.K), image_hw=hw).sum())
+            min_edges.append(max(1.0, min_view_share * seen))
+        return _padded(edges, surface, grads, min_edges)
+
+
+def _padded(edges, surface, grads, min_edges) -> ScoreInputs:
     n_e = max(1, max(len(e) for e in edges))
     n_s = max(1, max(len(s) for s in surface))
     E, Ev = pad_point_sets(edges, size=n_e)
@@ -183,6 +252,7 @@ class SearchResult:
       score: its contrast score; score_init: the guess's.
       offset_deg: ``(3,)`` its rotation about x, y, z from the guess (deg).
       poses_scored: how many poses were scored.
+      wall_s: seconds the search took (preparation, compilation and scoring).
     """
 
     T_cam_lidar: np.ndarray
@@ -190,34 +260,67 @@ class SearchResult:
     score_init: float
     offset_deg: np.ndarray
     poses_scored: int
+    wall_s: float = 0.0
+
+
+def _distinct_best(offsets: np.ndarray, scores: np.ndarray, keep: int, apart_deg: float) -> np.ndarray:
+    """``(k <= keep, 3)``: the best-scoring offsets, each more than ``apart_deg`` from the ones before on some axis."""
+    picked = []
+    for i in np.argsort(-scores, kind="stable"):
+        if all(np.abs(offsets[i] - offsets[j]).max() > apart_deg for j in picked):
+            picked.append(i)
+            if len(picked) == keep:
+                break
+    return offsets[picked]
 
 
 def rotation_search(images: Sequence[np.ndarray], clouds: Sequence[np.ndarray], K: np.ndarray, T_init: np.ndarray, *,
-                    half_deg: float = 12.0, step_deg: float = 1.0, fine_step_deg: float = 0.25,
+                    half_deg: float = 12.0, levels: Sequence[SearchLevel] = COARSE_TO_FINE,
                     min_view_share: float = 0.3) -> SearchResult:
     """The rotation of ``T_init`` (about the camera, translation kept) that maximises :func:`contrast_score`.
 
-    A grid of ``step_deg`` over ``+-half_deg`` per axis, then a grid of
-    ``fine_step_deg`` over ``+-step_deg`` around its best. With the defaults
-    15625 + 729 poses.
+    Grids coarse to fine (``levels``, :class:`SearchLevel`): the first over
+    ``+-half_deg`` per axis around the guess, each next one around the
+    distinct best poses of the one before. With :data:`COARSE_TO_FINE` and
+    ``half_deg = 12``: 2197 poses at 2 deg (2048 + 1024 points per frame,
+    blurred gradients), 4 x 343 at 0.5 deg, 2 x 125 at 0.25 deg (full
+    resolution).
+
+    Raises:
+      ValueError: no level, a first level with ``half_deg`` set, a later one without, a bad step or count.
     """
+    t0 = time.perf_counter()
     T_init = check_extrinsic(T_init, "T_init")
-    inputs = score_inputs(images, clouds, K, T_init, min_view_share=min_view_share)
-    coarse = rotation_grid(half_deg, step_deg)
-    scores = score_poses(rotated(T_init, coarse), inputs, K)
-    best = coarse[int(np.argmax(scores))]
-    fine = best + rotation_grid(step_deg, fine_step_deg)
-    fine_scores = score_poses(rotated(T_init, fine), inputs, K)
-    k = int(np.argmax(fine_scores))
-    T = rotated(T_init, fine[k: k + 1])[0]
-    return SearchResult(T, float(fine_scores[k]), float(scores[0]), fine[k], len(coarse) + len(fine))
+    if not levels or levels[0].half_deg is not None or any(lv.half_deg is None for lv in levels[1:]):
+        raise ValueError("rotation_search: levels must start with one whose half_deg is None (the whole search box) "
+                         f"and continue with ones around candidates (half_deg set), got {levels}")
+    if any(lv.step_deg <= 0 or lv.keep < 1 or lv.edge_points < 1 or lv.surface_points < 1 or lv.blur_deg < 0
+           for lv in levels):
+        raise ValueError(f"rotation_search: steps, point counts and keep must be positive, blur >= 0, got {levels}")
+    prepared = _Prepared.of(images, clouds, check_intrinsics(K, "K"), T_init)
+    fx = float(prepared.K[0, 0])
+    candidates = np.zeros((1, 3))
+    scored = 0
+    for lv in levels:
+        inputs = prepared.inputs(min_view_share=min_view_share, blur_px=fx * np.tan(np.deg2rad(lv.blur_deg)),
+                                 edge_points=lv.edge_points, surface_points=lv.surface_points)
+        grid = rotation_grid(half_deg if lv.half_deg is None else lv.half_deg, lv.step_deg)
+        offsets = np.unique(np.round((candidates[:, None, :] + grid[None]).reshape(-1, 3), 6), axis=0)
+        scores = score_poses(rotated(T_init, offsets), inputs, K)
+        scored += len(offsets)
+        candidates = _distinct_best(offsets, scores, lv.keep, lv.step_deg * (1 + 1e-6))
+    best = candidates[0]
+    final = score_poses(rotated(T_init, np.stack([np.zeros(3), best])), inputs, K)
+    return SearchResult(rotated(T_init, best[None])[0], float(final[1]), float(final[0]), best, scored,
+                        time.perf_counter() - t0)
 
 
 FINE_LEVELS_PX = (8.0, 4.0, 2.0)  # the edge alignment's blur levels after the search: the coarse ones reward clutter
 
 
 def refine_from_guess(images: Sequence[np.ndarray], clouds: Sequence[np.ndarray], K: np.ndarray, T_guess: np.ndarray,
-                      *, search_deg: float = 12.0, **align_options):
+                      *, search_deg: float = 12.0, search_levels: Sequence[SearchLevel] = COARSE_TO_FINE,
+                      **align_options):
     """A rough guess to a refined extrinsic: :func:`rotation_search`, then the edge alignment at its fine levels.
 
     Args:
@@ -225,6 +328,7 @@ def refine_from_guess(images: Sequence[np.ndarray], clouds: Sequence[np.ndarray]
       T_guess: ``(4, 4)`` guessed ``T_cam_lidar`` (rotation within about ``search_deg`` per axis).
       search_deg: half-width of the rotation search per axis; 0 = none (the alignment from ``T_guess``
         with its default levels).
+      search_levels: the search's grids (:data:`COARSE_TO_FINE`, or :data:`EXHAUSTIVE`).
       align_options: more options of :func:`lccnet_jax.align.refine_extrinsic`.
 
     Returns:
@@ -234,6 +338,6 @@ def refine_from_guess(images: Sequence[np.ndarray], clouds: Sequence[np.ndarray]
 
     if search_deg <= 0:
         return align.refine_extrinsic(list(images), list(clouds), K, T_guess, **align_options), None
-    found = rotation_search(images, clouds, K, T_guess, half_deg=search_deg)
+    found = rotation_search(images, clouds, K, T_guess, half_deg=search_deg, levels=search_levels)
     align_options.setdefault("blur_levels_px", FINE_LEVELS_PX)
     return align.refine_extrinsic(list(images), list(clouds), K, found.T_cam_lidar, **align_options), found
