@@ -20,8 +20,9 @@ Method (self-training with the edge alignment as the teacher; docs/ADAPTATION.md
    :func:`lccnet_jax.align.search.rotation_search`, scored by the
    silhouette-vs-surface gradient contrast, which clutter does not reward),
    then the targetless edge alignment (:mod:`lccnet_jax.align`) at its fine
-   blur levels, over all frames.
-2. **Fine-tuning.** Every stage is trained on the rig's frames, labelled
+   blur levels, over ``--teacher_frames`` frames evenly spaced over those
+   given (the guard and the final alignment read the same ones).
+2. **Fine-tuning.** Every stage is trained on every one of the rig's frames, labelled
    with the teacher's extrinsic (``data.dataset = "rig"``), from its own
    weights, on its own range, for its ``--steps``; it is validated on the
    same frames with fixed draws around the teacher (a label-free curve:
@@ -77,6 +78,8 @@ def _flags() -> flags.FlagValues:
     flags.DEFINE_float("learning_rate", 3e-4, "fine-tuning learning rate (constant)", flag_values=fv)
     flags.DEFINE_float("search_deg", 12.0, "teacher: search the rotation of the guess over +-this many degrees per "
                        "axis before the edge alignment (align.search; 0 = align from the guess)", flag_values=fv)
+    flags.DEFINE_integer("teacher_frames", 12, "frames the teacher, the guard and the final alignment read: this many, "
+                         "evenly spaced over the frames given (0 = all); fine-tuning reads every frame", flag_values=fv)
     flags.DEFINE_integer("seed", 0, "fine-tuning seed (decalibration draws, shuffling)", flag_values=fv)
     flags.DEFINE_string("out_dir", "adapt_out", "output folder (re-running resumes it)", flag_values=fv)
     return fv
@@ -218,18 +221,38 @@ def _steps(fv) -> list[int]:
     return steps
 
 
+def judging_subset(n: int, count: int) -> list[int]:
+    """Indices of ``count`` frames evenly spaced over ``n`` (first and last included; ``count <= 0`` or ``>= n``: all)."""
+    if count <= 0 or count >= n:
+        return list(range(n))
+    return sorted({int(round(v)) for v in np.linspace(0, n - 1, count)})
+
+
 def _read_rig(fv) -> dict:
-    """The rig's frames and guess: ``{image_paths, scan_paths, images, scans, names, K, T_init}`` (checked in view)."""
+    """The rig's frames and guess (checked in view).
+
+    Returns ``{image_paths, scan_paths, names, K, T_init}`` over every frame
+    (fine-tuning reads them) and the judging subset's (``--teacher_frames``)
+    decoded ``images``, ``scans`` and ``judge_names``: the teacher, the guard
+    and the final alignment read those.
+    """
     from lccnet_jax.data.kitti import read_image_rgb
     from lccnet_jax.data.rig import read_calibration, read_scan
     from lccnet_jax.evaluation.calibration import check_in_view
 
+    if fv.teacher_frames < 0:
+        raise ConfigError(f"--teacher_frames must be >= 0 (0 = every frame), got {fv.teacher_frames}")
     image_paths, scan_paths, calib = _pairs(fv)
     K, T_init = read_calibration(calib)
-    rig = {"image_paths": image_paths, "scan_paths": scan_paths, "images": [read_image_rgb(p) for p in image_paths],
-           "scans": [read_scan(p) for p in scan_paths], "names": [pathlib.Path(p).stem for p in image_paths],
-           "K": K, "T_init": T_init}
-    check_in_view(rig["names"], rig["images"], rig["scans"], K, T_init)
+    judge = judging_subset(len(image_paths), fv.teacher_frames)
+    if len(judge) < MIN_FRAMES:
+        raise ConfigError(f"--teacher_frames={fv.teacher_frames} leaves {len(judge)} frame(s); the teacher needs at "
+                          f"least {MIN_FRAMES}")
+    rig = {"image_paths": image_paths, "scan_paths": scan_paths, "names": [pathlib.Path(p).stem for p in image_paths],
+           "images": [read_image_rgb(image_paths[i]) for i in judge],
+           "scans": [read_scan(scan_paths[i]) for i in judge],
+           "judge_names": [pathlib.Path(image_paths[i]).stem for i in judge], "K": K, "T_init": T_init}
+    check_in_view(rig["judge_names"], rig["images"], rig["scans"], K, T_init)
     return rig
 
 
@@ -237,11 +260,12 @@ def _teacher_once(out: pathlib.Path, rig: dict, *, search_deg: float, score, log
     """The teacher, kept in ``OUT/teacher.json``: a resumed run reuses it when every input it depends on matches."""
     path = out / "teacher.json"
     key = {"T_initial": np.asarray(rig["T_init"]).tolist(), "K": np.asarray(rig["K"]).tolist(),
-           "frames": rig["names"], "search_deg": float(search_deg)}
+           "frames": rig["judge_names"], "train_frames": rig["names"], "search_deg": float(search_deg)}
     found = _load_json(path)
     if found is not None:
         same = (np.allclose(found.get("T_initial", np.nan), key["T_initial"], atol=1e-9)
                 and np.allclose(found.get("K", np.nan), key["K"], atol=1e-9) and found.get("frames") == key["frames"]
+                and found.get("train_frames", key["frames"]) == key["train_frames"]
                 and found.get("search_deg") == key["search_deg"])
         if not same:
             raise ConfigError(f"{out} holds an adaptation from another guess, intrinsics, frames or --search_deg "
@@ -285,7 +309,7 @@ def _network_estimate(chain, rig: dict, inputs) -> np.ndarray:
     from lccnet_jax.evaluation.calibration import calibrate
 
     net = calibrate(chain.model, chain.variables, rig["images"], rig["scans"], rig["K"], rig["T_init"],
-                    names=rig["names"], num_points=inputs.num_points, canvas_hw=inputs.canvas_hw,
+                    names=rig["judge_names"], num_points=inputs.num_points, canvas_hw=inputs.canvas_hw,
                     resample=inputs.resample)
     return np.asarray(net["calibrated"]["T_cam_lidar"])
 
@@ -326,7 +350,7 @@ def _main(argv) -> int:
     taught = _teacher_once(out, rig, search_deg=fv.search_deg, score=score, log=log)
     T_teacher = np.asarray(taught["T_cam_lidar"])
     result = {"T_initial": np.asarray(rig["T_init"]).tolist(), "K": np.asarray(rig["K"]).tolist(),
-              "frames": rig["names"], "T_teacher": T_teacher.tolist(),
+              "frames": rig["judge_names"], "train_frames": rig["names"], "T_teacher": T_teacher.tolist(),
               "teacher": {k: v for k, v in taught.items() if k not in ("T_cam_lidar", "T_initial", "K", "frames")}}
     if not taught["converged"]:  # calibrate's rule: an alignment that did not converge is not a label
         if chain_dir.exists():
@@ -365,7 +389,7 @@ def _main(argv) -> int:
         "steps_per_stage": steps, "wall_s": time.time() - t_start,
     })
     curve = _plot_curve(stage_dirs, out / "adaptation_curve.png")
-    _write_overlays(out, rig["names"], rig["images"], rig["scans"], rig["K"], rig["T_init"], T_found,
+    _write_overlays(out, rig["judge_names"], rig["images"], rig["scans"], rig["K"], rig["T_init"], T_found,
                     found_by=result["found_by"])
     if better_chain:
         checkpoints.save_stacked(chain_dir, checkpoints.Chain(adapted.model, adapted.variables, stage_dirs,

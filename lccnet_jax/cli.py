@@ -100,7 +100,8 @@ def define_rig_flags(fv: flags.FlagValues, *, calib_help: str) -> None:
     """A rig's frames and calibration: ``--images/--scans`` or ``--kitti_dir/--frames``, and ``--calib``."""
     flags.DEFINE_multi_string("images", [], "image file, once per scan (same order)", flag_values=fv)
     flags.DEFINE_multi_string("scans", [], "scan file: KITTI .bin or .npy (N, 3|4)", flag_values=fv)
-    flags.DEFINE_string("kitti_dir", None, "folder with image_2/*.png, velodyne/*.bin (and calib.txt)", flag_values=fv)
+    flags.DEFINE_string("kitti_dir", None, "folder with image_2/*.png, velodyne/*.bin (and calib.txt), or a raw "
+                        "drive's folder (image_02/data/*.png, velodyne_points/data/*.bin)", flag_values=fv)
     flags.DEFINE_list("frames", [], "with --kitti_dir: frame names or numbers", flag_values=fv)
     flags.DEFINE_string("calib", None, calib_help, flag_values=fv)
 

@@ -9,6 +9,7 @@ consistency, numpy for the spread, the KITTI calib readers for calib files.
 from __future__ import annotations
 
 import json
+import shutil
 
 import cv2
 import jax.numpy as jnp
@@ -61,6 +62,24 @@ def test_read_calibration_kitti_files(kitti_dir):
                                   kitti_calib.odometry_calibration(kitti_dir / SEQ / "calib.txt")[1])
     obj = kitti_dir / "object/training/calib/000001.txt"
     np.testing.assert_array_equal(rig.read_calibration(obj)[0], kitti_calib.object_calibration(obj)[0])
+
+
+def test_kitti_dir_pairs_reads_a_raw_drive(tmp_path):
+    """A raw drive's folder (``image_02/data``, ``velodyne_points/data``, ten-digit names): every frame with
+    both files, in order, or the frames asked for by number; a missing part is named."""
+    drive = tmp_path / "2011_09_26_drive_0005_sync"
+    for part, ext, names in (("image_02/data", "png", (0, 1, 2, 3)), ("velodyne_points/data", "bin", (0, 1, 3))):
+        (drive / part).mkdir(parents=True)
+        for n in names:
+            (drive / part / f"{n:010d}.{ext}").write_bytes(b"")
+    images, scans = rig.kitti_dir_pairs(drive)
+    assert [p.name for p in images] == ["0000000000.png", "0000000001.png", "0000000003.png"]
+    assert scans == [drive / "velodyne_points" / "data" / f"{n:010d}.bin" for n in (0, 1, 3)]
+    images, scans = rig.kitti_dir_pairs(drive, ["3", "0000000001"])
+    assert [p.stem for p in images] == ["0000000003", "0000000001"] == [p.stem for p in scans]
+    shutil.rmtree(drive / "velodyne_points")
+    with pytest.raises(FileNotFoundError, match="velodyne_points/data/ not found"):
+        rig.kitti_dir_pairs(drive)
 
 
 def test_read_calibration_json(tmp_path):

@@ -82,23 +82,32 @@ def read_scan(path: PathLike, *, with_reflectance: bool = False) -> np.ndarray:
 
 
 def kitti_dir_pairs(folder: PathLike, frames: Sequence[str] = ()) -> tuple[list[pathlib.Path], list[pathlib.Path]]:
-    """Image and scan paths of a KITTI-layout folder (``image_2/*.png``, ``velodyne/*.bin``).
+    """Image and scan paths of a KITTI-layout folder: odometry / object or one raw drive.
+
+    Layouts: ``image_2/NNNNNN.png`` + ``velodyne/NNNNNN.bin`` (odometry
+    sequence, object ``training`` folder), or a raw drive's
+    ``image_02/data/NNNNNNNNNN.png`` + ``velodyne_points/data/NNNNNNNNNN.bin``.
 
     Args:
-      folder: e.g. ``sequences/00`` or an object ``training`` folder.
-      frames: frame names (``"000042"``) or numbers; default every frame with both files.
+      folder: e.g. ``sequences/00``, an object ``training`` folder or ``2011_09_26/2011_09_26_drive_0005_sync``.
+      frames: frame names (``"000042"``, ``"0000000042"``) or numbers; default every frame with both files.
     """
     folder = pathlib.Path(folder).expanduser()
-    image_dir, scan_dir = folder / "image_2", folder / "velodyne"
+    raw = (folder / "image_02" / "data").is_dir() or (folder / "velodyne_points" / "data").is_dir()
+    if raw:
+        image_dir, scan_dir, digits = folder / "image_02" / "data", folder / "velodyne_points" / "data", 10
+    else:
+        image_dir, scan_dir, digits = folder / "image_2", folder / "velodyne", 6
     for d in (image_dir, scan_dir):
         if not d.is_dir():
-            raise FileNotFoundError(f"KITTI-layout folder {folder}: {d.name}/ not found")
+            raise FileNotFoundError(f"KITTI-layout folder {folder}: {d.relative_to(folder)}/ not found")
     if frames:
-        names = [f"{int(f):06d}" if str(f).isdigit() and len(str(f)) < 6 else str(f) for f in frames]
+        names = [f"{int(f):0{digits}d}" if str(f).isdigit() and len(str(f)) < digits else str(f) for f in frames]
     else:
         names = sorted({p.stem for p in scan_dir.glob("*.bin")} & {p.stem for p in image_dir.glob("*.png")})
         if not names:
-            raise FileNotFoundError(f"KITTI-layout folder {folder}: no frame has both velodyne/*.bin and image_2/*.png")
+            raise FileNotFoundError(f"KITTI-layout folder {folder}: no frame has both {scan_dir.relative_to(folder)}"
+                                    f"/*.bin and {image_dir.relative_to(folder)}/*.png")
     return [image_dir / f"{n}.png" for n in names], [scan_dir / f"{n}.bin" for n in names]
 
 
