@@ -1,0 +1,206 @@
+"""Where the edge alignment's real-frame optimum lies, chunk by chunk: precision, ego speed, scene depth, beam model.
+
+Usage:
+  python benchmarks/align_offset.py --raw-root ~/kitti_raw [--kitti-dir ../shared/kitti] [--chunk 10] \\
+      [--variants default,near,far,segments] [--json out.json] [--png docs/images/align_offset.png]
+
+Every real frame set is cut into chunks of ``--chunk`` frames, consecutive
+or (``--interleave``) every n-th frame from frame k:
+drives 0005 and 0000 of 2011_09_26 (``lay_out_kitti_drives.sh``), sequence
+90 (11 frames of the same day) and the object frame of 2011_09_28. Each
+chunk is calibrated from the KITTI setup drawing's mounting
+(``kitti_setup_guess.py``, 0.9 cm / 0.85 deg from the official calibration)
+by the tape-measure path (``align.search.refine_from_guess``, +-4 deg
+search, then the alignment at its fine levels); the official calibration of
+each day is read by the evaluation only. The variants start from the
+default's answer of the same chunk and run the alignment alone at its fine
+levels:
+
+- ``near``: the scan cut to points within 20 m (translation-heavy structure);
+- ``far``: points beyond 12 m only (rotation-heavy);
+- ``segments``: silhouettes as segments to the background (``silhouette_samples=4``)
+  instead of points on the foreground edge.
+
+Prints per chunk the signed offset of the answer from the official
+calibration (``E = T_est @ inv(T_official)``: its translation in cm and
+rotation vector in deg, camera axes x right, y down, z forward), the chunk's mean ego
+speed and yaw rate (drive 0005's oxts), the median depth of its
+silhouettes; then per set and variant the mean and spread over chunks, and
+the correlation of each axis with the speed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+from kitti_setup_guess import drawing_extrinsic  # noqa: E402
+
+from lccnet_jax.align import refine_extrinsic  # noqa: E402
+from lccnet_jax.align.edges import lidar_edge_points  # noqa: E402
+from lccnet_jax.align.search import FINE_LEVELS_PX, refine_from_guess  # noqa: E402
+
+AXES = ("x_cm", "y_cm", "z_cm", "rx_deg", "ry_deg", "rz_deg")  # signed, camera frame: E = T_est @ inv(T_official)
+VARIANTS = {"near": {"max_range_m": 20.0}, "far": {"min_range_m": 12.0}, "segments": {"silhouette_samples": 4}}
+
+
+def signed_offset(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
+    """``(6,)``: the correction ``E = T_est @ inv(T_true)`` as its translation (cm) and rotation vector (deg)."""
+    from scipy.spatial.transform import Rotation
+
+    E = np.asarray(T_est, np.float64) @ np.linalg.inv(np.asarray(T_true, np.float64))
+    return np.r_[100.0 * E[:3, 3], np.degrees(Rotation.from_matrix(E[:3, :3]).as_rotvec())]
+
+
+def _oxts(drive_dir: pathlib.Path, frame_ids) -> tuple[np.ndarray, np.ndarray] | None:
+    """Forward speed (m/s) and yaw rate (deg/s) per frame from ``oxts/data`` (None when absent)."""
+    d = drive_dir / "oxts" / "data"
+    if not d.is_dir():
+        return None
+    rows = [np.loadtxt(d / f"{f}.txt") for f in frame_ids]
+    return np.array([r[8] for r in rows]), np.degrees([r[19] for r in rows])
+
+
+def _sets(raw_root: str, kitti_dir: str, chunk: int, interleave: bool):
+    from lccnet_jax.data import KittiObject, KittiOdometry, KittiRaw
+
+    out = []
+    for drive in ("2011_09_26_drive_0005_sync", "2011_09_26_drive_0000_sync"):
+        reader = KittiRaw(os.path.expanduser(raw_root), "2011_09_26", drive)
+        frames = list(reader)
+        motion = _oxts(reader.root / "2011_09_26" / drive, [f.frame_id for f in frames])
+        n = len(frames) // chunk
+        for s in range(n):
+            idx = np.arange(s, n * chunk, n) if interleave else np.arange(s * chunk, (s + 1) * chunk)
+            speed = (float(np.mean(motion[0][idx])), float(np.mean(np.abs(motion[1][idx])))) if motion else (np.nan, np.nan)
+            span = f"{s}::{n}" if interleave else f"{idx[0]}-{idx[-1]}"
+            out.append((f"drive {drive[17:21]}", span, [frames[i] for i in idx], speed))
+    seq = list(KittiOdometry(os.path.join(kitti_dir, "odometry"), 90))
+    out.append(("seq. 90", f"0-{len(seq) - 1}", seq, (np.nan, np.nan)))
+    other = KittiObject(os.path.join(kitti_dir, "object"), "training")[0]
+    out.append(("2011_09_28 object", "000000", [other], (np.nan, np.nan)))
+    return out
+
+
+def _clouds(frames, *, max_range_m=None, min_range_m=None):
+    clouds = []
+    for f in frames:
+        p = np.asarray(f.points_lidar, np.float32)
+        r = np.linalg.norm(p[:, :3], axis=1)
+        keep = np.ones(len(p), bool)
+        if max_range_m is not None:
+            keep &= r <= max_range_m
+        if min_range_m is not None:
+            keep &= r >= min_range_m
+        clouds.append(p[keep])
+    return clouds
+
+
+def _silhouette_depth(frames, T) -> float:
+    depths = []
+    for f in frames:
+        e = lidar_edge_points(np.asarray(f.points_lidar, np.float32))[0][:, :3]
+        z = e @ T[:3, :3].T + T[:3, 3]
+        depths.append(z[z[:, 2] > 1.0, 2])
+    return float(np.median(np.concatenate(depths)))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--raw-root", required=True)
+    ap.add_argument("--kitti-dir", default=os.path.join(os.path.dirname(__file__), "..", "..", "shared", "kitti"))
+    ap.add_argument("--chunk", type=int, default=10)
+    ap.add_argument("--search-deg", type=float, default=4.0)
+    ap.add_argument("--variants", default="default,near,far,segments")
+    ap.add_argument("--interleave", action="store_true",
+                    help="chunk k of a drive is every n-th frame from frame k (scenes spread over the drive), "
+                         "not n consecutive frames")
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--png", default=None)
+    a = ap.parse_args()
+    variants = a.variants.split(",")
+    rows = []
+    for name, span, frames, (speed, yaw_rate) in _sets(a.raw_root, a.kitti_dir, a.chunk, a.interleave):
+        K, T_true = frames[0].K, frames[0].T_cam_lidar
+        images = [f.image for f in frames]
+        t0 = time.perf_counter()
+        res, _ = refine_from_guess(images, _clouds(frames), K, drawing_extrinsic(), search_deg=a.search_deg)
+        T_default = np.asarray(res.T_cam_lidar)
+        row = {"set": name, "frames": span, "speed_m_s": speed, "yaw_rate_deg_s": yaw_rate,
+               "silhouette_depth_m": _silhouette_depth(frames, T_default), "converged": bool(res.convergence.converged)}
+        for v in variants:
+            if v == "default":
+                T = T_default
+            else:
+                opts = dict(VARIANTS[v])
+                cut = {k: opts.pop(k) for k in ("max_range_m", "min_range_m") if k in opts}
+                T = np.asarray(refine_extrinsic(images, _clouds(frames, **cut), K, T_default,
+                                                blur_levels_px=FINE_LEVELS_PX, **opts).T_cam_lidar)
+            row[v] = dict(zip(AXES, map(float, signed_offset(T, T_true))), T_cam_lidar=T.tolist())
+        rows.append(row)
+        if a.json:  # written as it goes: a stopped run keeps its chunks
+            pathlib.Path(a.json).write_text(json.dumps({"rows": rows, "chunk": a.chunk, "search_deg": a.search_deg,
+                                                        "interleave": a.interleave}, indent=1))
+        d = row["default"]
+        print(f"{name:18s} {span:8s} speed {speed:5.2f} m/s yaw {yaw_rate:5.2f} deg/s depth "
+              f"{row['silhouette_depth_m']:5.1f} m | " + " ".join(f"{k} {d[k]:+6.2f}" for k in AXES)
+              + f" | {time.perf_counter() - t0:.0f} s", flush=True)
+    summary = {}
+    for name in dict.fromkeys(r["set"] for r in rows):
+        group = [r for r in rows if r["set"] == name]
+        summary[name] = {}
+        for v in variants:
+            e = np.array([[r[v][k] for k in AXES] for r in group])
+            summary[name][v] = {"chunks": len(group), "mean": dict(zip(AXES, e.mean(0).round(3).tolist())),
+                                "sd": dict(zip(AXES, (e.std(0, ddof=1) if len(e) > 1 else np.full(6, np.nan)).round(3).tolist()))}
+            print(f"{name:18s} {v:9s} chunks {len(group):2d} mean " + " ".join(f"{k} {m:+6.2f}" for k, m in zip(AXES, e.mean(0)))
+                  + (" | sd " + " ".join(f"{s:5.2f}" for s in e.std(0, ddof=1)) if len(e) > 1 else ""))
+        speeds = np.array([r["speed_m_s"] for r in group])
+        if np.isfinite(speeds).all() and len(group) > 2:
+            e = np.array([[r["default"][k] for k in AXES] for r in group])
+            corr = {k: float(np.corrcoef(speeds, e[:, i])[0, 1]) for i, k in enumerate(AXES)}
+            summary[name]["correlation_with_speed"] = corr
+            print(f"{name:18s} correlation with speed: " + " ".join(f"{k} {c:+.2f}" for k, c in corr.items()))
+    out = {"rows": rows, "summary": summary, "chunk": a.chunk, "search_deg": a.search_deg, "interleave": a.interleave}
+    if a.json:
+        pathlib.Path(a.json).write_text(json.dumps(out, indent=1))
+    if a.png:
+        _plot(rows, a.png)
+
+
+def _plot(rows, png: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), dpi=120)
+    sets = list(dict.fromkeys(r["set"] for r in rows))
+    for s, colour in zip(sets, plt.rcParams["axes.prop_cycle"].by_key()["color"]):
+        g = [r for r in rows if r["set"] == s]
+        for ax, keys, unit in ((axes[0], AXES[:3], "cm"), (axes[1], AXES[3:], "deg")):
+            for j, (k, marker) in enumerate(zip(keys, "os^")):
+                ax.scatter(np.full(len(g), j) + 0.08 * (sets.index(s) - 1.5), [r["default"][k] for r in g],
+                           color=colour, marker=marker, s=14, label=s if j == 0 else None)
+            ax.set_xticks(range(3), [k.split("_")[0] for k in keys])
+            ax.set_ylabel(f"alignment - official ({unit})")
+            ax.axhline(0, color="grey", lw=0.5)
+            ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle("edge alignment from the setup drawing, per chunk of frames (official calibration = 0)")
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(png) or ".", exist_ok=True)
+    fig.savefig(png)
+    print(f"wrote {png}")
+
+
+if __name__ == "__main__":
+    main()
