@@ -19,7 +19,9 @@ levels:
 - ``near``: the scan cut to points within 20 m (translation-heavy structure);
 - ``far``: points beyond 12 m only (rotation-heavy);
 - ``segments``: silhouettes as segments to the background (``silhouette_samples=4``)
-  instead of points on the foreground edge.
+  instead of points on the foreground edge;
+- ``deskew`` (frames with oxts): each scan de-skewed by the frame's ego
+  motion (:func:`deskew`), then the default's path from the drawing's guess.
 
 Prints per chunk the signed offset of the answer from the official
 calibration (``E = T_est @ inv(T_official)``: its translation in cm and
@@ -60,13 +62,35 @@ def signed_offset(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
     return np.r_[100.0 * E[:3, 3], np.degrees(Rotation.from_matrix(E[:3, :3]).as_rotvec())]
 
 
+SPIN_HZ = 10.0  # KITTI's HDL-64E: one turn per scan
+
+
+def deskew(points: np.ndarray, speed_m_s: float, yaw_rate_deg_s: float) -> np.ndarray:
+    """``(N, 3)`` LiDAR points moved to the instant the scanner faced forward (the camera's trigger).
+
+    Constant forward speed and yaw rate over the sweep; a point at azimuth
+    ``phi`` (counter-clockwise from forward, LiDAR frame) was measured at
+    ``t = -phi / (2 pi SPIN_HZ)`` (the scanner turns clockwise seen from
+    above), when the sensor stood ``v t`` ahead, turned by ``yaw_rate t``:
+    ``p' = R_z(yaw_rate t) p + (v t, 0, 0)``.
+    """
+    p = np.asarray(points, np.float64)
+    t = -np.arctan2(p[:, 1], p[:, 0]) / (2 * np.pi * SPIN_HZ)
+    a = np.radians(yaw_rate_deg_s) * t
+    c, s = np.cos(a), np.sin(a)
+    q = p.copy()
+    q[:, 0] = c * p[:, 0] - s * p[:, 1] + speed_m_s * t
+    q[:, 1] = s * p[:, 0] + c * p[:, 1]
+    return q
+
+
 def _oxts(drive_dir: pathlib.Path, frame_ids) -> tuple[np.ndarray, np.ndarray] | None:
     """Forward speed (m/s) and yaw rate (deg/s) per frame from ``oxts/data`` (None when absent)."""
     d = drive_dir / "oxts" / "data"
     if not d.is_dir():
         return None
     rows = [np.loadtxt(d / f"{f}.txt") for f in frame_ids]
-    return np.array([r[8] for r in rows]), np.degrees([r[19] for r in rows])
+    return np.array([r[8] for r in rows]), np.degrees([r[19] for r in rows])  # vf (m/s), wz (deg/s)
 
 
 def _sets(raw_root: str, kitti_dir: str, chunk: int, interleave: bool):
@@ -82,11 +106,12 @@ def _sets(raw_root: str, kitti_dir: str, chunk: int, interleave: bool):
             idx = np.arange(s, n * chunk, n) if interleave else np.arange(s * chunk, (s + 1) * chunk)
             speed = (float(np.mean(motion[0][idx])), float(np.mean(np.abs(motion[1][idx])))) if motion else (np.nan, np.nan)
             span = f"{s}::{n}" if interleave else f"{idx[0]}-{idx[-1]}"
-            out.append((f"drive {drive[17:21]}", span, [frames[i] for i in idx], speed))
+            per_frame = list(zip(motion[0][idx], motion[1][idx])) if motion else None
+            out.append((f"drive {drive[17:21]}", span, [frames[i] for i in idx], speed, per_frame))
     seq = list(KittiOdometry(os.path.join(kitti_dir, "odometry"), 90))
-    out.append(("seq. 90", f"0-{len(seq) - 1}", seq, (np.nan, np.nan)))
+    out.append(("seq. 90", f"0-{len(seq) - 1}", seq, (np.nan, np.nan), None))
     other = KittiObject(os.path.join(kitti_dir, "object"), "training")[0]
-    out.append(("2011_09_28 object", "000000", [other], (np.nan, np.nan)))
+    out.append(("2011_09_28 object", "000000", [other], (np.nan, np.nan), None))
     return out
 
 
@@ -120,6 +145,7 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=10)
     ap.add_argument("--search-deg", type=float, default=4.0)
     ap.add_argument("--variants", default="default,near,far,segments")
+    ap.add_argument("--only", default="", help="only the frame sets whose name holds this (e.g. 0005)")
     ap.add_argument("--interleave", action="store_true",
                     help="chunk k of a drive is every n-th frame from frame k (scenes spread over the drive), "
                          "not n consecutive frames")
@@ -128,7 +154,9 @@ def main() -> None:
     a = ap.parse_args()
     variants = a.variants.split(",")
     rows = []
-    for name, span, frames, (speed, yaw_rate) in _sets(a.raw_root, a.kitti_dir, a.chunk, a.interleave):
+    for name, span, frames, (speed, yaw_rate), motion in _sets(a.raw_root, a.kitti_dir, a.chunk, a.interleave):
+        if a.only and a.only not in name:
+            continue
         K, T_true = frames[0].K, frames[0].T_cam_lidar
         images = [f.image for f in frames]
         t0 = time.perf_counter()
@@ -139,6 +167,12 @@ def main() -> None:
         for v in variants:
             if v == "default":
                 T = T_default
+            elif v == "deskew":
+                if motion is None:
+                    continue
+                clouds = [deskew(f.points_lidar, sp, yr).astype(np.float32) for f, (sp, yr) in zip(frames, motion)]
+                T = np.asarray(refine_from_guess(images, clouds, K, drawing_extrinsic(), search_deg=a.search_deg)[0]
+                               .T_cam_lidar)
             else:
                 opts = dict(VARIANTS[v])
                 cut = {k: opts.pop(k) for k in ("max_range_m", "min_range_m") if k in opts}
@@ -158,6 +192,8 @@ def main() -> None:
         group = [r for r in rows if r["set"] == name]
         summary[name] = {}
         for v in variants:
+            if any(v not in r for r in group):
+                continue
             e = np.array([[r[v][k] for k in AXES] for r in group])
             summary[name][v] = {"chunks": len(group), "mean": dict(zip(AXES, e.mean(0).round(3).tolist())),
                                 "sd": dict(zip(AXES, (e.std(0, ddof=1) if len(e) > 1 else np.full(6, np.nan)).round(3).tolist()))}
