@@ -56,10 +56,10 @@ VARIANTS = {"near": {"max_range_m": 20.0}, "far": {"min_range_m": 12.0}, "segmen
 
 def signed_offset(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
     """``(6,)``: the correction ``E = T_est @ inv(T_true)`` as its translation (cm) and rotation vector (deg)."""
-    from scipy.spatial.transform import Rotation
+    from lccnet_jax.evaluation.metrics import residual_components
 
     E = np.asarray(T_est, np.float64) @ np.linalg.inv(np.asarray(T_true, np.float64))
-    return np.r_[100.0 * E[:3, 3], np.degrees(Rotation.from_matrix(E[:3, :3]).as_rotvec())]
+    return residual_components(E) * np.r_[[100.0] * 3, [np.degrees(1.0)] * 3]
 
 
 SPIN_HZ = 10.0  # KITTI's HDL-64E: one turn per scan

@@ -41,14 +41,12 @@ def drawing_extrinsic() -> np.ndarray:
 
 def moved(T: np.ndarray, seed: int, max_cm: float, max_deg: float) -> np.ndarray:
     """``[R_xyz(r) | t] @ T`` with ``t`` then ``r`` drawn uniformly per axis by ``default_rng(seed)``."""
-    from scipy.spatial.transform import Rotation
+    from lccnet_jax.geometry import init_from_params
 
     rng = np.random.default_rng(seed)
     t = rng.uniform(-max_cm, max_cm, 3) / 100.0
     r = rng.uniform(-max_deg, max_deg, 3)
-    H = np.eye(4)
-    H[:3, :3], H[:3, 3] = Rotation.from_euler("xyz", r, degrees=True).as_matrix(), t
-    return H @ T
+    return np.asarray(init_from_params(np.r_[t, np.radians(r)]), np.float64) @ T
 
 
 def main() -> None:

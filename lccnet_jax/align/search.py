@@ -264,14 +264,14 @@ class SearchResult:
 
 
 def _distinct_best(offsets: np.ndarray, scores: np.ndarray, keep: int, apart_deg: float) -> np.ndarray:
-    """``(k <= keep, 3)``: the best-scoring offsets, each more than ``apart_deg`` from the ones before on some axis."""
+    """Indices of the ``k <= keep`` best-scoring offsets, each more than ``apart_deg`` from the ones before on some axis."""
     picked = []
     for i in np.argsort(-scores, kind="stable"):
         if all(np.abs(offsets[i] - offsets[j]).max() > apart_deg for j in picked):
             picked.append(i)
             if len(picked) == keep:
                 break
-    return offsets[picked]
+    return np.asarray(picked)
 
 
 def rotation_search(images: Sequence[np.ndarray], clouds: Sequence[np.ndarray], K: np.ndarray, T_init: np.ndarray, *,
@@ -297,7 +297,7 @@ def rotation_search(images: Sequence[np.ndarray], clouds: Sequence[np.ndarray], 
     if any(lv.step_deg <= 0 or lv.keep < 1 or lv.edge_points < 1 or lv.surface_points < 1 or lv.blur_deg < 0
            for lv in levels):
         raise ValueError(f"rotation_search: steps, point counts and keep must be positive, blur >= 0, got {levels}")
-    prepared = _Prepared.of(images, clouds, check_intrinsics(K, "K"), T_init)
+    prepared = _Prepared.of(images, clouds, K, T_init)
     fx = float(prepared.K[0, 0])
     candidates = np.zeros((1, 3))
     scored = 0
@@ -308,11 +308,11 @@ def rotation_search(images: Sequence[np.ndarray], clouds: Sequence[np.ndarray], 
         offsets = np.unique(np.round((candidates[:, None, :] + grid[None]).reshape(-1, 3), 6), axis=0)
         scores = score_poses(rotated(T_init, offsets), inputs, K)
         scored += len(offsets)
-        candidates = _distinct_best(offsets, scores, lv.keep, lv.step_deg * (1 + 1e-6))
-    best = candidates[0]
-    final = score_poses(rotated(T_init, np.stack([np.zeros(3), best])), inputs, K)
-    return SearchResult(rotated(T_init, best[None])[0], float(final[1]), float(final[0]), best, scored,
-                        time.perf_counter() - t0)
+        picked = _distinct_best(offsets, scores, lv.keep, lv.step_deg * (1 + 1e-6))
+        candidates = offsets[picked]
+    best, score_best = candidates[0], float(scores[picked[0]])
+    score_init = float(score_poses(T_init[None], inputs, K)[0])  # the guess at the finest level's resolution
+    return SearchResult(rotated(T_init, best[None])[0], score_best, score_init, best, scored, time.perf_counter() - t0)
 
 
 FINE_LEVELS_PX = (8.0, 4.0, 2.0)  # the edge alignment's blur levels after the search: the coarse ones reward clutter
