@@ -22,6 +22,8 @@ the checkpoints' training values unless ``--num_points`` / ``--canvas_hw``
 override them (logged). ``--refine`` polishes the result (the network's, or
 without ``--checkpoints`` the initial extrinsic) by edge alignment over all
 frames; the scans must then be in scan order, as KITTI's ``.bin`` files are.
+``--deskew`` (KITTI raw drives) first moves every scan to the instant the
+scanner faced forward, by the frame's OXTS ego motion.
 Writes ``calibration.json`` and ``overlay_<frame>.png`` (see
 :mod:`lccnet_jax.evaluation.calibration`).
 """
@@ -48,6 +50,9 @@ def _flags() -> flags.FlagValues:
                       "--checkpoints), refine by targetless edge alignment over all frames", flag_values=fv)
     flags.DEFINE_float("search_deg", 0.0, "with --refine: first search the rotation over +-this many degrees per axis "
                        "(a tape-measure guess: 12), then align at the fine levels (align.search)", flag_values=fv)
+    flags.DEFINE_bool("deskew", False, "move each scan's points to the instant the scanner faced forward by the "
+                      "frame's ego motion (KITTI raw drives: <drive>/oxts/data/ and <date>/calib_imu_to_velo.txt; "
+                      "lccnet_jax.geometry.deskew_points)", flag_values=fv)
     flags.DEFINE_integer("batch_size", 4, "frames per compiled call", flag_values=fv)
     flags.DEFINE_integer("num_overlays", 10, "overlay images written", flag_values=fv)
     flags.DEFINE_string("out_dir", "calib_out", "output folder", flag_values=fv)
@@ -59,7 +64,7 @@ def _main(argv) -> int:
     if cli.parse(fv, argv, prog=PROG, doc=__doc__) is None:
         return 0
     from lccnet_jax.align import HOLD_WEAK_AFTER_NETWORK
-    from lccnet_jax.data.kitti import read_image_rgb
+    from lccnet_jax.data.kitti import deskew_scan, raw_scan_motion, read_image_rgb
     from lccnet_jax.data.rig import read_calibration, read_scan
     from lccnet_jax.evaluation.calibration import (calibrate, convergence_line, initial_result, refine_geometrically,
                                                    write_calibration)
@@ -70,6 +75,8 @@ def _main(argv) -> int:
     image_paths, scan_paths, calib = cli.rig_pairs(fv, calib_from_kitti_dir=True)
     K, T_init = read_calibration(calib)
     images, scans = [read_image_rgb(p) for p in image_paths], [read_scan(p) for p in scan_paths]
+    if fv.deskew:
+        scans = [deskew_scan(s, raw_scan_motion(p)) for s, p in zip(scans, scan_paths)]
     names = [p.stem for p in image_paths]
     np.set_printoptions(precision=6, suppress=True)
     if fv.checkpoints:

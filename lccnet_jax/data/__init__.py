@@ -20,12 +20,16 @@ The edge-alignment score that checks the synthetic scenes' realism is
 
 from lccnet_jax.data.kitti import (
     EGO_HALF_EXTENT_M,
+    EgoMotion,
     KittiObject,
     KittiOdometry,
     KittiRaw,
+    deskew_scan,
     make_frame,
     outside_ego_box,
+    raw_scan_motion,
     read_image_rgb,
+    read_oxts_motion,
     read_velodyne_bin,
 )
 from lccnet_jax.data.kitti_calib import (
@@ -39,6 +43,10 @@ from lccnet_jax.data.record import Frame
 
 __all__ = [
     "EGO_HALF_EXTENT_M",
+    "EgoMotion",
+    "deskew_scan",
+    "raw_scan_motion",
+    "read_oxts_motion",
     "Frame",
     "KittiObject",
     "KittiOdometry",

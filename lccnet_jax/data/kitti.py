@@ -27,6 +27,7 @@ of values.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import pathlib
 import warnings
@@ -39,6 +40,7 @@ from lccnet_jax.data import kitti_calib
 from lccnet_jax.errors import DataError
 from lccnet_jax.data.record import Frame
 from lccnet_jax.geometry.checks import transform_points_np
+from lccnet_jax.geometry.motion import SPIN_HZ, deskew_points
 
 PathLike = str | os.PathLike
 
@@ -125,6 +127,88 @@ def read_image_file(path: PathLike) -> tuple[bytes, np.ndarray]:
     if image_bgr is None:
         raise DataError(f"image {path}: cannot be decoded (corrupt, truncated or not an image)")
     return data, np.ascontiguousarray(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2RGB))
+
+
+# ----------------------------------------------------------------------------- ego motion (raw drives' oxts)
+
+OXTS_VALUES = 30  # lat lon alt roll pitch yaw vn ve vf vl vu ax ay az af al au wx wy wz wf wl wu + 7 status values
+_OXTS_VELOCITY = slice(8, 11)  # vf vl vu: m/s, forward / left / up, parallel and normal to the earth's surface
+_OXTS_ANGULAR = slice(20, 23)  # wf wl wu: rad/s about the same axes
+
+
+@dataclasses.dataclass(frozen=True)
+class EgoMotion:
+    """The LiDAR's motion over one sweep, constant, in the LiDAR frame (``x`` forward, ``y`` left, ``z`` up).
+
+    Attributes:
+      velocity_m_s: ``(3,)`` float64 velocity of the LiDAR's origin, m/s.
+      angular_velocity_rad_s: ``(3,)`` float64 angular velocity, rad/s.
+    """
+
+    velocity_m_s: np.ndarray
+    angular_velocity_rad_s: np.ndarray
+
+
+def read_oxts_motion(path: PathLike, T_velo_imu: np.ndarray) -> EgoMotion:
+    """The LiDAR's ego motion from one frame's OXTS record (KITTI raw ``oxts/data/NNNNNNNNNN.txt``).
+
+    The record's velocity ``(vf, vl, vu)`` and angular rate ``(wf, wl, wu)``
+    are taken as the IMU's in its own axes (they are given in the heading
+    frame, level with the road: the vehicle's roll and pitch, a degree or
+    two, are neglected), then moved to the LiDAR: its origin's velocity is
+    ``v + w x o`` (``o`` the LiDAR's origin in the IMU frame, 1.1 m from
+    the IMU on KITTI), both rotated into the LiDAR's axes by ``T_velo_imu``.
+
+    Args:
+      path: the OXTS text file (30 values on one line; Geiger et al., IJRR 2013, devkit ``dataformat.txt``).
+      T_velo_imu: ``(4, 4)`` IMU -> LiDAR transform (``calib_imu_to_velo.txt``).
+
+    Raises:
+      FileNotFoundError: no such file.
+      DataError: not 30 finite numbers.
+    """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"oxts record not found: {path}")
+    try:
+        values = np.array([float(v) for v in path.read_text().split()], np.float64)
+    except ValueError as err:
+        raise DataError(f"oxts record {path}: not numeric ({err})") from None
+    if values.size != OXTS_VALUES or not np.isfinite(values[:23]).all():
+        raise DataError(f"oxts record {path}: expected {OXTS_VALUES} finite values (lat ... velmode), got "
+                        f"{values.size}{'' if values.size != OXTS_VALUES else ' with non-finite motion values'}")
+    v, w = values[_OXTS_VELOCITY], values[_OXTS_ANGULAR]
+    R, t = np.asarray(T_velo_imu, np.float64)[:3, :3], np.asarray(T_velo_imu, np.float64)[:3, 3]
+    origin_imu = -R.T @ t
+    return EgoMotion(velocity_m_s=R @ (v + np.cross(w, origin_imu)), angular_velocity_rad_s=R @ w)
+
+
+def raw_scan_motion(scan_path: PathLike) -> EgoMotion:
+    """The ego motion of a raw drive's scan ``<date>/<drive>/velodyne_points/data/N.bin``.
+
+    Reads ``<date>/<drive>/oxts/data/N.txt`` and ``<date>/calib_imu_to_velo.txt``.
+
+    Raises:
+      FileNotFoundError: either file is missing (named, with the scan).
+    """
+    scan_path = pathlib.Path(scan_path).expanduser()
+    drive_dir = scan_path.parent.parent.parent
+    oxts = drive_dir / "oxts" / "data" / f"{scan_path.stem}.txt"
+    calib = drive_dir.parent / "calib_imu_to_velo.txt"
+    for f, what in ((oxts, "oxts record"), (calib, "IMU-to-LiDAR calibration")):
+        if not f.is_file():
+            raise FileNotFoundError(f"de-skewing scan {scan_path}: its {what} not found: {f} (the KITTI raw layout "
+                                    "<date>/<drive>/oxts/data/ and <date>/calib_imu_to_velo.txt)")
+    return read_oxts_motion(oxts, kitti_calib.imu_to_velo(calib))
+
+
+def deskew_scan(scan: np.ndarray, motion: EgoMotion, *, spin_hz: float = SPIN_HZ) -> np.ndarray:
+    """``(N, 3 | 4)`` float32 scan with its points moved to the forward instant (:func:`lccnet_jax.geometry.deskew_points`)."""
+    scan = np.asarray(scan, np.float32)
+    out = scan.copy()
+    out[:, :3] = np.asarray(deskew_points(scan[:, :3], motion.velocity_m_s, motion.angular_velocity_rad_s,
+                                          spin_hz=spin_hz))
+    return out
 
 
 def outside_ego_box(points_lidar: np.ndarray, *, half_extent_m: float = EGO_HALF_EXTENT_M) -> np.ndarray:
@@ -264,6 +348,10 @@ class _KittiFrames:
         """``K`` ``(3, 3)`` and ``T_cam2_velo`` ``(4, 4)`` for one frame."""
         raise NotImplementedError
 
+    def _read_scan(self, frame_id: str, scan_path: pathlib.Path) -> np.ndarray:
+        """``(N, 4)`` float32 scan of one frame (a layout may correct it)."""
+        return read_velodyne_bin(scan_path)
+
     def load(self, frame_id: str | int) -> Frame:
         """Reads one frame by name (``"000042"``) or number (``42``).
 
@@ -283,7 +371,7 @@ class _KittiFrames:
         K, T_cam_lidar = self.calibration(frame_id)
         return make_frame(
             read_image_rgb(image_path),
-            read_velodyne_bin(scan_path),
+            self._read_scan(frame_id, scan_path),
             K,
             T_cam_lidar,
             sequence=self.sequence,
@@ -333,13 +421,18 @@ class KittiRaw(_KittiFrames):
       drive: the drive folder name (``"2011_09_26_drive_0001_sync"``) or its
         number (``1`` or ``"0001"``, expanded to ``<date>_drive_NNNN_sync``).
 
+      deskew: move each scan's points to the instant the scanner faced
+        forward, by the frame's ego motion (:func:`raw_scan_motion`,
+        :func:`deskew_scan`); needs the drive's ``oxts/`` and the date's
+        ``calib_imu_to_velo.txt``.
+
     Frames carry ``sequence`` = the drive folder name and ``frame_id`` =
     ``"NNNNNNNNNN"`` (ten digits).
     """
 
     _id_width = 10
 
-    def __init__(self, root: PathLike, date: str, drive: str | int):
+    def __init__(self, root: PathLike, date: str, drive: str | int, *, deskew: bool = False):
         root = pathlib.Path(root)
         date_dir = root / str(date)
         if not date_dir.is_dir():
@@ -358,6 +451,7 @@ class KittiRaw(_KittiFrames):
         )
         self.root = root
         self.date = str(date)
+        self.deskew = bool(deskew)
         self._K, self._T = kitti_calib.raw_calibration(
             date_dir / "calib_cam_to_cam.txt", date_dir / "calib_velo_to_cam.txt"
         )
@@ -365,6 +459,14 @@ class KittiRaw(_KittiFrames):
     def calibration(self, frame_id: str) -> tuple[np.ndarray, np.ndarray]:
         """``K`` and ``T_cam2_velo`` (one per date)."""
         return self._K.copy(), self._T.copy()
+
+    def motion(self, frame_id: str | int) -> EgoMotion:
+        """The frame's ego motion during its sweep (:func:`raw_scan_motion`)."""
+        return raw_scan_motion(self.scan_path(frame_id))
+
+    def _read_scan(self, frame_id: str, scan_path: pathlib.Path) -> np.ndarray:
+        scan = read_velodyne_bin(scan_path)
+        return deskew_scan(scan, raw_scan_motion(scan_path)) if self.deskew else scan
 
 
 class KittiObject(_KittiFrames):

@@ -201,3 +201,12 @@ def raw_calibration(cam_to_cam_path: PathLike, velo_to_cam_path: PathLike) -> tu
     K, T2 = cam2_from_projection(P_rect_02, path=cam_path)
     T_cam0_velo = _homogeneous(np.concatenate([R, T[:, None]], axis=1))
     return K, T2 @ _homogeneous(R_rect_00) @ T_cam0_velo
+
+
+def imu_to_velo(path: PathLike) -> np.ndarray:
+    """``T_velo_imu`` ``(4, 4)`` float64 from a raw date's ``calib_imu_to_velo.txt`` (``R`` 9 values, ``T`` 3)."""
+    path = pathlib.Path(path)
+    numeric, text = _parse_calib_lines(path)
+    R = _require(path, numeric, text, "R", (3, 3))
+    T = _require(path, numeric, text, "T", (3,))
+    return _homogeneous(np.concatenate([R, T[:, None]], axis=1))

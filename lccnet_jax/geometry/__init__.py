@@ -33,6 +33,7 @@ from lccnet_jax.geometry.preprocess import (
     prepare_rgb,
     resize_bilinear,
 )
+from lccnet_jax.geometry.motion import SPIN_HZ, deskew_points, sweep_time
 from lccnet_jax.geometry.projection import NEAR_PLANE_M, depth_image, project_points, visible_mask
 from lccnet_jax.geometry.quaternion import (
     matrix_to_quat,
@@ -59,7 +60,7 @@ from lccnet_jax.geometry.se3 import (
 
 __all__ = [
     "CANVAS_HW", "DEPTH_SCALE_M", "IMAGENET_MEAN", "IMAGENET_STD", "NEAR_PLANE_M", "NETWORK_HW",
-    "check_extrinsic", "check_intrinsics", "transform_points_np",
+    "SPIN_HZ", "check_extrinsic", "check_intrinsics", "deskew_points", "sweep_time", "transform_points_np",
     "decalibration_from_params", "depth_image", "euler_xyz_to_matrix", "init_from_params",
     "matrix_to_quat", "native_mask", "normalize_image", "pad_to_canvas", "prepare_depth", "depth_input", "RESAMPLE_MODES",
     "prepare_rgb", "project_points", "quat_angle", "quat_conjugate", "quat_multiply",
