@@ -2,7 +2,7 @@
 
 Usage:
   python benchmarks/align_offset.py --raw-root ~/kitti_raw [--kitti-dir ../shared/kitti] [--chunk 10] \\
-      [--variants default,near,far,segments] [--json out.json] [--png docs/images/align_offset.png]
+      [--variants default,near,far,segments,deskew,weight10,deskew+weight10] [--json out.json] [--png docs/images/align_offset.png]
 
 Every real frame set is cut into chunks of ``--chunk`` frames, consecutive
 or (``--interleave``) every n-th frame from frame k:
@@ -21,7 +21,10 @@ levels:
 - ``segments``: silhouettes as segments to the background (``silhouette_samples=4``)
   instead of points on the foreground edge;
 - ``deskew`` (frames with oxts): each scan de-skewed by the frame's ego
-  motion (:func:`deskew`), then the default's path from the drawing's guess.
+  motion (``KittiRaw(..., deskew=True)``, :func:`lccnet_jax.geometry.deskew_points`);
+- ``weight10`` / ``weight10sq`` / ``weight5``: silhouettes weighted by depth,
+  ``min(1, 10 m / z)``, its square, ``min(1, 5 m / z)`` (``refine_extrinsic(depth_weight_m=...)``);
+- tokens joined by ``+`` combine (``deskew+weight10``).
 
 Prints per chunk the signed offset of the answer from the official
 calibration (``E = T_est @ inv(T_official)``: its translation in cm and
@@ -51,7 +54,10 @@ from lccnet_jax.align.edges import lidar_edge_points  # noqa: E402
 from lccnet_jax.align.search import FINE_LEVELS_PX, refine_from_guess  # noqa: E402
 
 AXES = ("x_cm", "y_cm", "z_cm", "rx_deg", "ry_deg", "rz_deg")  # signed, camera frame: E = T_est @ inv(T_official)
-VARIANTS = {"near": {"max_range_m": 20.0}, "far": {"min_range_m": 12.0}, "segments": {"silhouette_samples": 4}}
+# A variant is one token or several joined by "+" (e.g. deskew+weight10): their options together.
+TOKENS = {"near": {"max_range_m": 20.0}, "far": {"min_range_m": 12.0}, "segments": {"silhouette_samples": 4},
+          "weight10": {"depth_weight_m": 10.0}, "weight10sq": {"depth_weight_m": 10.0, "depth_weight_power": 2.0},
+          "weight5": {"depth_weight_m": 5.0}, "deskew": {"deskew": True}}
 
 
 def signed_offset(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
@@ -62,37 +68,6 @@ def signed_offset(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
     return residual_components(E) * np.r_[[100.0] * 3, [np.degrees(1.0)] * 3]
 
 
-SPIN_HZ = 10.0  # KITTI's HDL-64E: one turn per scan
-
-
-def deskew(points: np.ndarray, speed_m_s: float, yaw_rate_deg_s: float) -> np.ndarray:
-    """``(N, 3)`` LiDAR points moved to the instant the scanner faced forward (the camera's trigger).
-
-    Constant forward speed and yaw rate over the sweep; a point at azimuth
-    ``phi`` (counter-clockwise from forward, LiDAR frame) was measured at
-    ``t = -phi / (2 pi SPIN_HZ)`` (the scanner turns clockwise seen from
-    above), when the sensor stood ``v t`` ahead, turned by ``yaw_rate t``:
-    ``p' = R_z(yaw_rate t) p + (v t, 0, 0)``.
-    """
-    p = np.asarray(points, np.float64)
-    t = -np.arctan2(p[:, 1], p[:, 0]) / (2 * np.pi * SPIN_HZ)
-    a = np.radians(yaw_rate_deg_s) * t
-    c, s = np.cos(a), np.sin(a)
-    q = p.copy()
-    q[:, 0] = c * p[:, 0] - s * p[:, 1] + speed_m_s * t
-    q[:, 1] = s * p[:, 0] + c * p[:, 1]
-    return q
-
-
-def _oxts(drive_dir: pathlib.Path, frame_ids) -> tuple[np.ndarray, np.ndarray] | None:
-    """Forward speed (m/s) and yaw rate (deg/s) per frame from ``oxts/data`` (None when absent)."""
-    d = drive_dir / "oxts" / "data"
-    if not d.is_dir():
-        return None
-    rows = [np.loadtxt(d / f"{f}.txt") for f in frame_ids]
-    return np.array([r[8] for r in rows]), np.degrees([r[19] for r in rows])  # vf (m/s), wz (deg/s)
-
-
 def _sets(raw_root: str, kitti_dir: str, chunk: int, interleave: bool):
     from lccnet_jax.data import KittiObject, KittiOdometry, KittiRaw
 
@@ -100,14 +75,20 @@ def _sets(raw_root: str, kitti_dir: str, chunk: int, interleave: bool):
     for drive in ("2011_09_26_drive_0005_sync", "2011_09_26_drive_0000_sync"):
         reader = KittiRaw(os.path.expanduser(raw_root), "2011_09_26", drive)
         frames = list(reader)
-        motion = _oxts(reader.root / "2011_09_26" / drive, [f.frame_id for f in frames])
+        try:  # the oxts of each frame: forward speed (m/s) and yaw rate (deg/s); de-skewed frames
+            motion = [reader.motion(f.frame_id) for f in frames]
+            speed_yaw = np.array([(m.velocity_m_s[0], np.degrees(m.angular_velocity_rad_s[2])) for m in motion])
+            deskewed = list(KittiRaw(os.path.expanduser(raw_root), "2011_09_26", drive, deskew=True))
+        except FileNotFoundError:
+            speed_yaw, deskewed = None, None
         n = len(frames) // chunk
         for s in range(n):
             idx = np.arange(s, n * chunk, n) if interleave else np.arange(s * chunk, (s + 1) * chunk)
-            speed = (float(np.mean(motion[0][idx])), float(np.mean(np.abs(motion[1][idx])))) if motion else (np.nan, np.nan)
+            speed = ((float(np.mean(speed_yaw[idx, 0])), float(np.mean(np.abs(speed_yaw[idx, 1]))))
+                     if speed_yaw is not None else (np.nan, np.nan))
             span = f"{s}::{n}" if interleave else f"{idx[0]}-{idx[-1]}"
-            per_frame = list(zip(motion[0][idx], motion[1][idx])) if motion else None
-            out.append((f"drive {drive[17:21]}", span, [frames[i] for i in idx], speed, per_frame))
+            out.append((f"drive {drive[17:21]}", span, [frames[i] for i in idx], speed,
+                        [deskewed[i] for i in idx] if deskewed else None))
     seq = list(KittiOdometry(os.path.join(kitti_dir, "odometry"), 90))
     out.append(("seq. 90", f"0-{len(seq) - 1}", seq, (np.nan, np.nan), None))
     other = KittiObject(os.path.join(kitti_dir, "object"), "training")[0]
@@ -154,7 +135,7 @@ def main() -> None:
     a = ap.parse_args()
     variants = a.variants.split(",")
     rows = []
-    for name, span, frames, (speed, yaw_rate), motion in _sets(a.raw_root, a.kitti_dir, a.chunk, a.interleave):
+    for name, span, frames, (speed, yaw_rate), deskewed in _sets(a.raw_root, a.kitti_dir, a.chunk, a.interleave):
         if a.only and a.only not in name:
             continue
         K, T_true = frames[0].K, frames[0].T_cam_lidar
@@ -167,16 +148,15 @@ def main() -> None:
         for v in variants:
             if v == "default":
                 T = T_default
-            elif v == "deskew":
-                if motion is None:
-                    continue
-                clouds = [deskew(f.points_lidar, sp, yr).astype(np.float32) for f, (sp, yr) in zip(frames, motion)]
-                T = np.asarray(refine_from_guess(images, clouds, K, drawing_extrinsic(), search_deg=a.search_deg)[0]
-                               .T_cam_lidar)
             else:
-                opts = dict(VARIANTS[v])
+                opts = {}
+                for token in v.split("+"):
+                    opts.update(TOKENS[token])
+                if opts.pop("deskew", False) and deskewed is None:
+                    continue  # no oxts
+                source = deskewed if "deskew" in v.split("+") else frames
                 cut = {k: opts.pop(k) for k in ("max_range_m", "min_range_m") if k in opts}
-                T = np.asarray(refine_extrinsic(images, _clouds(frames, **cut), K, T_default,
+                T = np.asarray(refine_extrinsic(images, _clouds(source, **cut), K, T_default,
                                                 blur_levels_px=FINE_LEVELS_PX, **opts).T_cam_lidar)
             row[v] = dict(zip(AXES, map(float, signed_offset(T, T_true))), T_cam_lidar=T.tolist())
         rows.append(row)

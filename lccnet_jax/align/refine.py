@@ -271,7 +271,15 @@ class _Frames(NamedTuple):
     cloud_valid: np.ndarray  # (F, m) bool
 
 
-def _prepare_frames(clouds, K, T_init, hw, view_margin, samples) -> _Frames:
+def depth_weights(z_m: np.ndarray, near_m: float, power: float = 1.0) -> np.ndarray:
+    """Each silhouette's weight in the objective from its camera depth: ``min(1, near_m / z) ** power``; 1 when ``near_m`` is 0."""
+    z_m = np.asarray(z_m, np.float64)
+    if near_m <= 0:
+        return np.ones_like(z_m)
+    return np.minimum(1.0, near_m / np.maximum(z_m, 1e-6)) ** power
+
+
+def _prepare_frames(clouds, K, T_init, hw, view_margin, samples, near_m=0.0, power=1.0) -> _Frames:
     prepared = [_prepare_frame(i, c, K, T_init, hw, view_margin, samples) for i, c in enumerate(clouds)]
     S = prepared[0][0].shape[1]
     n = max(512, 1 << int(np.ceil(np.log2(max(max(len(p[0]) for p in prepared), 1)))))
@@ -282,8 +290,10 @@ def _prepare_frames(clouds, K, T_init, hw, view_margin, samples) -> _Frames:
         edge_valid[f, : len(p[0])] = True
     edge_pts = np.ascontiguousarray(edge_samples[:, :, 0])
     onehot = np.zeros(edge_valid.shape + (2,), np.float32)
+    T_init = np.asarray(T_init, np.float64)
     for f, p in enumerate(prepared):
-        onehot[f, np.arange(len(p[1])), p[1]] = 1.0
+        z = p[0][:, 0].astype(np.float64) @ T_init[2, :3] + T_init[2, 3]
+        onehot[f, np.arange(len(p[1])), p[1]] = depth_weights(z, near_m, power)
     cloud, cloud_valid = pad_point_sets([p[2] for p in prepared], minimum=4096)
     return _Frames(edge_pts, edge_samples, edge_valid, onehot, cloud, cloud_valid)
 
@@ -504,6 +514,8 @@ def refine_extrinsic(
     translation_below_px: float = 10.0,
     silhouette_samples: int = 1,
     hold_weak_below: float = 0.0,
+    depth_weight_m: float = 0.0,
+    depth_weight_power: float = 1.0,
     progress: Callable[[str], None] | None = None,
 ) -> AlignResult:
     """Refines one extrinsic shared by all frames from image and LiDAR edges.
@@ -562,7 +574,7 @@ def refine_extrinsic(
         raise ConfigError(f"blur_levels_px must be positive pixel scales, got {blur_levels_px}")
     if max_correction_m <= 0 or max_correction_deg <= 0:
         raise ConfigError(f"max_correction_m and max_correction_deg must be > 0, got {max_correction_m}, {max_correction_deg}")
-    frames = _prepare_frames(clouds, K, T_init, hw, view_margin, silhouette_samples)
+    frames = _prepare_frames(clouds, K, T_init, hw, view_margin, silhouette_samples, depth_weight_m, depth_weight_power)
     greys = [grey_image(im) for im in images]
     T_ref = jnp.asarray(T_init, jnp.float32)
     K_j = jnp.asarray(K, jnp.float32)

@@ -34,6 +34,7 @@ import warnings
 from collections.abc import Iterator
 
 import cv2
+import jax
 import numpy as np
 
 from lccnet_jax.data import kitti_calib
@@ -202,12 +203,22 @@ def raw_scan_motion(scan_path: PathLike) -> EgoMotion:
     return read_oxts_motion(oxts, kitti_calib.imu_to_velo(calib))
 
 
+_deskew_jit = jax.jit(deskew_points, static_argnames=("spin_hz",))
+
+
 def deskew_scan(scan: np.ndarray, motion: EgoMotion, *, spin_hz: float = SPIN_HZ) -> np.ndarray:
-    """``(N, 3 | 4)`` float32 scan with its points moved to the forward instant (:func:`lccnet_jax.geometry.deskew_points`)."""
+    """``(N, 3 | 4)`` float32 scan with its points moved to the forward instant (:func:`lccnet_jax.geometry.deskew_points`).
+
+    Compiled once per power-of-two point count (scans are zero-padded to it).
+    """
     scan = np.asarray(scan, np.float32)
+    n = len(scan)
+    padded = np.zeros((max(1024, 1 << int(np.ceil(np.log2(max(n, 1))))), 3), np.float32)
+    padded[:n] = scan[:, :3]
+    moved = _deskew_jit(padded, np.asarray(motion.velocity_m_s, np.float32),
+                        np.asarray(motion.angular_velocity_rad_s, np.float32), spin_hz=float(spin_hz))
     out = scan.copy()
-    out[:, :3] = np.asarray(deskew_points(scan[:, :3], motion.velocity_m_s, motion.angular_velocity_rad_s,
-                                          spin_hz=spin_hz))
+    out[:, :3] = np.asarray(moved)[:n]
     return out
 
 
