@@ -27,6 +27,7 @@ from scipy.spatial.transform import Rotation
 
 from lccnet_jax import align
 from lccnet_jax.align import objective as obj
+from lccnet_jax.errors import ConfigError
 
 K = np.array([[300.0, 0.0, 160.0], [0.0, 300.0, 100.0], [0.0, 0.0, 1.0]])
 HW = (200, 320)
@@ -359,6 +360,26 @@ def test_objective_gradient_matches_finite_differences():
         fd = np.array([(f(x0.at[k].add(h)) - f(x0.at[k].add(-h))) / (2 * h) for k in range(6)])
     assert np.abs(grad).max() > 1e-3
     np.testing.assert_allclose(grad, fd, atol=1e-6)
+
+
+def test_depth_weights_follow_each_silhouettes_camera_depth():
+    """``depth_weight_m``: a silhouette at camera depth ``z`` (at ``T_init``) weighs ``min(1, near / z) ** power``
+    on its own edge kind's channel; reference: numpy float64 transform of the edge points."""
+    from lccnet_jax.align import refine as refine_mod
+
+    image, cloud = _scene(2)
+    plain = refine_mod._prepare_frames([cloud], K, T_CAM_LIDAR, HW, 0.25, 1)
+    weighted = refine_mod._prepare_frames([cloud], K, T_CAM_LIDAR, HW, 0.25, 1, 4.0, 2.0)
+    valid = weighted.edge_valid[0]
+    z = weighted.edge_pts[0][valid].astype(np.float64) @ T_CAM_LIDAR[2, :3] + T_CAM_LIDAR[2, 3]
+    expected = np.minimum(1.0, 4.0 / z) ** 2
+    assert expected.min() < 0.5 and (expected == 1.0).any()  # the scene has silhouettes on both sides of 4 m
+    np.testing.assert_allclose(weighted.onehot[0][valid].sum(-1), expected, rtol=1e-6)
+    np.testing.assert_array_equal(weighted.onehot[0] > 0, plain.onehot[0] > 0)  # same channel per point
+    np.testing.assert_array_equal(plain.onehot[0][valid].sum(-1), 1.0)
+    assert not weighted.onehot[0][~valid].any()
+    with pytest.raises(ConfigError, match="depth_weight_m must be >= 0"):
+        align.refine_extrinsic([image], [cloud], K, T_CAM_LIDAR, depth_weight_m=-1.0)
 
 
 def test_refinement_recovers_a_known_perturbation():

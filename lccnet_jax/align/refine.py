@@ -554,6 +554,12 @@ def refine_extrinsic(
         the other directions are refined again: what the frames do not pin
         down stays where the start had it (``observability.held_directions``).
         0: off.
+      depth_weight_m, depth_weight_power: each silhouette's loss weighs
+        ``min(1, depth_weight_m / z) ** depth_weight_power``, ``z`` its
+        camera depth at ``T_init`` (metres; :func:`depth_weights`): near
+        structure, which pins the translation, outweighs distant
+        silhouettes, which pin mostly the rotation (docs/ALIGN.md, "The
+        real-frame offset"). 0: every silhouette weighs 1.
       progress: called with one line after every round (level, round,
         objective, frames used, seconds so far); None: silent.
 
@@ -574,6 +580,9 @@ def refine_extrinsic(
         raise ConfigError(f"blur_levels_px must be positive pixel scales, got {blur_levels_px}")
     if max_correction_m <= 0 or max_correction_deg <= 0:
         raise ConfigError(f"max_correction_m and max_correction_deg must be > 0, got {max_correction_m}, {max_correction_deg}")
+    if depth_weight_m < 0 or depth_weight_power <= 0:
+        raise ConfigError(f"depth_weight_m must be >= 0 (0: off) and depth_weight_power > 0, got {depth_weight_m}, "
+                          f"{depth_weight_power}")
     frames = _prepare_frames(clouds, K, T_init, hw, view_margin, silhouette_samples, depth_weight_m, depth_weight_power)
     greys = [grey_image(im) for im in images]
     T_ref = jnp.asarray(T_init, jnp.float32)
