@@ -50,6 +50,9 @@ def _flags() -> flags.FlagValues:
                       "--checkpoints), refine by targetless edge alignment over all frames", flag_values=fv)
     flags.DEFINE_float("search_deg", 0.0, "with --refine: first search the rotation over +-this many degrees per axis "
                        "(a tape-measure guess: 12), then align at the fine levels (align.search)", flag_values=fv)
+    flags.DEFINE_float("translation_starts_m", 0.0, "with --search_deg: also align from the searched pose shifted "
+                       "by +-this along each camera axis and keep the best (a translation guess off by tens of cm: "
+                       "0.25)", flag_values=fv)
     flags.DEFINE_bool("deskew", False, "move each scan's points to the instant the scanner faced forward by the "
                       "frame's ego motion (KITTI raw drives: <drive>/oxts/data/ and <date>/calib_imu_to_velo.txt; "
                       "lccnet_jax.geometry.deskew_points)", flag_values=fv)
@@ -92,7 +95,8 @@ def _main(argv) -> int:
     if fv.refine:
         geo = result["geometric_refinement"] = refine_geometrically(
             images, scans, K, T_start, names=names, progress=lambda line: print(line, file=sys.stderr, flush=True),
-            search_deg=fv.search_deg, hold_weak_below=HOLD_WEAK_AFTER_NETWORK if fv.checkpoints else 0.0)
+            search_deg=fv.search_deg, translation_starts_m=fv.translation_starts_m,
+            hold_weak_below=HOLD_WEAK_AFTER_NETWORK if fv.checkpoints else 0.0)
         _print_pose("refined T_cam_lidar (edge alignment)", geo["refined"])
         change = geo["change_from_start"]
         print(f"refinement moved it {change['translation_cm']:.2f} cm, {change['rotation_deg']:.3f} deg; "

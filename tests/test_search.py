@@ -199,3 +199,46 @@ def test_a_grey_camera_is_taken_everywhere_a_colour_one_is(frames):
     np.testing.assert_array_equal(overlay_points(grey[0], points_cam, K), overlay_points(three[0], points_cam, K))
     with pytest.raises(ValueError, match=r"\(H, W, 3\) RGB or \(H, W\) grey"):
         gradient_magnitude(np.zeros((4, 5, 2), np.uint8))
+
+
+def test_translation_starts_shift_the_searched_pose_and_keep_the_best_converged(monkeypatch):
+    """``translation_starts_m``: the alignment starts from the search's pose and from it shifted by +-d along
+    each camera axis (the translation column moved, the rotation kept), and the result is the converged start
+    of the lowest final objective. The alignment is replaced by a recorder of its starts; the expected starts
+    are built by hand."""
+    from lccnet_jax import align
+    from lccnet_jax.align.refine import Convergence
+    from lccnet_jax.errors import ConfigError
+
+    T_found = np.eye(4)
+    T_found[:3, :3] = Rotation.from_euler("xyz", [0.3, -0.2, 0.1]).as_matrix()
+    T_found[:3, 3] = [0.06, -0.08, -0.27]
+    monkeypatch.setattr(search, "rotation_search", lambda *a, **k: search.SearchResult(T_found, 1.5, 1.2, np.zeros(3), 1))
+    # per start (search pose, +x, +y, +z, -x, -y, -z): (converged, final objective)
+    outcome = [(True, 0.58), (True, 0.531), (False, 0.50), (True, 0.59), (True, 0.5312), (True, np.nan), (False, 0.6)]
+    starts = []
+
+    class Result:
+        def __init__(self, T, converged, end):
+            self.T_cam_lidar, self.convergence = T, Convergence(converged, (), 0.7, end, 0.9, ())
+
+    def fake_refine(images, clouds, K, T_init, **options):
+        starts.append(np.asarray(T_init))
+        assert options["blur_levels_px"] == search.FINE_LEVELS_PX
+        return Result(T_init, *outcome[len(starts) - 1])
+
+    monkeypatch.setattr(align, "refine_extrinsic", fake_refine)
+    args = ([np.zeros((4, 4, 3), np.uint8)], [np.zeros((4, 3), np.float32)], np.eye(3), np.eye(4))
+    best, found = search.refine_from_guess(*args, search_deg=12.0, translation_starts_m=0.25)
+    assert len(starts) == 7 and found.score == 1.5
+    for T, shift in zip(starts, [np.zeros(3), *np.eye(3) * 0.25, *-np.eye(3) * 0.25]):
+        np.testing.assert_array_equal(T[:3, :3], T_found[:3, :3])
+        np.testing.assert_allclose(T[:3, 3], T_found[:3, 3] + shift, atol=1e-12)
+    np.testing.assert_allclose(best.T_cam_lidar[:3, 3], T_found[:3, 3] + [0.25, 0.0, 0.0])  # +x: 0.531; +y (0.50) did not converge
+    assert found.alignment_start is best.T_cam_lidar
+    starts.clear()
+    best, found = search.refine_from_guess(*args, search_deg=12.0)
+    assert len(starts) == 1 and best.T_cam_lidar is starts[0]
+    np.testing.assert_array_equal(found.alignment_start, T_found)
+    with pytest.raises(ConfigError, match="translation_starts_m must be >= 0"):
+        search.refine_from_guess(*args, translation_starts_m=-0.1)

@@ -48,6 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lccnet_jax.align.edges import lidar_edge_points, pad_point_sets
+from lccnet_jax.errors import ConfigError
 from lccnet_jax.align.score import gradient_magnitude, mean_gradient_at
 from lccnet_jax.geometry import check_extrinsic, check_intrinsics, project_points, transform_points_np, visible_mask
 
@@ -253,6 +254,8 @@ class SearchResult:
       offset_deg: ``(3,)`` its rotation about x, y, z from the guess (deg).
       poses_scored: how many poses were scored.
       wall_s: seconds the search took (preparation, compilation and scoring).
+      alignment_start: ``(4, 4)`` where :func:`refine_from_guess`'s kept alignment began: ``T_cam_lidar``,
+        or it shifted by ``translation_starts_m`` (None from :func:`rotation_search` alone).
     """
 
     T_cam_lidar: np.ndarray
@@ -261,6 +264,7 @@ class SearchResult:
     offset_deg: np.ndarray
     poses_scored: int
     wall_s: float = 0.0
+    alignment_start: np.ndarray | None = None
 
 
 def _distinct_best(offsets: np.ndarray, scores: np.ndarray, keep: int, apart_deg: float) -> np.ndarray:
@@ -320,7 +324,7 @@ FINE_LEVELS_PX = (8.0, 4.0, 2.0)  # the edge alignment's blur levels after the s
 
 def refine_from_guess(images: Sequence[np.ndarray], clouds: Sequence[np.ndarray], K: np.ndarray, T_guess: np.ndarray,
                       *, search_deg: float = 12.0, search_levels: Sequence[SearchLevel] = COARSE_TO_FINE,
-                      **align_options):
+                      translation_starts_m: float = 0.0, **align_options):
     """A rough guess to a refined extrinsic: :func:`rotation_search`, then the edge alignment at its fine levels.
 
     Args:
@@ -329,15 +333,40 @@ def refine_from_guess(images: Sequence[np.ndarray], clouds: Sequence[np.ndarray]
       search_deg: half-width of the rotation search per axis; 0 = none (the alignment from ``T_guess``
         with its default levels).
       search_levels: the search's grids (:data:`COARSE_TO_FINE`, or :data:`EXHAUSTIVE`).
+      translation_starts_m: > 0: for a guess whose translation is off by tens of cm, the alignment also
+        starts from the search's pose shifted by ``+-translation_starts_m`` along each camera axis (7
+        alignments in all) and the result is the converged one (:class:`lccnet_jax.align.Convergence`) of
+        the lowest final objective (any, when none converged). The fine levels' basin in translation is
+        about 20-30 cm; from 50 cm one of the shifted starts lies inside it (docs/ALIGN.md).
       align_options: more options of :func:`lccnet_jax.align.refine_extrinsic`.
 
     Returns:
-      ``(align_result, search_result)``; ``search_result`` is None when ``search_deg == 0``.
+      ``(align_result, search_result)``; ``search_result`` is None when ``search_deg == 0``. The result's
+      ``correction`` is relative to the start it came from, ``search_result.alignment_start`` (with
+      ``translation_starts_m``, possibly a shifted one).
+
+    Raises:
+      ConfigError: ``translation_starts_m < 0``.
     """
     from lccnet_jax import align  # the package's name, so that one replacement of it serves every caller
 
+    if translation_starts_m < 0:
+        raise ConfigError(f"translation_starts_m must be >= 0 (0: one start), got {translation_starts_m}")
     if search_deg <= 0:
         return align.refine_extrinsic(list(images), list(clouds), K, T_guess, **align_options), None
     found = rotation_search(images, clouds, K, T_guess, half_deg=search_deg, levels=search_levels)
     align_options.setdefault("blur_levels_px", FINE_LEVELS_PX)
-    return align.refine_extrinsic(list(images), list(clouds), K, found.T_cam_lidar, **align_options), found
+    starts = [np.asarray(found.T_cam_lidar, np.float64)]
+    if translation_starts_m > 0:
+        for shift in np.concatenate([np.eye(3), -np.eye(3)]) * translation_starts_m:
+            T = starts[0].copy()
+            T[:3, 3] += shift  # camera axes: T_cam_lidar's translation is the LiDAR origin in the camera frame
+            starts.append(T)
+    results = [align.refine_extrinsic(list(images), list(clouds), K, T, **align_options) for T in starts]
+    k = min(range(len(results)), key=lambda i: (not results[i].convergence.converged,
+                                                 _nan_last(results[i].convergence.objective_end)))
+    return results[k], dataclasses.replace(found, alignment_start=starts[k])
+
+
+def _nan_last(value: float) -> float:
+    return float("inf") if not np.isfinite(value) else float(value)

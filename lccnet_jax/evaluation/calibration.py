@@ -228,7 +228,8 @@ def initial_result(images: Sequence[np.ndarray], scans: Sequence[np.ndarray], K:
 
 def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarray], K: np.ndarray,
                          T_start: np.ndarray, *, names: Sequence[str] | None = None, progress=None,
-                         search_deg: float = 0.0, hold_weak_below: float = 0.0) -> dict:
+                         search_deg: float = 0.0, translation_starts_m: float = 0.0,
+                         hold_weak_below: float = 0.0) -> dict:
     """Refines ``T_start`` by edge alignment over all frames (:func:`lccnet_jax.align.refine_extrinsic`).
 
     Args:
@@ -239,6 +240,8 @@ def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarra
       progress: called with one line per optimisation round (None: silent).
       search_deg: > 0: first search the rotation over ``+-search_deg`` per axis
         (:func:`lccnet_jax.align.search.refine_from_guess`), then align at the fine levels only.
+      translation_starts_m: with ``search_deg``: also align from the searched pose shifted by this along each
+        camera axis and keep the best (``refine_from_guess``; for a translation guess off by tens of cm).
       hold_weak_below: > 0: keep ``T_start`` along the directions the frames pin down weakly
         (``refine_extrinsic``'s option; ``align.HOLD_WEAK_AFTER_NETWORK`` for a network's estimate).
 
@@ -263,13 +266,14 @@ def refine_geometrically(images: Sequence[np.ndarray], scans: Sequence[np.ndarra
     from lccnet_jax.align.search import refine_from_guess
 
     res, found = refine_from_guess(list(images), [np.asarray(s, np.float32) for s in scans],
-                                   check_intrinsics(K, "intrinsics"), T_start, search_deg=search_deg, progress=progress,
+                                   check_intrinsics(K, "intrinsics"), T_start, search_deg=search_deg,
+                                   translation_starts_m=translation_starts_m, progress=progress,
                                    hold_weak_below=hold_weak_below)
     conv = res.convergence
     T_result = np.asarray(res.T_cam_lidar, np.float64)
     # The better of start and result by the objective (each over the edge points active at its own pose).
     keep_start = bool(np.isfinite(conv.objective_start) and conv.objective_end > conv.objective_start)
-    T_begin = T_start if found is None else np.asarray(found.T_cam_lidar, np.float64)  # where the alignment began
+    T_begin = T_start if found is None else np.asarray(found.alignment_start, np.float64)  # where the alignment began
     T = T_begin if keep_start else T_result
     change_cm, change_deg = map(float, extrinsic_error(T, T_start))
     out = {
