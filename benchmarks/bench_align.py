@@ -27,7 +27,9 @@ network's; prints the per-axis median error of the starts and of the
 results (``evaluation.metrics``). ``tape``: the tape-measure path
 (``refine_from_guess``, rotation search over +-12 deg then the alignment)
 on sequence 90 from +-10 cm / +-10 deg (success: within 3 cm / 0.2 deg)
-and from +-50 cm / +-10 deg (within 5 cm / 0.3 deg), ``--trials`` starts
+and from +-50 cm / +-10 deg (within 5 cm / 0.3 deg; there the alignment
+also starts from the searched pose shifted 25 cm along each camera axis,
+``translation_starts_m``), ``--trials`` starts
 each; prints each solve's wall time split into search and alignment, the
 first call (compilation) apart. ``--json PATH`` writes the figures.
 """
@@ -172,11 +174,15 @@ def main() -> None:
         data = _kitti(a.kitti_dir, a.frame_ids)
         opts["search_deg"] = a.search_deg or 12.0
         out = {"search_levels": a.search_levels}
-        for name, cm, deg, success in (("10cm_10deg", 10.0, 10.0, (3.0, 0.2)), ("50cm_10deg", 50.0, 10.0, (5.0, 0.3))):
-            print(f"starts within +-{cm:g} cm / +-{deg:g} deg, success within {success[0]:g} cm / {success[1]:g} deg",
-                  flush=True)
+        # +-50 cm: the alignment also starts from the searched pose shifted by 25 cm along each camera axis
+        # (refine_from_guess's translation_starts_m), unless --opt sets it.
+        for name, cm, deg, success, shift in (("10cm_10deg", 10.0, 10.0, (3.0, 0.2), 0.0),
+                                              ("50cm_10deg", 50.0, 10.0, (5.0, 0.3), 0.25)):
+            group = {"translation_starts_m": shift, **opts}
+            print(f"starts within +-{cm:g} cm / +-{deg:g} deg, success within {success[0]:g} cm / {success[1]:g} deg, "
+                  f"translation starts +-{100 * group['translation_starts_m']:g} cm", flush=True)
             starts = _starts(np.random.default_rng(a.seed), a.trials or 10, cm, deg)  # kitti mode's draws
-            out[name] = _trials(data, starts, success=success, **opts)
+            out[name] = _trials(data, starts, success=success, **group)
             r = out[name]
             print(f"  {100 * r['success_rate']:.0f} % of {r['trials']} within {success[0]:g} cm / {success[1]:g} deg, "
                   f"median {r['median_cm']:.2f} cm / {r['median_deg']:.3f} deg; a solve {r['median_call_s']:.1f} s "
