@@ -242,3 +242,5 @@ def test_translation_starts_shift_the_searched_pose_and_keep_the_best_converged(
     np.testing.assert_array_equal(found.alignment_start, T_found)
     with pytest.raises(ConfigError, match="translation_starts_m must be >= 0"):
         search.refine_from_guess(*args, translation_starts_m=-0.1)
+    with pytest.raises(ConfigError, match=r"needs the rotation search \(search_deg > 0\)"):
+        search.refine_from_guess(*args, search_deg=0.0, translation_starts_m=0.25)

@@ -346,12 +346,15 @@ def refine_from_guess(images: Sequence[np.ndarray], clouds: Sequence[np.ndarray]
       ``translation_starts_m``, possibly a shifted one).
 
     Raises:
-      ConfigError: ``translation_starts_m < 0``.
+      ConfigError: ``translation_starts_m < 0``, or > 0 without the search.
     """
     from lccnet_jax import align  # the package's name, so that one replacement of it serves every caller
 
     if translation_starts_m < 0:
         raise ConfigError(f"translation_starts_m must be >= 0 (0: one start), got {translation_starts_m}")
+    if translation_starts_m > 0 and search_deg <= 0:
+        raise ConfigError(f"translation_starts_m={translation_starts_m} needs the rotation search (search_deg > 0): "
+                          "the shifted starts are taken around the searched pose")
     if search_deg <= 0:
         return align.refine_extrinsic(list(images), list(clouds), K, T_guess, **align_options), None
     found = rotation_search(images, clouds, K, T_guess, half_deg=search_deg, levels=search_levels)

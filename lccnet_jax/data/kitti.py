@@ -1,6 +1,7 @@
 """Readers for the three KITTI folder layouts, each yielding :class:`Frame`.
 
-Host code: numpy, OpenCV and file reads.
+Host code: numpy, OpenCV and file reads (the raw drives' de-skewing calls
+the jitted :func:`lccnet_jax.geometry.deskew_points`).
 
 Layouts (``root`` is what the user passes):
 
@@ -431,7 +432,6 @@ class KittiRaw(_KittiFrames):
       date: ``"2011_09_26"``.
       drive: the drive folder name (``"2011_09_26_drive_0001_sync"``) or its
         number (``1`` or ``"0001"``, expanded to ``<date>_drive_NNNN_sync``).
-
       deskew: move each scan's points to the instant the scanner faced
         forward, by the frame's ego motion (:func:`raw_scan_motion`,
         :func:`deskew_scan`); needs the drive's ``oxts/`` and the date's
