@@ -48,8 +48,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from lccnet_jax.align.edges import lidar_edge_points, pad_point_sets
-from lccnet_jax.errors import ConfigError
 from lccnet_jax.align.score import gradient_magnitude, mean_gradient_at
+from lccnet_jax.errors import ConfigError
 from lccnet_jax.geometry import check_extrinsic, check_intrinsics, project_points, transform_points_np, visible_mask
 
 Array = jax.Array
