@@ -131,8 +131,14 @@ def main() -> None:
                     help="chunk k of a drive is every n-th frame from frame k (scenes spread over the drive), "
                          "not n consecutive frames")
     ap.add_argument("--json", default=None)
-    ap.add_argument("--png", default=None)
+    ap.add_argument("--png", default=None, help="per-chunk offsets of the default (and, with several variants, "
+                    "a second image NAME_variants.png: each set's mean offset per variant)")
+    ap.add_argument("--plot-from", default=None, metavar="JSON", help="only draw --png from a --json written before")
     a = ap.parse_args()
+    if a.plot_from:
+        rows = json.loads(pathlib.Path(a.plot_from).read_text())["rows"]
+        _plot(rows, a.png or "align_offset.png")
+        return
     variants = a.variants.split(",")
     rows = []
     for name, span, frames, (speed, yaw_rate), deskewed in _sets(a.raw_root, a.kitti_dir, a.chunk, a.interleave):
@@ -214,6 +220,39 @@ def _plot(rows, png: str) -> None:
     fig.suptitle("edge alignment from the setup drawing, per chunk of frames (official calibration = 0)")
     fig.tight_layout()
     os.makedirs(os.path.dirname(png) or ".", exist_ok=True)
+    fig.savefig(png)
+    print(f"wrote {png}")
+    variants = [k for k in rows[0] if isinstance(rows[0][k], dict) and "x_cm" in rows[0][k]]
+    if len(variants) > 1:
+        _plot_variants(rows, variants, os.path.splitext(png)[0] + "_variants.png")
+
+
+def _plot_variants(rows, variants, png: str) -> None:
+    """Each frame set's mean signed offset per axis, one bar per variant (chunks' standard deviation as error bars)."""
+    import matplotlib.pyplot as plt
+
+    sets = [s for s in dict.fromkeys(r["set"] for r in rows) if sum(r["set"] == s for r in rows) > 1 or "seq" in s]
+    fig, axes = plt.subplots(len(sets), 2, figsize=(11, 2.6 * len(sets)), dpi=110, squeeze=False)
+    width = 0.8 / len(variants)
+    for i, name in enumerate(sets):
+        group = [r for r in rows if r["set"] == name]
+        for j, v in enumerate(variants):
+            have = [r[v] for r in group if v in r]
+            if not have:
+                continue
+            e = np.array([[x[k] for k in AXES] for x in have])
+            sd = e.std(0, ddof=1) if len(e) > 1 else None
+            for ax, sl in ((axes[i, 0], slice(0, 3)), (axes[i, 1], slice(3, 6))):
+                ax.bar(np.arange(3) + (j - (len(variants) - 1) / 2) * width, e.mean(0)[sl], width, color=f"C{j}",
+                       yerr=None if sd is None else sd[sl], label=v if i == 0 else None, capsize=2)
+        for ax, keys, unit in ((axes[i, 0], AXES[:3], "cm"), (axes[i, 1], AXES[3:], "deg")):
+            ax.set_xticks(range(3), [k.split("_")[0] for k in keys])
+            ax.axhline(0, color="grey", lw=0.5)
+            ax.set_ylabel(f"{name}\nminus official ({unit})", fontsize=8)
+            ax.grid(alpha=0.3, axis="y")
+    axes[0, 0].legend(fontsize=7, ncol=2)
+    fig.suptitle("mean offset of the alignment from the official calibration, per set and variant (bars: sd over chunks)")
+    fig.tight_layout()
     fig.savefig(png)
     print(f"wrote {png}")
 
