@@ -121,7 +121,8 @@ def _silhouette_depth(frames, T) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--raw-root", required=True)
+    ap.add_argument("--raw-root", default=None, help="the folder holding 2011_09_26/ (lay_out_kitti_drives.sh); "
+                    "required unless --plot-from")
     ap.add_argument("--kitti-dir", default=os.path.join(os.path.dirname(__file__), "..", "..", "shared", "kitti"))
     ap.add_argument("--chunk", type=int, default=10)
     ap.add_argument("--search-deg", type=float, default=4.0)
@@ -139,6 +140,8 @@ def main() -> None:
         rows = json.loads(pathlib.Path(a.plot_from).read_text())["rows"]
         _plot(rows, a.png or "align_offset.png")
         return
+    if not a.raw_root:
+        ap.error("--raw-root is required (the folder holding 2011_09_26/)")
     variants = a.variants.split(",")
     rows = []
     for name, span, frames, (speed, yaw_rate), deskewed in _sets(a.raw_root, a.kitti_dir, a.chunk, a.interleave):
