@@ -24,6 +24,9 @@ levels:
   motion (``KittiRaw(..., deskew=True)``, :func:`lccnet_jax.geometry.deskew_points`);
 - ``weight10`` / ``weight10sq`` / ``weight5``: silhouettes weighted by depth,
   ``min(1, 10 m / z)``, its square, ``min(1, 5 m / z)`` (``refine_extrinsic(depth_weight_m=...)``);
+- ``left`` / ``right``: the scan cut to the left / right half of the view
+  (LiDAR ``y >= 0`` / ``y <= 0``, with the space behind): the halves the
+  sweep measures before and after the camera's instant;
 - tokens joined by ``+`` combine (``deskew+weight10``).
 
 Prints per chunk the signed offset of the answer from the official
@@ -57,7 +60,8 @@ AXES = ("x_cm", "y_cm", "z_cm", "rx_deg", "ry_deg", "rz_deg")  # signed, camera 
 # A variant is one token or several joined by "+" (e.g. deskew+weight10): their options together.
 TOKENS = {"near": {"max_range_m": 20.0}, "far": {"min_range_m": 12.0}, "segments": {"silhouette_samples": 4},
           "weight10": {"depth_weight_m": 10.0}, "weight10sq": {"depth_weight_m": 10.0, "depth_weight_power": 2.0},
-          "weight5": {"depth_weight_m": 5.0}, "deskew": {"deskew": True}}
+          "weight5": {"depth_weight_m": 5.0}, "deskew": {"deskew": True},
+          "left": {"side": "left"}, "right": {"side": "right"}}
 
 
 def signed_offset(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
@@ -96,12 +100,14 @@ def _sets(raw_root: str, kitti_dir: str, chunk: int, interleave: bool):
     return out
 
 
-def _clouds(frames, *, max_range_m=None, min_range_m=None):
+def _clouds(frames, *, max_range_m=None, min_range_m=None, side=None):
     clouds = []
     for f in frames:
         p = np.asarray(f.points_lidar, np.float32)
         r = np.linalg.norm(p[:, :3], axis=1)
         keep = np.ones(len(p), bool)
+        if side is not None:  # one half of the view (and the space behind, so each ring is cut once in view)
+            keep &= ((p[:, 1] >= 0) if side == "left" else (p[:, 1] <= 0)) | (p[:, 0] < 0)
         if max_range_m is not None:
             keep &= r <= max_range_m
         if min_range_m is not None:
@@ -164,7 +170,7 @@ def main() -> None:
                 if opts.pop("deskew", False) and deskewed is None:
                     continue  # no oxts
                 source = deskewed if "deskew" in v.split("+") else frames
-                cut = {k: opts.pop(k) for k in ("max_range_m", "min_range_m") if k in opts}
+                cut = {k: opts.pop(k) for k in ("max_range_m", "min_range_m", "side") if k in opts}
                 T = np.asarray(refine_extrinsic(images, _clouds(source, **cut), K, T_default,
                                                 blur_levels_px=FINE_LEVELS_PX, **opts).T_cam_lidar)
             row[v] = dict(zip(AXES, map(float, signed_offset(T, T_true))), T_cam_lidar=T.tolist())
