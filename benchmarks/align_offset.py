@@ -72,7 +72,7 @@ def signed_offset(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
     return residual_components(E) * np.r_[[100.0] * 3, [np.degrees(1.0)] * 3]
 
 
-def _sets(raw_root: str, kitti_dir: str, chunk: int, interleave: bool):
+def _sets(raw_root: str, kitti_dir: str, chunk: int, interleave: bool, sweep_scale: float = 1.0):
     from lccnet_jax.data import KittiObject, KittiOdometry, KittiRaw
 
     out = []
@@ -82,7 +82,16 @@ def _sets(raw_root: str, kitti_dir: str, chunk: int, interleave: bool):
         try:  # the oxts of each frame: forward speed (m/s) and yaw rate (deg/s); de-skewed frames
             motion = [reader.motion(f.frame_id) for f in frames]
             speed_yaw = np.array([(m.velocity_m_s[0], np.degrees(m.angular_velocity_rad_s[2])) for m in motion])
-            deskewed = list(KittiRaw(os.path.expanduser(raw_root), "2011_09_26", drive, deskew=True))
+            if sweep_scale == 1.0:
+                deskewed = list(KittiRaw(os.path.expanduser(raw_root), "2011_09_26", drive, deskew=True))
+            else:  # each point's sweep time scaled: spin_hz = SPIN_HZ / sweep_scale
+                from lccnet_jax.data import deskew_scan, make_frame, read_velodyne_bin
+                from lccnet_jax.geometry import SPIN_HZ
+
+                deskewed = [make_frame(f.image, deskew_scan(read_velodyne_bin(reader.scan_path(f.frame_id)), m,
+                                                            spin_hz=SPIN_HZ / sweep_scale),
+                                       f.K, f.T_cam_lidar, sequence=f.sequence, frame_id=f.frame_id)
+                            for f, m in zip(frames, motion)]
         except FileNotFoundError:
             speed_yaw, deskewed = None, None
         n = len(frames) // chunk
@@ -137,6 +146,8 @@ def main() -> None:
     ap.add_argument("--interleave", action="store_true",
                     help="chunk k of a drive is every n-th frame from frame k (scenes spread over the drive), "
                          "not n consecutive frames")
+    ap.add_argument("--sweep-scale", type=float, default=1.0,
+                    help="de-skewed variants: each point's sweep time times this (1: the 10 Hz model)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--png", default=None, help="per-chunk offsets of the default (and, with several variants, "
                     "a second image NAME_variants.png: each set's mean offset per variant)")
@@ -150,7 +161,8 @@ def main() -> None:
         ap.error("--raw-root is required (the folder holding 2011_09_26/)")
     variants = a.variants.split(",")
     rows = []
-    for name, span, frames, (speed, yaw_rate), deskewed in _sets(a.raw_root, a.kitti_dir, a.chunk, a.interleave):
+    for name, span, frames, (speed, yaw_rate), deskewed in _sets(a.raw_root, a.kitti_dir, a.chunk, a.interleave,
+                                                                           a.sweep_scale):
         if a.only and a.only not in name:
             continue
         K, T_true = frames[0].K, frames[0].T_cam_lidar
@@ -176,7 +188,7 @@ def main() -> None:
             row[v] = dict(zip(AXES, map(float, signed_offset(T, T_true))), T_cam_lidar=T.tolist())
         rows.append(row)
         if a.json:  # written as it goes: a stopped run keeps its chunks
-            pathlib.Path(a.json).write_text(json.dumps({"rows": rows, "chunk": a.chunk, "search_deg": a.search_deg,
+            pathlib.Path(a.json).write_text(json.dumps({"rows": rows, "chunk": a.chunk, "search_deg": a.search_deg, "sweep_scale": a.sweep_scale,
                                                         "interleave": a.interleave}, indent=1))
         d = row["default"]
         print(f"{name:18s} {span:8s} speed {speed:5.2f} m/s yaw {yaw_rate:5.2f} deg/s depth "
@@ -200,7 +212,8 @@ def main() -> None:
             corr = {k: float(np.corrcoef(speeds, e[:, i])[0, 1]) for i, k in enumerate(AXES)}
             summary[name]["correlation_with_speed"] = corr
             print(f"{name:18s} correlation with speed: " + " ".join(f"{k} {c:+.2f}" for k, c in corr.items()))
-    out = {"rows": rows, "summary": summary, "chunk": a.chunk, "search_deg": a.search_deg, "interleave": a.interleave}
+    out = {"rows": rows, "summary": summary, "chunk": a.chunk, "search_deg": a.search_deg, "interleave": a.interleave,
+           "sweep_scale": a.sweep_scale}
     if a.json:
         pathlib.Path(a.json).write_text(json.dumps(out, indent=1))
     if a.png:
