@@ -72,40 +72,42 @@ def signed_offset(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
     return residual_components(E) * np.r_[[100.0] * 3, [np.degrees(1.0)] * 3]
 
 
-def _sets(raw_root: str, kitti_dir: str, chunk: int, interleave: bool, sweep_scale: float = 1.0):
+def _sets(raw_root: str, kitti_dir: str, chunk: int, interleave: bool, *, only: str = "", deskew: bool = False,
+          sweep_scale: float = 1.0):
+    """``(name, span, frames, (speed, yaw rate), de-skewed frames or None)`` per chunk of the sets whose name holds
+    ``only``; the de-skewed copies only when ``deskew`` (a variant asks for them) and the drive has oxts."""
     from lccnet_jax.data import KittiObject, KittiOdometry, KittiRaw
+    from lccnet_jax.geometry import SPIN_HZ
 
     out = []
     for drive in ("2011_09_26_drive_0005_sync", "2011_09_26_drive_0000_sync"):
+        name = f"drive {drive[17:21]}"
+        if only not in name:
+            continue
         reader = KittiRaw(os.path.expanduser(raw_root), "2011_09_26", drive)
         frames = list(reader)
-        try:  # the oxts of each frame: forward speed (m/s) and yaw rate (deg/s); de-skewed frames
+        try:  # the oxts of each frame: forward speed (m/s) and yaw rate (deg/s)
             motion = [reader.motion(f.frame_id) for f in frames]
-            speed_yaw = np.array([(m.velocity_m_s[0], np.degrees(m.angular_velocity_rad_s[2])) for m in motion])
-            if sweep_scale == 1.0:
-                deskewed = list(KittiRaw(os.path.expanduser(raw_root), "2011_09_26", drive, deskew=True))
-            else:  # each point's sweep time scaled: spin_hz = SPIN_HZ / sweep_scale
-                from lccnet_jax.data import deskew_scan, make_frame, read_velodyne_bin
-                from lccnet_jax.geometry import SPIN_HZ
-
-                deskewed = [make_frame(f.image, deskew_scan(read_velodyne_bin(reader.scan_path(f.frame_id)), m,
-                                                            spin_hz=SPIN_HZ / sweep_scale),
-                                       f.K, f.T_cam_lidar, sequence=f.sequence, frame_id=f.frame_id)
-                            for f, m in zip(frames, motion)]
         except FileNotFoundError:
-            speed_yaw, deskewed = None, None
+            motion = None
+        speed_yaw = (np.array([(m.velocity_m_s[0], np.degrees(m.angular_velocity_rad_s[2])) for m in motion])
+                     if motion else None)
+        deskewed = (list(KittiRaw(os.path.expanduser(raw_root), "2011_09_26", drive, deskew=True,
+                                  spin_hz=SPIN_HZ / sweep_scale))  # sweep_scale: each point's sweep time times it
+                    if motion and deskew else None)
         n = len(frames) // chunk
         for s in range(n):
             idx = np.arange(s, n * chunk, n) if interleave else np.arange(s * chunk, (s + 1) * chunk)
             speed = ((float(np.mean(speed_yaw[idx, 0])), float(np.mean(np.abs(speed_yaw[idx, 1]))))
                      if speed_yaw is not None else (np.nan, np.nan))
             span = f"{s}::{n}" if interleave else f"{idx[0]}-{idx[-1]}"
-            out.append((f"drive {drive[17:21]}", span, [frames[i] for i in idx], speed,
-                        [deskewed[i] for i in idx] if deskewed else None))
-    seq = list(KittiOdometry(os.path.join(kitti_dir, "odometry"), 90))
-    out.append(("seq. 90", f"0-{len(seq) - 1}", seq, (np.nan, np.nan), None))
-    other = KittiObject(os.path.join(kitti_dir, "object"), "training")[0]
-    out.append(("2011_09_28 object", "000000", [other], (np.nan, np.nan), None))
+            out.append((name, span, [frames[i] for i in idx], speed, [deskewed[i] for i in idx] if deskewed else None))
+    if only in "seq. 90":
+        seq = list(KittiOdometry(os.path.join(kitti_dir, "odometry"), 90))
+        out.append(("seq. 90", f"0-{len(seq) - 1}", seq, (np.nan, np.nan), None))
+    if only in "2011_09_28 object":
+        other = KittiObject(os.path.join(kitti_dir, "object"), "training")[0]
+        out.append(("2011_09_28 object", "000000", [other], (np.nan, np.nan), None))
     return out
 
 
@@ -161,10 +163,9 @@ def main() -> None:
         ap.error("--raw-root is required (the folder holding 2011_09_26/)")
     variants = a.variants.split(",")
     rows = []
-    for name, span, frames, (speed, yaw_rate), deskewed in _sets(a.raw_root, a.kitti_dir, a.chunk, a.interleave,
-                                                                           a.sweep_scale):
-        if a.only and a.only not in name:
-            continue
+    sets = _sets(a.raw_root, a.kitti_dir, a.chunk, a.interleave, only=a.only,
+                 deskew=any("deskew" in v.split("+") for v in variants), sweep_scale=a.sweep_scale)
+    for name, span, frames, (speed, yaw_rate), deskewed in sets:
         K, T_true = frames[0].K, frames[0].T_cam_lidar
         images = [f.image for f in frames]
         t0 = time.perf_counter()
@@ -179,17 +180,19 @@ def main() -> None:
                 opts = {}
                 for token in v.split("+"):
                     opts.update(TOKENS[token])
-                if opts.pop("deskew", False) and deskewed is None:
+                use_deskew = opts.pop("deskew", False)
+                if use_deskew and deskewed is None:
                     continue  # no oxts
-                source = deskewed if "deskew" in v.split("+") else frames
+                source = deskewed if use_deskew else frames
                 cut = {k: opts.pop(k) for k in ("max_range_m", "min_range_m", "side") if k in opts}
                 T = np.asarray(refine_extrinsic(images, _clouds(source, **cut), K, T_default,
                                                 blur_levels_px=FINE_LEVELS_PX, **opts).T_cam_lidar)
             row[v] = dict(zip(AXES, map(float, signed_offset(T, T_true))), T_cam_lidar=T.tolist())
         rows.append(row)
         if a.json:  # written as it goes: a stopped run keeps its chunks
-            pathlib.Path(a.json).write_text(json.dumps({"rows": rows, "chunk": a.chunk, "search_deg": a.search_deg, "sweep_scale": a.sweep_scale,
-                                                        "interleave": a.interleave}, indent=1))
+            pathlib.Path(a.json).write_text(json.dumps({"rows": rows, "chunk": a.chunk, "search_deg": a.search_deg,
+                                                        "sweep_scale": a.sweep_scale, "interleave": a.interleave},
+                                                       indent=1))
         d = row["default"]
         print(f"{name:18s} {span:8s} speed {speed:5.2f} m/s yaw {yaw_rate:5.2f} deg/s depth "
               f"{row['silhouette_depth_m']:5.1f} m | " + " ".join(f"{k} {d[k]:+6.2f}" for k in AXES)

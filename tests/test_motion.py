@@ -166,6 +166,15 @@ def test_raw_reader_deskews_each_scan_by_its_own_oxts(kitti_dir, tmp_path):
         assert np.abs(ref - p).max() > 0.05  # the motion moves points by more than the tolerance
         np.testing.assert_array_equal(deskew_scan(scan, motion)[:, 3], scan[:, 3])
     assert isinstance(deskewed.motion(0), EgoMotion)
+    # A scanner turning at 5 Hz: every point's time doubles.
+    slow = KittiRaw(tmp_path, "2011_09_26", 1, deskew=True, spin_hz=5.0)[1]
+    p = read_velodyne_bin(plain.scan_path(1))[:, :3].astype(np.float64)
+    motion = raw_scan_motion(plain.scan_path(1))
+    t = -np.arctan2(p[:, 1], p[:, 0]) / (2 * np.pi * 5.0)
+    ref = Rotation.from_rotvec(t[:, None] * motion.angular_velocity_rad_s).apply(p) + _travel(
+        t, motion.velocity_m_s, motion.angular_velocity_rad_s)
+    keep = ~((np.abs(ref[:, 0]) <= 3) & (np.abs(ref[:, 1]) <= 3))
+    np.testing.assert_allclose(slow.points_lidar, ref[keep], atol=2e-4)
 
 
 def test_calibrate_deskew_without_oxts_names_the_missing_file(kitti_dir, capsys, tmp_path):

@@ -436,6 +436,7 @@ class KittiRaw(_KittiFrames):
         forward, by the frame's ego motion (:func:`raw_scan_motion`,
         :func:`deskew_scan`); needs the drive's ``oxts/`` and the date's
         ``calib_imu_to_velo.txt``.
+      spin_hz: the scanner's turns per second, for ``deskew``.
 
     Frames carry ``sequence`` = the drive folder name and ``frame_id`` =
     ``"NNNNNNNNNN"`` (ten digits).
@@ -443,7 +444,8 @@ class KittiRaw(_KittiFrames):
 
     _id_width = 10
 
-    def __init__(self, root: PathLike, date: str, drive: str | int, *, deskew: bool = False):
+    def __init__(self, root: PathLike, date: str, drive: str | int, *, deskew: bool = False,
+                 spin_hz: float = SPIN_HZ):
         root = pathlib.Path(root)
         date_dir = root / str(date)
         if not date_dir.is_dir():
@@ -463,6 +465,7 @@ class KittiRaw(_KittiFrames):
         self.root = root
         self.date = str(date)
         self.deskew = bool(deskew)
+        self.spin_hz = float(spin_hz)
         self._K, self._T = kitti_calib.raw_calibration(
             date_dir / "calib_cam_to_cam.txt", date_dir / "calib_velo_to_cam.txt"
         )
@@ -477,7 +480,7 @@ class KittiRaw(_KittiFrames):
 
     def _read_scan(self, frame_id: str, scan_path: pathlib.Path) -> np.ndarray:
         scan = read_velodyne_bin(scan_path)
-        return deskew_scan(scan, raw_scan_motion(scan_path)) if self.deskew else scan
+        return deskew_scan(scan, raw_scan_motion(scan_path), spin_hz=self.spin_hz) if self.deskew else scan
 
 
 class KittiObject(_KittiFrames):
